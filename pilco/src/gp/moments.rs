@@ -1,0 +1,608 @@
+//! Moment matching of a multi-output GP at an uncertain input
+//! `x ~ N(mu, Sigma)`, with analytic derivatives with respect to `mu` and
+//! `Sigma`, for every mean function.
+//!
+//! # The maths
+//!
+//! Per output `a` the posterior mean function is `f_a(x) = g_a(x) + A_a x + b_a`
+//! where `g_a(x) = k_a(x, X) β_a` is the zero-mean GP fitted to the residual
+//! `y - m(X)`. With `ζ_i = x_i - mu`, `P_a = (Sigma + Λ_a)^-1`:
+//!
+//! * `q_ai = σ_a² |Λ_a|^½ |Sigma + Λ_a|^-½ exp(-½ ζ_iᵀ P_a ζ_i)`,
+//!   `E[g_a] = β_aᵀ q_a`;
+//! * `Ṽ_a = Sigma^-1 Cov[x, g_a] = P_a Σ_i β_ai q_ai ζ_i`;
+//! * `E[g_a g_b] = Σ_ij W_ij Q_ij` with `W = β_a β_bᵀ` (minus `(K_a+σ_n²I)^-1`
+//!   on the diagonal `a = b` for the expected posterior variance, to which
+//!   `σ_a²` is added) and
+//!   `Q_ij = σ_a² σ_b² exp(-½ (x_i-x_j)ᵀ(Λ_a+Λ_b)^-1(x_i-x_j)) |Sigma Λ_ab^-1 + I|^-½
+//!   exp(-½ (u_i+v_j)ᵀ (Sigma + Λ_ab)^-1 (u_i+v_j))`, where
+//!   `Λ_ab = (Λ_a^-1 + Λ_b^-1)^-1`, `u_i = Λ_ab Λ_a^-1 ζ_i`, `v_j = Λ_ab Λ_b^-1 ζ_j`
+//!   (the product of two Gaussian kernels is a Gaussian centred at
+//!   `ẑ_ij = mu + u_i + v_j`).
+//!
+//! The affine mean enters exactly: `M = E[g] + A mu + b`,
+//! `V = Ṽ + Aᵀ`, and, with `C_g = Sigma Ṽ`,
+//! `S = Cov[g] + A Sigma Aᵀ + A C_g + C_gᵀ Aᵀ`. (The paper's printed
+//! cross-output formula pairs `β^u` with `q^v`; the correct term is
+//! `A^u Sigma Ṽ^v`, i.e. `A^u Σ_i β^v_i q^v_i (c^v_i - mu)`, which Monte Carlo
+//! confirms in the tests.)
+//!
+//! Derivatives are taken in the same structure. Every `Σ_ij Ω_ij (ẑ_ij - mu)
+//! (ẑ_ij - mu)ᵀ` is a sum of four matrix products of the `n x D` scaled
+//! inputs, so no `n² x D` or `E² x D²`-per-point tensors are formed.
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, MatRef, Par};
+
+use super::{GpError, GpModel};
+use crate::linalg::{symmetrise_cov_columns, vec_index, Cholesky};
+
+/// A Gaussian input `N(mean, cov)`.
+#[derive(Debug, Clone)]
+pub struct GaussianInput {
+    /// Mean (length D).
+    pub mean: Vec<f64>,
+    /// Covariance (D x D, symmetric positive semi-definite).
+    pub cov: Mat<f64>,
+}
+
+impl GaussianInput {
+    /// A new Gaussian input (shapes are checked where it is used).
+    pub fn new(mean: Vec<f64>, cov: Mat<f64>) -> Self {
+        Self { mean, cov }
+    }
+}
+
+/// Which predictive variance to include.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum VarianceKind {
+    /// Full GP: the variance of the posterior mean over the input distribution
+    /// plus the expected posterior variance (PILCO's gp0).
+    Full,
+    /// Only the variance of the posterior mean function, as for an RBF network
+    /// (PILCO's gp2, without its `1e-6` diagonal regulariser).
+    MeanOnly,
+}
+
+/// Options of a moment-matching call.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MomentOptions {
+    /// Variance kind.
+    pub variance: VarianceKind,
+    /// Whether to compute derivatives with respect to the input mean and covariance.
+    pub derivatives: bool,
+}
+
+impl MomentOptions {
+    /// Full variance, no derivatives.
+    pub const FULL: Self = Self {
+        variance: VarianceKind::Full,
+        derivatives: false,
+    };
+    /// Full variance with derivatives.
+    pub const FULL_WITH_DERIVATIVES: Self = Self {
+        variance: VarianceKind::Full,
+        derivatives: true,
+    };
+    /// Mean-function-only variance, no derivatives.
+    pub const MEAN_ONLY: Self = Self {
+        variance: VarianceKind::MeanOnly,
+        derivatives: false,
+    };
+    /// Mean-function-only variance with derivatives.
+    pub const MEAN_ONLY_WITH_DERIVATIVES: Self = Self {
+        variance: VarianceKind::MeanOnly,
+        derivatives: true,
+    };
+}
+
+/// Derivatives of the moments with respect to the input mean `mu` (D) and
+/// covariance `Sigma` (D x D, columns over column-major `vec(Sigma)`,
+/// symmetrised).
+#[derive(Debug, Clone)]
+pub struct MomentDerivatives {
+    /// `dM/dmu`, `E x D`.
+    pub dm_dmu: Mat<f64>,
+    /// `dM/dSigma`, `E x D²`.
+    pub dm_dsigma: Mat<f64>,
+    /// `dS/dmu`, `E² x D` (rows over `vec(S)`).
+    pub ds_dmu: Mat<f64>,
+    /// `dS/dSigma`, `E² x D²`.
+    pub ds_dsigma: Mat<f64>,
+    /// `dV/dmu`, `DE x D` (rows over `vec(V)`).
+    pub dv_dmu: Mat<f64>,
+    /// `dV/dSigma`, `DE x D²`.
+    pub dv_dsigma: Mat<f64>,
+}
+
+/// Predicted moments of the outputs at a Gaussian input.
+#[derive(Debug, Clone)]
+pub struct Moments {
+    /// Output mean `M` (length E).
+    pub mean: Vec<f64>,
+    /// Output covariance `S` (E x E), cross-output terms included; latent
+    /// (no observation noise).
+    pub cov: Mat<f64>,
+    /// Input-output covariance `Cov[x, f(x)]` (D x E).
+    pub io_cov: Mat<f64>,
+    /// `V = Sigma^-1 Cov[x, f(x)]` (D x E), computed without inverting `Sigma`.
+    pub v: Mat<f64>,
+    /// Derivatives, if requested.
+    pub derivs: Option<MomentDerivatives>,
+}
+
+/// One output of a GP, as moment matching needs it.
+#[derive(Debug, Clone, Copy)]
+pub struct OutputParts<'a> {
+    /// Squared length scales `ℓ_d²` (length D).
+    pub lengthscales_sq: &'a [f64],
+    /// Signal variance `σ_f²`.
+    pub signal_var: f64,
+    /// `β = (K + σ_n² I)^-1 (y - m(X))` (length n).
+    pub beta: &'a [f64],
+    /// `(K + σ_n² I)^-1` (n x n); needed for [`VarianceKind::Full`].
+    pub inv_k: Option<MatRef<'a, f64>>,
+    /// Mean weights `a` (length D).
+    pub mean_weights: &'a [f64],
+    /// Mean bias `b`.
+    pub mean_bias: f64,
+}
+
+/// A multi-output GP (or RBF network) as moment matching needs it.
+#[derive(Debug, Clone)]
+pub struct GpParts<'a> {
+    /// Training inputs / support points (n x D).
+    pub inputs: MatRef<'a, f64>,
+    /// One entry per output.
+    pub outputs: Vec<OutputParts<'a>>,
+}
+
+impl GpModel {
+    /// The parts moment matching needs, borrowed from this model.
+    pub fn parts(&self) -> GpParts<'_> {
+        GpParts {
+            inputs: self.inputs.as_ref(),
+            outputs: self
+                .hypers
+                .iter()
+                .zip(&self.posts)
+                .zip(&self.lsq_cache)
+                .map(|((h, p), lsq)| OutputParts {
+                    lengthscales_sq: lsq,
+                    signal_var: h.signal_var(),
+                    beta: &p.beta,
+                    inv_k: Some(p.inv_k.as_ref()),
+                    mean_weights: &h.mean_weights,
+                    mean_bias: h.mean_bias,
+                })
+                .collect(),
+        }
+    }
+
+    /// Moments of the outputs at `x ~ N(input.mean, input.cov)`.
+    pub fn moments(&self, input: &GaussianInput, opts: MomentOptions) -> Result<Moments, GpError> {
+        moment_match(&self.parts(), &input.mean, input.cov.as_ref(), opts)
+    }
+}
+
+fn check_input(d: usize, mu: &[f64], sigma: MatRef<'_, f64>) -> Result<(), GpError> {
+    if mu.len() != d || sigma.nrows() != d || sigma.ncols() != d {
+        return Err(GpError::Dimension(format!(
+            "Gaussian input of mean length {} and covariance {}x{} for D = {d}",
+            mu.len(),
+            sigma.nrows(),
+            sigma.ncols()
+        )));
+    }
+    if mu.iter().any(|v| !v.is_finite()) {
+        return Err(GpError::NonFinite("input mean".into()));
+    }
+    let mut scale = 0.0_f64;
+    for j in 0..d {
+        for i in 0..d {
+            let v = sigma[(i, j)];
+            if !v.is_finite() {
+                return Err(GpError::NonFinite(format!("input covariance at ({i}, {j})")));
+            }
+            scale = scale.max(v.abs());
+        }
+    }
+    for j in 0..d {
+        for i in 0..j {
+            if (sigma[(i, j)] - sigma[(j, i)]).abs() > 1e-10 * scale.max(1e-300) {
+                return Err(GpError::Dimension(format!(
+                    "input covariance is not symmetric at ({i}, {j}): {} vs {}",
+                    sigma[(i, j)],
+                    sigma[(j, i)]
+                )));
+            }
+        }
+        if sigma[(j, j)] < 0.0 {
+            return Err(GpError::Dimension(format!(
+                "input covariance has a negative variance {} at ({j}, {j})",
+                sigma[(j, j)]
+            )));
+        }
+    }
+    Ok(())
+}
+
+#[inline]
+fn mm(dst: &mut Mat<f64>, lhs: MatRef<'_, f64>, rhs: MatRef<'_, f64>) {
+    matmul(dst.as_mut(), Accum::Replace, lhs, rhs, 1.0, Par::Seq);
+}
+
+#[inline]
+fn mm_acc(dst: &mut Mat<f64>, lhs: MatRef<'_, f64>, rhs: MatRef<'_, f64>, alpha: f64) {
+    matmul(dst.as_mut(), Accum::Add, lhs, rhs, alpha, Par::Seq);
+}
+
+/// Per-output quantities of the mean pass.
+struct OutputMean {
+    /// `(Sigma + Λ_a)^-1`.
+    p: Mat<f64>,
+    /// `E[g_a]`.
+    m: f64,
+    /// `Ṽ_a` (D).
+    vt: Vec<f64>,
+    /// `Σ_i w_i η_i η_iᵀ` (D x D), derivatives only.
+    z: Mat<f64>,
+    /// `Σ_i w_i η_i ⊗ η_i ⊗ η_i` as D x D², derivatives only.
+    t3: Mat<f64>,
+}
+
+/// Moment matching of `parts` at `x ~ N(mu, sigma)`.
+pub fn moment_match(
+    parts: &GpParts<'_>,
+    mu: &[f64],
+    sigma: MatRef<'_, f64>,
+    opts: MomentOptions,
+) -> Result<Moments, GpError> {
+    let x = parts.inputs;
+    let (n, d) = (x.nrows(), x.ncols());
+    let e = parts.outputs.len();
+    check_input(d, mu, sigma)?;
+    for (a, o) in parts.outputs.iter().enumerate() {
+        if o.lengthscales_sq.len() != d || o.mean_weights.len() != d || o.beta.len() != n {
+            return Err(GpError::Dimension(format!(
+                "output {a}: {} length scales, {} mean weights, {} betas for n = {n}, D = {d}",
+                o.lengthscales_sq.len(),
+                o.mean_weights.len(),
+                o.beta.len()
+            )));
+        }
+        if opts.variance == VarianceKind::Full {
+            match o.inv_k {
+                Some(ik) if ik.nrows() == n && ik.ncols() == n => {}
+                _ => {
+                    return Err(GpError::Dimension(format!(
+                        "output {a}: full variance needs the n x n inverse kernel matrix"
+                    )))
+                }
+            }
+        }
+    }
+    let derivs = opts.derivatives;
+    let full = opts.variance == VarianceKind::Full;
+
+    // ζ = X - mu.
+    let zeta = Mat::from_fn(n, d, |i, c| x[(i, c)] - mu[c]);
+
+    // ---- Mean pass -------------------------------------------------------
+    let mut outs: Vec<OutputMean> = Vec::with_capacity(e);
+    let mut h = Mat::<f64>::zeros(n, d);
+    let mut w = vec![0.0; n];
+    for (a, o) in parts.outputs.iter().enumerate() {
+        let mut b = sigma.to_owned();
+        for c in 0..d {
+            b[(c, c)] += o.lengthscales_sq[c];
+        }
+        let ch = Cholesky::new_exact(b.as_ref(), &format!("Sigma + Lambda of output {a}"))?;
+        let p = ch.inverse();
+        let log_lambda: f64 = o.lengthscales_sq.iter().map(|l| l.ln()).sum();
+        let log_c = o.signal_var.ln() + 0.5 * log_lambda - 0.5 * ch.log_det();
+        mm(&mut h, zeta.as_ref(), p.as_ref());
+        let mut m = 0.0;
+        let mut vt = vec![0.0; d];
+        for i in 0..n {
+            let mut quad = 0.0;
+            for c in 0..d {
+                quad += zeta[(i, c)] * h[(i, c)];
+            }
+            let wi = o.beta[i] * (log_c - 0.5 * quad).exp();
+            w[i] = wi;
+            m += wi;
+        }
+        for c in 0..d {
+            let col = h.col_as_slice(c);
+            vt[c] = col.iter().zip(&w).map(|(hv, wv)| hv * wv).sum();
+        }
+        let (z, t3) = if derivs {
+            let wh = Mat::from_fn(n, d, |i, c| w[i] * h[(i, c)]);
+            let mut z = Mat::<f64>::zeros(d, d);
+            mm(&mut z, h.transpose(), wh.as_ref());
+            crate::linalg::symmetrise(&mut z);
+            // Y[i, (k, l)] = w_i η_ik η_il; T3 = Hᵀ Y.
+            let y = Mat::from_fn(n, d * d, |i, kl| {
+                let (k, l) = (kl % d, kl / d);
+                wh[(i, k)] * h[(i, l)]
+            });
+            let mut t3 = Mat::<f64>::zeros(d, d * d);
+            mm(&mut t3, h.transpose(), y.as_ref());
+            (z, t3)
+        } else {
+            (Mat::zeros(0, 0), Mat::zeros(0, 0))
+        };
+        outs.push(OutputMean { p, m, vt, z, t3 });
+    }
+
+    // ---- Covariance pass over output pairs ------------------------------
+    let mut sg = Mat::<f64>::zeros(e, e);
+    // dS_g/dmu (E² x D) and dS_g/dSigma (E² x D²), filled for both (a,b), (b,a).
+    let mut ds_dmu = if derivs {
+        Mat::<f64>::zeros(e * e, d)
+    } else {
+        Mat::zeros(0, 0)
+    };
+    let mut ds_dsigma = if derivs {
+        Mat::<f64>::zeros(e * e, d * d)
+    } else {
+        Mat::zeros(0, 0)
+    };
+    let mut u = Mat::<f64>::zeros(n, d);
+    let mut vm = Mat::<f64>::zeros(n, d);
+    let mut zk = Mat::<f64>::zeros(n, d);
+    let mut q = Mat::<f64>::zeros(n, n);
+    let mut up = Mat::<f64>::zeros(n, d);
+    let mut vp = Mat::<f64>::zeros(n, d);
+    let mut fi = vec![0.0; n];
+    let mut gj = vec![0.0; n];
+    for a in 0..e {
+        let oa = &parts.outputs[a];
+        for bidx in 0..=a {
+            let ob = &parts.outputs[bidx];
+            let mut lab = vec![0.0; d];
+            let mut ca = vec![0.0; d];
+            let mut cb = vec![0.0; d];
+            let mut inv_sum = vec![0.0; d];
+            for c in 0..d {
+                let ila = 1.0 / oa.lengthscales_sq[c];
+                let ilb = 1.0 / ob.lengthscales_sq[c];
+                lab[c] = 1.0 / (ila + ilb);
+                ca[c] = lab[c] * ila;
+                cb[c] = lab[c] * ilb;
+                inv_sum[c] = 1.0 / (oa.lengthscales_sq[c] + ob.lengthscales_sq[c]);
+            }
+            let mut bm = sigma.to_owned();
+            for c in 0..d {
+                bm[(c, c)] += lab[c];
+            }
+            let ch = Cholesky::new_exact(
+                bm.as_ref(),
+                &format!("Sigma + Lambda_ab of outputs ({a}, {bidx})"),
+            )?;
+            let pab = ch.inverse();
+            let log_lab: f64 = lab.iter().map(|l| l.ln()).sum();
+            let log_c =
+                oa.signal_var.ln() + ob.signal_var.ln() + 0.5 * log_lab - 0.5 * ch.log_det();
+            for c in 0..d {
+                for i in 0..n {
+                    u[(i, c)] = ca[c] * zeta[(i, c)];
+                    vm[(i, c)] = cb[c] * zeta[(i, c)];
+                }
+            }
+            mm(&mut up, u.as_ref(), pab.as_ref());
+            mm(&mut vp, vm.as_ref(), pab.as_ref());
+            for i in 0..n {
+                let mut sq = 0.0;
+                let mut fu = 0.0;
+                let mut gv = 0.0;
+                for c in 0..d {
+                    let z = zeta[(i, c)];
+                    sq += z * z * inv_sum[c];
+                    fu += up[(i, c)] * u[(i, c)];
+                    gv += vp[(i, c)] * vm[(i, c)];
+                }
+                fi[i] = log_c - 0.5 * sq - 0.5 * fu;
+                gj[i] = -0.5 * sq - 0.5 * gv;
+            }
+            // cross_ij = ζ_iᵀ (diag(inv_sum) - diag(ca) P diag(cb)) ζ_j
+            let kmat = Mat::from_fn(d, d, |r, c| {
+                let diag = if r == c { inv_sum[r] } else { 0.0 };
+                diag - ca[r] * pab[(r, c)] * cb[c]
+            });
+            mm(&mut zk, zeta.as_ref(), kmat.as_ref());
+            mm(&mut q, zk.as_ref(), zeta.transpose());
+            let diag = a == bidx && full;
+            let ik = if diag { oa.inv_k } else { None };
+            let mut t = 0.0;
+            for j in 0..n {
+                let gjj = gj[j];
+                let bbj = ob.beta[j];
+                let col = q.col_as_slice_mut(j);
+                for i in 0..n {
+                    col[i] = (fi[i] + gjj + col[i]).exp();
+                }
+                // Ω = W ∘ Q stored in place of Q.
+                match ik {
+                    Some(ik) => {
+                        for i in 0..n {
+                            let wgt = oa.beta[i] * bbj - ik[(i, j)];
+                            col[i] *= wgt;
+                            t += col[i];
+                        }
+                    }
+                    None => {
+                        for i in 0..n {
+                            col[i] *= oa.beta[i] * bbj;
+                            t += col[i];
+                        }
+                    }
+                }
+            }
+            let (ma, mb) = (outs[a].m, outs[bidx].m);
+            let mut s_ab = t - ma * mb;
+            if diag {
+                s_ab += oa.signal_var;
+            }
+            sg[(a, bidx)] = s_ab;
+            sg[(bidx, a)] = s_ab;
+
+            if derivs {
+                let omega = &q;
+                let mut r = vec![0.0; n];
+                let mut cs = vec![0.0; n];
+                for j in 0..n {
+                    let col = omega.col_as_slice(j);
+                    let mut s = 0.0;
+                    for i in 0..n {
+                        r[i] += col[i];
+                        s += col[i];
+                    }
+                    cs[j] = s;
+                }
+                let mut m1 = vec![0.0; d];
+                for c in 0..d {
+                    let mut s = 0.0;
+                    for i in 0..n {
+                        s += u[(i, c)] * r[i] + vm[(i, c)] * cs[i];
+                    }
+                    m1[c] = s;
+                }
+                // Z2 = Uᵀ diag(r) U + Vᵀ diag(c) V + Uᵀ Ω V + (Uᵀ Ω V)ᵀ
+                let ur = Mat::from_fn(n, d, |i, c| r[i] * u[(i, c)]);
+                let vc = Mat::from_fn(n, d, |i, c| cs[i] * vm[(i, c)]);
+                let mut ov = Mat::<f64>::zeros(n, d);
+                mm(&mut ov, omega.as_ref(), vm.as_ref());
+                let mut z2 = Mat::<f64>::zeros(d, d);
+                mm(&mut z2, u.transpose(), ur.as_ref());
+                mm_acc(&mut z2, vm.transpose(), vc.as_ref(), 1.0);
+                mm_acc(&mut z2, u.transpose(), ov.as_ref(), 1.0);
+                mm_acc(&mut z2, ov.transpose(), u.as_ref(), 1.0);
+                let mut pz = Mat::<f64>::zeros(d, d);
+                mm(&mut pz, pab.as_ref(), z2.as_ref());
+                let mut y = Mat::<f64>::zeros(d, d);
+                mm(&mut y, pz.as_ref(), pab.as_ref());
+                let (oa_m, ob_m) = (&outs[a], &outs[bidx]);
+                for l in 0..d {
+                    let dt: f64 = (0..d).map(|c| pab[(l, c)] * m1[c]).sum();
+                    let v = dt - ma * ob_m.vt[l] - mb * oa_m.vt[l];
+                    ds_dmu[(vec_index(a, bidx, e), l)] = v;
+                    ds_dmu[(vec_index(bidx, a, e), l)] = v;
+                }
+                for l in 0..d {
+                    for k in 0..d {
+                        let dt = -0.5 * t * pab[(k, l)] + 0.5 * y[(k, l)];
+                        let dmb = -0.5 * mb * ob_m.p[(k, l)] + 0.5 * ob_m.z[(k, l)];
+                        let dma = -0.5 * ma * oa_m.p[(k, l)] + 0.5 * oa_m.z[(k, l)];
+                        let v = dt - ma * dmb - mb * dma;
+                        let col = vec_index(k, l, d);
+                        ds_dsigma[(vec_index(a, bidx, e), col)] = v;
+                        ds_dsigma[(vec_index(bidx, a, e), col)] = v;
+                    }
+                }
+            }
+        }
+    }
+
+    // ---- Assemble with the affine mean ----------------------------------
+    let amat = Mat::from_fn(e, d, |a, c| parts.outputs[a].mean_weights[c]);
+    let vt = Mat::from_fn(d, e, |c, a| outs[a].vt[c]);
+    let mean: Vec<f64> = (0..e)
+        .map(|a| {
+            let o = &parts.outputs[a];
+            outs[a].m + o.mean_bias + (0..d).map(|c| o.mean_weights[c] * mu[c]).sum::<f64>()
+        })
+        .collect();
+    let mut cg = Mat::<f64>::zeros(d, e);
+    mm(&mut cg, sigma, vt.as_ref());
+    let mut a_sigma = Mat::<f64>::zeros(e, d);
+    mm(&mut a_sigma, amat.as_ref(), sigma);
+    let mut cov = sg.clone();
+    mm_acc(&mut cov, a_sigma.as_ref(), amat.transpose(), 1.0);
+    mm_acc(&mut cov, amat.as_ref(), cg.as_ref(), 1.0);
+    mm_acc(&mut cov, cg.transpose(), amat.transpose(), 1.0);
+    crate::linalg::symmetrise(&mut cov);
+    let v = Mat::from_fn(d, e, |c, a| vt[(c, a)] + amat[(a, c)]);
+    let mut io_cov = Mat::<f64>::zeros(d, e);
+    mm(&mut io_cov, sigma, v.as_ref());
+
+    let derivs = if derivs {
+        let dm_dmu = Mat::from_fn(e, d, |a, c| outs[a].vt[c] + amat[(a, c)]);
+        let dm_dsigma = Mat::from_fn(e, d * d, |a, kl| {
+            let (k, l) = (kl % d, kl / d);
+            -0.5 * outs[a].m * outs[a].p[(k, l)] + 0.5 * outs[a].z[(k, l)]
+        });
+        let dv_dmu = Mat::from_fn(d * e, d, |ra, l| {
+            let (r, a) = (ra % d, ra / d);
+            outs[a].z[(r, l)] - outs[a].m * outs[a].p[(r, l)]
+        });
+        // Unsymmetrised in (k, l); symmetrised below.
+        let mut dv_dsigma = Mat::from_fn(d * e, d * d, |ra, kl| {
+            let (r, a) = (ra % d, ra / d);
+            let (k, l) = (kl % d, kl / d);
+            let o = &outs[a];
+            -o.p[(r, k)] * o.vt[l] - 0.5 * o.p[(k, l)] * o.vt[r] + 0.5 * o.t3[(r, kl)]
+        });
+        symmetrise_cov_columns(&mut dv_dsigma, d);
+
+        // Affine-mean terms of dS.
+        let mut ds_dmu = ds_dmu;
+        let mut ds_dsigma = ds_dsigma;
+        let any_mean = amat.col_iter().any(|c| c.iter().any(|v| *v != 0.0));
+        if any_mean {
+            // (AΣ)_a · dṼ_b/dθ + (AΣ)_b · dṼ_a/dθ for θ = mu and Sigma.
+            for (dv, ds, ncols) in [
+                (&dv_dmu, &mut ds_dmu, d),
+                (&dv_dsigma, &mut ds_dsigma, d * d),
+            ] {
+                for a in 0..e {
+                    for b in 0..e {
+                        let row = vec_index(a, b, e);
+                        for col in 0..ncols {
+                            let mut s = 0.0;
+                            for r in 0..d {
+                                s += a_sigma[(a, r)] * dv[(vec_index(r, b, d), col)]
+                                    + a_sigma[(b, r)] * dv[(vec_index(r, a, d), col)];
+                            }
+                            ds[(row, col)] += s;
+                        }
+                    }
+                }
+            }
+            // dΣ terms: A E_kl Aᵀ + A E_kl Ṽ + Ṽᵀ E_kl Aᵀ, i.e.
+            // A_ak A_bl + A_ak Ṽ_lb + Ṽ_ka A_bl.
+            for a in 0..e {
+                for b in 0..e {
+                    let row = vec_index(a, b, e);
+                    for l in 0..d {
+                        for k in 0..d {
+                            ds_dsigma[(row, vec_index(k, l, d))] += amat[(a, k)] * amat[(b, l)]
+                                + amat[(a, k)] * vt[(l, b)]
+                                + vt[(k, a)] * amat[(b, l)];
+                        }
+                    }
+                }
+            }
+            symmetrise_cov_columns(&mut ds_dsigma, d);
+        }
+        Some(MomentDerivatives {
+            dm_dmu,
+            dm_dsigma,
+            ds_dmu,
+            ds_dsigma,
+            dv_dmu,
+            dv_dsigma,
+        })
+    } else {
+        None
+    };
+
+    Ok(Moments {
+        mean,
+        cov,
+        io_cov,
+        v,
+        derivs,
+    })
+}

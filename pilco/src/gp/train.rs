@@ -1,0 +1,1 @@
+//! Hyperparameter training (in progress).

@@ -1,0 +1,299 @@
+//! Small dense linear-algebra helpers over faer: jittered Cholesky with a
+//! typed error, SPD inverses and log-determinants, `vec` index arithmetic.
+
+use faer::linalg::solvers::DenseSolveCore;
+use faer::{Mat, MatRef, Side};
+
+/// Relative jitters tried, in order, when a Cholesky factorisation fails.
+/// Each is multiplied by the mean of the diagonal.
+pub const JITTER_LADDER: [f64; 6] = [0.0, 1e-12, 1e-10, 1e-8, 1e-6, 1e-4];
+
+/// A matrix that should have been symmetric positive definite was not.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum LinalgError {
+    /// Cholesky failed at every jitter of the ladder.
+    #[error(
+        "{what} ({n}x{n}) is not positive definite: Cholesky failed at pivot {pivot} \
+         with every jitter tried (absolute jitters {tried:?})"
+    )]
+    NotPositiveDefinite {
+        /// What the matrix was (for the message), e.g. "kernel matrix of output 2".
+        what: String,
+        /// Its size.
+        n: usize,
+        /// The pivot index at which the last attempt failed.
+        pivot: usize,
+        /// The absolute jitters that were added to the diagonal.
+        tried: Vec<f64>,
+    },
+    /// The matrix held a NaN or an infinity.
+    #[error("{what} holds a non-finite entry at ({row}, {col})")]
+    NonFinite {
+        /// What the matrix was.
+        what: String,
+        /// Row of the first offending entry.
+        row: usize,
+        /// Column of the first offending entry.
+        col: usize,
+    },
+}
+
+/// A Cholesky factor `A + jitter I = L Lᵀ` with the jitter that was needed.
+#[derive(Debug, Clone)]
+pub struct Cholesky {
+    /// Lower-triangular factor.
+    pub l: Mat<f64>,
+    /// Absolute jitter added to the diagonal (0 when none was needed).
+    pub jitter: f64,
+}
+
+impl Cholesky {
+    /// Factor `a`, escalating the jitter along [`JITTER_LADDER`].
+    pub fn new_jittered(a: MatRef<'_, f64>, what: &str) -> Result<Self, LinalgError> {
+        check_finite(a, what)?;
+        let n = a.nrows();
+        let mean_diag = if n == 0 {
+            1.0
+        } else {
+            (0..n).map(|i| a[(i, i)].abs()).sum::<f64>() / n as f64
+        };
+        let scale = if mean_diag > 0.0 { mean_diag } else { 1.0 };
+        let mut tried = Vec::with_capacity(JITTER_LADDER.len());
+        let mut pivot = 0;
+        for rel in JITTER_LADDER {
+            let jitter = rel * scale;
+            tried.push(jitter);
+            let mut m = a.to_owned();
+            for i in 0..n {
+                m[(i, i)] += jitter;
+            }
+            match m.llt(Side::Lower) {
+                Ok(llt) => {
+                    return Ok(Self {
+                        l: llt.L().to_owned(),
+                        jitter,
+                    })
+                }
+                Err(faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index }) => {
+                    pivot = index;
+                }
+            }
+        }
+        Err(LinalgError::NotPositiveDefinite {
+            what: what.to_string(),
+            n,
+            pivot,
+            tried,
+        })
+    }
+
+    /// Factor without jitter; an error if `a` is not numerically SPD.
+    pub fn new_exact(a: MatRef<'_, f64>, what: &str) -> Result<Self, LinalgError> {
+        check_finite(a, what)?;
+        match a.llt(Side::Lower) {
+            Ok(llt) => Ok(Self {
+                l: llt.L().to_owned(),
+                jitter: 0.0,
+            }),
+            Err(faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index }) => {
+                Err(LinalgError::NotPositiveDefinite {
+                    what: what.to_string(),
+                    n: a.nrows(),
+                    pivot: index,
+                    tried: vec![0.0],
+                })
+            }
+        }
+    }
+
+    /// Dimension.
+    pub fn dim(&self) -> usize {
+        self.l.nrows()
+    }
+
+    /// `log det(A + jitter I)`.
+    pub fn log_det(&self) -> f64 {
+        2.0 * (0..self.dim()).map(|i| self.l[(i, i)].ln()).sum::<f64>()
+    }
+
+    /// Solve `(A + jitter I) X = B`.
+    pub fn solve(&self, b: MatRef<'_, f64>) -> Mat<f64> {
+        let mut x = b.to_owned();
+        self.solve_in_place(&mut x);
+        x
+    }
+
+    /// Solve in place.
+    pub fn solve_in_place(&self, x: &mut Mat<f64>) {
+        faer::linalg::triangular_solve::solve_lower_triangular_in_place(
+            self.l.as_ref(),
+            x.as_mut(),
+            faer::Par::Seq,
+        );
+        faer::linalg::triangular_solve::solve_upper_triangular_in_place(
+            self.l.transpose(),
+            x.as_mut(),
+            faer::Par::Seq,
+        );
+    }
+
+    /// Solve for a vector.
+    pub fn solve_vec(&self, b: &[f64]) -> Vec<f64> {
+        let mut x = Mat::from_fn(b.len(), 1, |i, _| b[i]);
+        self.solve_in_place(&mut x);
+        (0..b.len()).map(|i| x[(i, 0)]).collect()
+    }
+
+    /// `(A + jitter I)^-1`, symmetrised.
+    pub fn inverse(&self) -> Mat<f64> {
+        let n = self.dim();
+        let mut inv = Mat::<f64>::identity(n, n);
+        self.solve_in_place(&mut inv);
+        symmetrise(&mut inv);
+        inv
+    }
+}
+
+/// Inverse and log-determinant of a small SPD matrix (no jitter).
+pub fn spd_inverse_logdet(a: MatRef<'_, f64>, what: &str) -> Result<(Mat<f64>, f64), LinalgError> {
+    let ch = Cholesky::new_exact(a, what)?;
+    Ok((ch.inverse(), ch.log_det()))
+}
+
+/// Inverse of a small SPD matrix through faer's LLᵀ (no jitter).
+pub fn spd_inverse(a: MatRef<'_, f64>, what: &str) -> Result<Mat<f64>, LinalgError> {
+    check_finite(a, what)?;
+    match a.llt(Side::Lower) {
+        Ok(llt) => {
+            let mut inv = llt.inverse();
+            symmetrise(&mut inv);
+            Ok(inv)
+        }
+        Err(faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index }) => {
+            Err(LinalgError::NotPositiveDefinite {
+                what: what.to_string(),
+                n: a.nrows(),
+                pivot: index,
+                tried: vec![0.0],
+            })
+        }
+    }
+}
+
+/// Replace `a` by `(a + aᵀ)/2`.
+pub fn symmetrise(a: &mut Mat<f64>) {
+    let n = a.nrows();
+    for j in 0..n {
+        for i in (j + 1)..n {
+            let v = 0.5 * (a[(i, j)] + a[(j, i)]);
+            a[(i, j)] = v;
+            a[(j, i)] = v;
+        }
+    }
+}
+
+/// First non-finite entry, as an error.
+pub fn check_finite(a: MatRef<'_, f64>, what: &str) -> Result<(), LinalgError> {
+    for j in 0..a.ncols() {
+        for i in 0..a.nrows() {
+            if !a[(i, j)].is_finite() {
+                return Err(LinalgError::NonFinite {
+                    what: what.to_string(),
+                    row: i,
+                    col: j,
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Column-major `vec` index of entry `(i, j)` of a matrix with `rows` rows.
+#[inline]
+pub const fn vec_index(i: usize, j: usize, rows: usize) -> usize {
+    i + rows * j
+}
+
+/// Symmetrise the columns of a Jacobian with respect to a `d x d` covariance:
+/// columns `(k, l)` and `(l, k)` both become their mean.
+pub fn symmetrise_cov_columns(jac: &mut Mat<f64>, d: usize) {
+    for k in 0..d {
+        for l in (k + 1)..d {
+            let c1 = vec_index(k, l, d);
+            let c2 = vec_index(l, k, d);
+            for r in 0..jac.nrows() {
+                let v = 0.5 * (jac[(r, c1)] + jac[(r, c2)]);
+                jac[(r, c1)] = v;
+                jac[(r, c2)] = v;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cholesky_reconstructs_within_n_eps() {
+        let n = 6;
+        let b = Mat::from_fn(n, n, |i, j| ((i * 7 + j * 3) % 5) as f64 - 2.0 + (i == j) as u8 as f64);
+        let a = &b * b.transpose() + Mat::<f64>::identity(n, n);
+        let ch = Cholesky::new_jittered(a.as_ref(), "test").unwrap();
+        assert_eq!(ch.jitter, 0.0);
+        let r = &ch.l * ch.l.transpose();
+        let scale = (0..n).map(|i| a[(i, i)]).fold(0.0, f64::max);
+        for i in 0..n {
+            for j in 0..n {
+                assert!((r[(i, j)] - a[(i, j)]).abs() <= n as f64 * f64::EPSILON * scale * 4.0);
+            }
+        }
+        let inv = ch.inverse();
+        let id = &inv * &a;
+        for i in 0..n {
+            for j in 0..n {
+                let e = if i == j { 1.0 } else { 0.0 };
+                assert!((id[(i, j)] - e).abs() < 1e-12);
+            }
+        }
+    }
+
+    #[test]
+    fn jitter_escalates_on_singular_and_errors_on_indefinite() {
+        // Rank one: needs jitter.
+        let v = [1.0, 2.0, 3.0];
+        let a = Mat::from_fn(3, 3, |i, j| v[i] * v[j]);
+        let ch = Cholesky::new_jittered(a.as_ref(), "rank one").unwrap();
+        assert!(ch.jitter > 0.0);
+        // Indefinite: fails with every jitter and says so.
+        let mut b = Mat::<f64>::identity(3, 3);
+        b[(2, 2)] = -1.0;
+        let err = Cholesky::new_jittered(b.as_ref(), "indefinite test matrix").unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.contains("indefinite test matrix"), "{msg}");
+        assert!(msg.contains("jitter"), "{msg}");
+        match err {
+            LinalgError::NotPositiveDefinite { tried, pivot, .. } => {
+                assert_eq!(tried.len(), JITTER_LADDER.len());
+                assert_eq!(pivot, 2);
+            }
+            other => panic!("unexpected {other:?}"),
+        }
+    }
+
+    #[test]
+    fn non_finite_is_reported_with_position() {
+        let mut a = Mat::<f64>::identity(2, 2);
+        a[(1, 0)] = f64::NAN;
+        let err = Cholesky::new_jittered(a.as_ref(), "m").unwrap_err();
+        assert_eq!(
+            err,
+            LinalgError::NonFinite {
+                what: "m".into(),
+                row: 1,
+                col: 0
+            }
+        );
+    }
+}

@@ -1,0 +1,1 @@
+//! Throttle valve simulator (paper Eq. 17). Not built yet: see the open issues.
