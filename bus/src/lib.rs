@@ -1,4 +1,158 @@
-//! The contract every PILCO Lab process speaks: message types, key expressions, codec, Zenoh session setup and the plant-node loop.
+//! The contract every PILCO Lab process speaks: message types, key
+//! expressions, codec, Zenoh session setup and the plant-node loop.
 //!
-//! Not built yet: see the open issues. This crate exists so the workspace
-//! layout of the design is in place from the start.
+//! This crate depends on Zenoh, tokio, serde, bincode, serde_json and clap,
+//! and on nothing of `pilco`: controller parameters travel as plain numbers
+//! ([`ControllerParams`]). This page is the protocol reference for anyone
+//! bridging a robot, or writing a node, in another language.
+//!
+//! # Keys
+//!
+//! Everything of one run lives under `pilco/<run>/`; the run name is one key
+//! chunk (no `/ * $ ? #`, whitespace or control characters, not starting
+//! with `@`, at most 128 bytes, see [`RunName`]). Build keys with [`RunKeys`].
+//!
+//! | key | from → to | message | QoS |
+//! |---|---|---|---|
+//! | `pilco/<run>/episode` | learner → plant, runner | [`EpisodeRequest`] | reliable, block |
+//! | `pilco/<run>/state` | plant → runner | [`StateMsg`] | reliable, block, express |
+//! | `pilco/<run>/action` | runner → plant | [`ActionMsg`] | reliable, block, express |
+//! | `pilco/<run>/rollout` | plant → learner | [`RolloutMsg`] | reliable, block |
+//! | `pilco/<run>/policy` | learner → runner; also a queryable | [`PolicyMsg`] | reliable, block |
+//! | `pilco/<run>/status/<node>` | any → lab | [`StatusMsg`] | may drop |
+//! | `pilco/<run>/alive/<node>` | liveliness token | none | |
+//!
+//! # Encodings and schema tags
+//!
+//! Every sample's Zenoh encoding names the format, the message type and the
+//! schema version ([`SCHEMA_VERSION`], currently 1):
+//!
+//! | format | encoding string |
+//! |---|---|
+//! | bincode (default) | `application/octet-stream;pilco/<Type>/v1` |
+//! | JSON | `application/json;pilco/<Type>/v1` |
+//!
+//! with `<Type>` one of `EpisodeRequest`, `StateMsg`, `ActionMsg`,
+//! `RolloutMsg`, `PolicyMsg`, `StatusMsg`. Every receiver accepts both
+//! formats, chosen per sample by the encoding, and rejects (logging the key
+//! and the reason at error level, then carrying on) an unknown encoding, a
+//! missing or foreign schema tag, another schema version, a payload that
+//! does not parse, and a message that fails validation: an empty vector,
+//! rows of unequal length, NaN or ±∞ anywhere, or a vector whose length is
+//! not the plant's state or action dimension ([`Message::validate`]).
+//!
+//! JSON uses the Rust field names; enums are externally tagged in
+//! `snake_case`. NaN cannot be written in JSON, so a bridge must not send it.
+//!
+//! ```json
+//! {"episode": 3, "policy_version": 2, "horizon": 30, "mode": "policy", "seed": 7}
+//! {"episode": 3, "step": 0, "t_secs": 0.0, "x": [10.0, 0.0]}
+//! {"episode": 3, "step": 0, "policy_version": 2, "u": [4.5]}
+//! {"version": 2, "controller": {"linear": {"w": [[0.1, 0.0]], "b": [0.0]}}, "u_max": [20.0]}
+//! ```
+//!
+//! Bincode is bincode 1.3's default layout: little endian, fixed-width
+//! integers, vectors as a `u64` length then the elements, enums as a `u32`
+//! variant index then the fields, `Option` as a `u8` 0/1 then the value,
+//! fields in declaration order. For the two messages a bridge handles on
+//! every step:
+//!
+//! ```text
+//! StateMsg:  episode u64 | step u32 | t_secs f64 | len(x) u64 | x: len × f64
+//! ActionMsg: episode u64 | step u32 | policy_version u64 | len(u) u64 | u: len × f64
+//! ```
+//!
+//! (Python: `struct.unpack_from("<QIQQ", b)` then `len` doubles for an action.)
+//!
+//! # Episode protocol
+//!
+//! 1. The learner publishes an [`EpisodeRequest`] `{episode, policy_version,
+//!    horizon H, mode, seed}`.
+//! 2. The plant resets with `seed` and publishes [`StateMsg`] step 0.
+//! 3. The runner answers every state with an [`ActionMsg`] carrying the same
+//!    `episode` and `step` and the request's `policy_version`. Other actions
+//!    are ignored by the plant.
+//! 4. The plant steps and publishes the next state, up to step `H - 1`; then
+//!    it publishes a [`RolloutMsg`] with the `H + 1` states, the `H` actions it
+//!    actually applied (clipped, or the fallback), the late-step count and
+//!    the per-state costs. No state message is sent for step `H`.
+//!
+//! In lockstep mode the plant waits for each action; in real-time mode it
+//! steps on its own clock every `dt` and replaces a late action by the
+//! fallback (see [`plant`]). A new request with another episode number
+//! preempts a running episode.
+//!
+//! Nodes declare a liveliness token `pilco/<run>/alive/<node>`
+//! ([`declare_alive`]) once they are ready; [`wait_for_alive`] waits for a
+//! set of them. Seeing a peer's token is also how a process knows that its
+//! link to that peer is up.
+//!
+//! # A bridge in Python (`eclipse-zenoh`)
+//!
+//! ```python
+//! import json, struct, zenoh
+//! conf = zenoh.Config()
+//! conf.insert_json5("connect/endpoints", '["tcp/127.0.0.1:7447"]')
+//! conf.insert_json5("scouting/multicast/enabled", "false")
+//! s = zenoh.open(conf)
+//! run = "valve-1"
+//!
+//! # Publish a state (JSON).
+//! s.put(f"pilco/{run}/state",
+//!       json.dumps({"episode": 0, "step": 0, "t_secs": 0.0, "x": [10.0, 0.0]}),
+//!       encoding=zenoh.Encoding("application/json;pilco/StateMsg/v1"))
+//!
+//! # Receive actions in either format.
+//! def on_action(sample):
+//!     mime, _, schema = str(sample.encoding).partition(";")
+//!     if schema != "pilco/ActionMsg/v1":
+//!         return  # reject: wrong type or version
+//!     b = sample.payload.to_bytes()
+//!     if mime == "application/json":
+//!         a = json.loads(b)
+//!         episode, step, u = a["episode"], a["step"], a["u"]
+//!     else:  # application/octet-stream: bincode
+//!         episode, step, version, n = struct.unpack_from("<QIQQ", b)
+//!         u = struct.unpack_from(f"<{n}d", b, 28)
+//! sub = s.declare_subscriber(f"pilco/{run}/action", on_action)
+//! ```
+//!
+//! A Rust runner answers in its configured format; start it with JSON if
+//! the bridge prefers not to parse bincode.
+//!
+//! # Rust
+//!
+//! Binaries flatten [`ZenohArgs`] into their CLI, call [`open_session`],
+//! and use [`TypedPublisher`] / [`TypedSubscriber`], which apply each
+//! message type's QoS, encoding and validation. Simulators and bridges
+//! implement [`Plant`] and run a [`PlantNode`]. Zenoh needs a multi-threaded
+//! tokio runtime.
+
+pub mod clock;
+pub mod codec;
+pub mod error;
+pub mod keys;
+pub mod messages;
+pub mod plant;
+pub mod session;
+
+pub use clock::{Clock, ManualClock, SimClock, WallClock};
+pub use codec::{
+    decode, decode_parts, encode, encode_payload, encoding_for, schema_tag, DecodeError,
+    DecodeErrorKind, EncodeError, WireFormat,
+};
+pub use error::BusError;
+pub use keys::{Channel, NameError, NodeName, RunKeys, RunName};
+pub use messages::{
+    ActionBounds, ActionMsg, ControllerParams, Dims, EpisodeMode, EpisodeRequest, Message, Phase,
+    PolicyMsg, Qos, RolloutMsg, StateMsg, StatusMsg, Timing, ValidationError, SCHEMA_VERSION,
+};
+pub use plant::{
+    CostFn, Fallback, Plant, PlantError, PlantNode, PlantNodeBuilder, PlantStats,
+    PlantStatsSnapshot, StepOutcome, StepTiming,
+};
+pub use session::{
+    declare_alive, fetch_latest, log_rejected, open_session, wait_for_alive, TypedPublisher,
+    TypedSubscriber, ZenohArgs, ZenohMode,
+};
+pub use zenoh;

@@ -238,7 +238,9 @@ mod tests {
     #[test]
     fn cholesky_reconstructs_within_n_eps() {
         let n = 6;
-        let b = Mat::from_fn(n, n, |i, j| ((i * 7 + j * 3) % 5) as f64 - 2.0 + (i == j) as u8 as f64);
+        let b = Mat::from_fn(n, n, |i, j| {
+            ((i * 7 + j * 3) % 5) as f64 - 2.0 + (i == j) as u8 as f64
+        });
         let a = &b * b.transpose() + Mat::<f64>::identity(n, n);
         let ch = Cholesky::new_jittered(a.as_ref(), "test").unwrap();
         assert_eq!(ch.jitter, 0.0);

@@ -11,6 +11,8 @@
 //! sums and in the Cholesky solves (the S entries subtract `M M^T` from
 //! second moments, which loses a few more digits, hence 1e-8).
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod common;
 
 use common::*;
@@ -63,17 +65,52 @@ fn run_pilco_matlab(mean: MeanKind) {
                 s[(i, i)] += 1e-6;
             }
         }
-        check(&format!("{mean}/{part} M"), &col(&m.mean), &col(&vector(&r["M"])), TOL_MV);
+        check(
+            &format!("{mean}/{part} M"),
+            &col(&m.mean),
+            &col(&vector(&r["M"])),
+            TOL_MV,
+        );
         check(&format!("{mean}/{part} S"), &s, &mat(&r["S"]), TOL_S);
         check(&format!("{mean}/{part} V"), &m.v, &mat(&r["V"]), TOL_MV);
-        check(&format!("{mean}/{part} dMdm"), &dv.dm_dmu, &mat(&r["dMdm"]), TOL_MV);
-        check(&format!("{mean}/{part} dVdm"), &dv.dv_dmu, &mat(&r["dVdm"]), TOL_MV);
-        check(&format!("{mean}/{part} dSdm"), &dv.ds_dmu, &mat(&r["dSdm"]), TOL_S);
+        check(
+            &format!("{mean}/{part} dMdm"),
+            &dv.dm_dmu,
+            &mat(&r["dMdm"]),
+            TOL_MV,
+        );
+        check(
+            &format!("{mean}/{part} dVdm"),
+            &dv.dv_dmu,
+            &mat(&r["dVdm"]),
+            TOL_MV,
+        );
+        check(
+            &format!("{mean}/{part} dSdm"),
+            &dv.ds_dmu,
+            &mat(&r["dSdm"]),
+            TOL_S,
+        );
         // The stored s-derivatives are symmetric already (checks.*_is_symmetric
         // ~1e-16); compare against their symmetrised form to be exact about it.
-        check(&format!("{mean}/{part} dMds"), &dv.dm_dsigma, &sym_cols(&mat(&r["dMds"]), d), TOL_MV);
-        check(&format!("{mean}/{part} dVds"), &dv.dv_dsigma, &sym_cols(&mat(&r["dVds"]), d), TOL_MV);
-        check(&format!("{mean}/{part} dSds"), &dv.ds_dsigma, &sym_cols(&mat(&r["dSds"]), d), TOL_S);
+        check(
+            &format!("{mean}/{part} dMds"),
+            &dv.dm_dsigma,
+            &sym_cols(&mat(&r["dMds"]), d),
+            TOL_MV,
+        );
+        check(
+            &format!("{mean}/{part} dVds"),
+            &dv.dv_dsigma,
+            &sym_cols(&mat(&r["dVds"]), d),
+            TOL_MV,
+        );
+        check(
+            &format!("{mean}/{part} dSds"),
+            &dv.ds_dsigma,
+            &sym_cols(&mat(&r["dSds"]), d),
+            TOL_S,
+        );
     }
 }
 
@@ -109,8 +146,23 @@ fn zero_mean_reproduces_nrontsis_mgpr() {
         let model = GpModel::new(x.clone(), y.clone(), mean, hypers).unwrap();
         let input = GaussianInput::new(vector(&data["m"]), mat(&data["s"]));
         let m = model.moments(&input, MomentOptions::FULL).unwrap();
-        check(&format!("nrontsis/{mean} M"), &col(&m.mean), &col(&vector(&data["M"])), TOL_MV);
-        check(&format!("nrontsis/{mean} S"), &m.cov, &mat(&data["S"]), TOL_S);
-        check(&format!("nrontsis/{mean} V"), &m.v, &mat(&data["V"]), TOL_MV);
+        check(
+            &format!("nrontsis/{mean} M"),
+            &col(&m.mean),
+            &col(&vector(&data["M"])),
+            TOL_MV,
+        );
+        check(
+            &format!("nrontsis/{mean} S"),
+            &m.cov,
+            &mat(&data["S"]),
+            TOL_S,
+        );
+        check(
+            &format!("nrontsis/{mean} V"),
+            &m.v,
+            &mat(&data["V"]),
+            TOL_MV,
+        );
     }
 }

@@ -119,6 +119,9 @@ pub enum GpError {
     /// A factorisation failed.
     #[error(transparent)]
     Linalg(#[from] LinalgError),
+    /// Training options are invalid (see [`train::TrainOptions`]).
+    #[error("invalid training options: {0}")]
+    InvalidOptions(String),
     /// Training failed for an output.
     #[error("training output {output} failed: {reason}")]
     Training {

@@ -202,7 +202,9 @@ fn check_input(d: usize, mu: &[f64], sigma: MatRef<'_, f64>) -> Result<(), GpErr
         for i in 0..d {
             let v = sigma[(i, j)];
             if !v.is_finite() {
-                return Err(GpError::NonFinite(format!("input covariance at ({i}, {j})")));
+                return Err(GpError::NonFinite(format!(
+                    "input covariance at ({i}, {j})"
+                )));
             }
             scale = scale.max(v.abs());
         }

@@ -1,13 +1,16 @@
 //! Helpers shared by the integration tests: reference-file loading and
 //! error measures.
-#![allow(dead_code)]
+#![allow(dead_code, clippy::unwrap_used, clippy::expect_used)]
 
 use faer::Mat;
 use serde_json::Value;
 
 /// Parse a reference file of `../shared/reference/` (relative to the workspace root).
 pub fn reference(rel: &str) -> Value {
-    let path = format!("{}/../../shared/reference/{rel}", env!("CARGO_MANIFEST_DIR"));
+    let path = format!(
+        "{}/../../shared/reference/{rel}",
+        env!("CARGO_MANIFEST_DIR")
+    );
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("reading {path}: {e}"));
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("parsing {path}: {e}"))
 }
@@ -40,7 +43,11 @@ pub fn vector(v: &Value) -> Vec<f64> {
 
 /// `max |a - b| / max |b|` (the measure the reference files use).
 pub fn rel_err(a: &Mat<f64>, b: &Mat<f64>) -> f64 {
-    assert_eq!((a.nrows(), a.ncols()), (b.nrows(), b.ncols()), "shape mismatch");
+    assert_eq!(
+        (a.nrows(), a.ncols()),
+        (b.nrows(), b.ncols()),
+        "shape mismatch"
+    );
     let mut num = 0.0_f64;
     let mut den = 0.0_f64;
     for j in 0..a.ncols() {
@@ -67,3 +74,5 @@ pub fn sym_cols(m: &Mat<f64>, d: usize) -> Mat<f64> {
     pilco::linalg::symmetrise_cov_columns(&mut out, d);
     out
 }
+
+pub mod random;

@@ -1,0 +1,59 @@
+//! The crate's error type for everything that talks to Zenoh.
+
+use crate::codec::{DecodeError, EncodeError};
+use crate::keys::NameError;
+use crate::messages::ValidationError;
+use std::time::Duration;
+use thiserror::Error;
+
+/// Errors of session setup, publishing, subscribing and the plant loop.
+#[derive(Debug, Error)]
+#[non_exhaustive]
+pub enum BusError {
+    /// A Zenoh operation failed.
+    #[error("{context}: {source}")]
+    Zenoh {
+        /// What was being done.
+        context: String,
+        /// Zenoh's error.
+        #[source]
+        source: zenoh::Error,
+    },
+    /// A configuration value could not be built.
+    #[error("Zenoh configuration `{key}`: {reason}")]
+    Config {
+        /// Configuration key.
+        key: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A run or node name was refused.
+    #[error(transparent)]
+    Name(#[from] NameError),
+    /// A message could not be serialised.
+    #[error(transparent)]
+    Encode(#[from] EncodeError),
+    /// A received message was rejected.
+    #[error(transparent)]
+    Decode(#[from] DecodeError),
+    /// Refused to publish an invalid message.
+    #[error("refusing to publish an invalid message on `{key}`: {source}")]
+    Invalid {
+        /// Key that was to be published on.
+        key: String,
+        /// What is wrong with the message.
+        #[source]
+        source: ValidationError,
+    },
+    /// Some nodes did not show a liveliness token in time.
+    #[error("nodes not alive after {waited:?}: {}", missing.join(", "))]
+    NotAlive {
+        /// Names of the nodes still missing.
+        missing: Vec<String>,
+        /// How long was waited.
+        waited: Duration,
+    },
+    /// The plant's parameters are unusable (e.g. a non-positive `dt_secs`).
+    #[error("plant configuration: {0}")]
+    PlantConfig(String),
+}

@@ -1,0 +1,463 @@
+//! Zenoh session setup, typed publishers and subscribers, liveliness.
+
+use crate::codec::{decode, encode_payload, encoding_for, DecodeError, WireFormat};
+use crate::error::BusError;
+use crate::keys::{NodeName, RunKeys, RunName};
+use crate::messages::{Dims, Message};
+use std::collections::BTreeSet;
+use std::fmt;
+use std::marker::PhantomData;
+use std::path::PathBuf;
+use std::time::Duration;
+use zenoh::handlers::FifoChannelHandler;
+use zenoh::key_expr::KeyExpr;
+use zenoh::liveliness::LivelinessToken;
+use zenoh::pubsub::{Publisher, Subscriber};
+use zenoh::sample::{Sample, SampleKind};
+use zenoh::{Config, Session};
+
+/// Zenoh role of a process.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum ZenohMode {
+    /// Peer: talks to other peers directly and to routers.
+    #[default]
+    Peer,
+    /// Client: talks through exactly one router (or peer).
+    Client,
+    /// Router: routes for clients and peers (what `lab` embeds).
+    Router,
+}
+
+impl ZenohMode {
+    fn as_str(self) -> &'static str {
+        match self {
+            ZenohMode::Peer => "peer",
+            ZenohMode::Client => "client",
+            ZenohMode::Router => "router",
+        }
+    }
+}
+
+/// The Zenoh arguments every binary shares; `#[command(flatten)]` it.
+///
+/// ```
+/// # use clap::Parser;
+/// #[derive(Parser)]
+/// struct Cli {
+///     #[command(flatten)]
+///     zenoh: bus::ZenohArgs,
+/// }
+/// let cli = Cli::parse_from(["sim", "--run", "valve-1", "--connect", "tcp/127.0.0.1:7447"]);
+/// assert_eq!(cli.zenoh.run.as_str(), "valve-1");
+/// ```
+#[derive(Debug, Clone, PartialEq, clap::Args)]
+pub struct ZenohArgs {
+    /// Zenoh mode.
+    #[arg(long, value_enum, default_value_t = ZenohMode::Peer)]
+    pub mode: ZenohMode,
+    /// Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable).
+    #[arg(long = "listen", value_name = "ENDPOINT")]
+    pub listen: Vec<String>,
+    /// Endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable).
+    #[arg(long = "connect", value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+    /// Discover peers by UDP multicast scouting (off by default).
+    #[arg(long)]
+    pub multicast_scouting: bool,
+    /// Zenoh JSON5 configuration file applied before the options above.
+    #[arg(long, value_name = "FILE")]
+    pub zenoh_config: Option<PathBuf>,
+    /// Run namespace: every key lives under `pilco/<run>/`.
+    #[arg(long, default_value = "default")]
+    pub run: RunName,
+}
+
+impl ZenohArgs {
+    /// Peer mode, no endpoints, no multicast scouting, run `run`.
+    pub fn new(run: RunName) -> Self {
+        ZenohArgs {
+            mode: ZenohMode::Peer,
+            listen: Vec::new(),
+            connect: Vec::new(),
+            multicast_scouting: false,
+            zenoh_config: None,
+            run,
+        }
+    }
+
+    /// The keys of the run.
+    pub fn keys(&self) -> Result<RunKeys, BusError> {
+        Ok(RunKeys::new(self.run.clone())?)
+    }
+
+    /// The Zenoh configuration these arguments describe.
+    pub fn to_config(&self) -> Result<Config, BusError> {
+        let mut config = match &self.zenoh_config {
+            Some(path) => Config::from_file(path).map_err(|source| BusError::Zenoh {
+                context: format!("reading Zenoh configuration {}", path.display()),
+                source,
+            })?,
+            None => Config::default(),
+        };
+        let mut set = |key: &str, value: &dyn erased_serde_json::Json| {
+            let value = value.json().map_err(|e| BusError::Config {
+                key: key.to_owned(),
+                reason: e.to_string(),
+            })?;
+            config
+                .insert_json5(key, &value)
+                .map_err(|source| BusError::Zenoh {
+                    context: format!("setting Zenoh configuration `{key}` to {value}"),
+                    source,
+                })
+        };
+        set("mode", &self.mode.as_str())?;
+        if !self.listen.is_empty() {
+            set("listen/endpoints", &self.listen)?;
+        }
+        if !self.connect.is_empty() {
+            set("connect/endpoints", &self.connect)?;
+        }
+        set("scouting/multicast/enabled", &self.multicast_scouting)?;
+        Ok(config)
+    }
+}
+
+mod erased_serde_json {
+    /// A value that serialises to JSON text, usable as `&dyn Json`.
+    pub(super) trait Json {
+        fn json(&self) -> serde_json::Result<String>;
+    }
+    impl<T: serde::Serialize> Json for T {
+        fn json(&self) -> serde_json::Result<String> {
+            serde_json::to_string(self)
+        }
+    }
+}
+
+/// Opens a Zenoh session as `args` describe. Needs a multi-threaded tokio
+/// runtime (Zenoh panics on a current-thread one).
+pub async fn open_session(args: &ZenohArgs) -> Result<Session, BusError> {
+    let config = args.to_config()?;
+    zenoh::open(config).await.map_err(|source| BusError::Zenoh {
+        context: "opening the Zenoh session".into(),
+        source,
+    })
+}
+
+fn zenoh_err(context: String) -> impl FnOnce(zenoh::Error) -> BusError {
+    move |source| BusError::Zenoh { context, source }
+}
+
+/// A publisher of one message type on one key, with the type's QoS
+/// ([`Message::QOS`]) and encoding. It validates every message before sending.
+pub struct TypedPublisher<M> {
+    publisher: Publisher<'static>,
+    key: String,
+    format: WireFormat,
+    dims: Dims,
+    _msg: PhantomData<fn(M)>,
+}
+
+impl<M> fmt::Debug for TypedPublisher<M> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("TypedPublisher")
+            .field("key", &self.key)
+            .field("format", &self.format)
+            .field("dims", &self.dims)
+            .finish()
+    }
+}
+
+impl<M: Message> TypedPublisher<M> {
+    /// Declares the publisher.
+    pub async fn declare(
+        session: &Session,
+        key: KeyExpr<'static>,
+        format: WireFormat,
+        dims: Dims,
+    ) -> Result<Self, BusError> {
+        let key_str = key.as_str().to_owned();
+        let publisher = session
+            .declare_publisher(key)
+            .encoding(encoding_for::<M>(format))
+            .congestion_control(M::QOS.congestion_control)
+            .priority(M::QOS.priority)
+            .express(M::QOS.express)
+            .await
+            .map_err(zenoh_err(format!("declaring a publisher on `{key_str}`")))?;
+        Ok(TypedPublisher {
+            publisher,
+            key: key_str,
+            format,
+            dims,
+            _msg: PhantomData,
+        })
+    }
+
+    /// Validates and publishes `msg`.
+    pub async fn put(&self, msg: &M) -> Result<(), BusError> {
+        msg.validate(&self.dims)
+            .map_err(|source| BusError::Invalid {
+                key: self.key.clone(),
+                source,
+            })?;
+        let payload = encode_payload(msg, self.format)?;
+        self.publisher
+            .put(payload)
+            .await
+            .map_err(zenoh_err(format!("publishing on `{}`", self.key)))
+    }
+
+    /// The key published on.
+    pub fn key(&self) -> &str {
+        &self.key
+    }
+
+    /// The wire format used.
+    pub fn format(&self) -> WireFormat {
+        self.format
+    }
+}
+
+/// A subscriber to one message type on one key expression; decodes and
+/// validates every sample against its [`Dims`].
+pub struct TypedSubscriber<M> {
+    subscriber: Subscriber<FifoChannelHandler<Sample>>,
+    key: String,
+    dims: Dims,
+    _msg: PhantomData<fn() -> M>,
+}
+
+impl<M> fmt::Debug for TypedSubscriber<M> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("TypedSubscriber")
+            .field("key", &self.key)
+            .field("dims", &self.dims)
+            .finish()
+    }
+}
+
+impl<M: Message> TypedSubscriber<M> {
+    /// Declares the subscriber.
+    pub async fn declare(
+        session: &Session,
+        key: KeyExpr<'static>,
+        dims: Dims,
+    ) -> Result<Self, BusError> {
+        let key_str = key.as_str().to_owned();
+        let subscriber = session
+            .declare_subscriber(key)
+            .await
+            .map_err(zenoh_err(format!("declaring a subscriber on `{key_str}`")))?;
+        Ok(TypedSubscriber {
+            subscriber,
+            key: key_str,
+            dims,
+            _msg: PhantomData,
+        })
+    }
+
+    /// The next sample, decoded; `None` once the session is closed.
+    /// Cancel-safe.
+    pub async fn recv(&self) -> Option<Result<M, DecodeError>> {
+        let sample = self.subscriber.recv_async().await.ok()?;
+        Some(decode(&sample, &self.dims))
+    }
+
+    /// The next valid message, logging every rejected sample at error level
+    /// (key and reason); `None` once the session is closed. Cancel-safe.
+    pub async fn recv_valid(&self) -> Option<M> {
+        loop {
+            match self.recv().await? {
+                Ok(msg) => return Some(msg),
+                Err(err) => log_rejected(&err),
+            }
+        }
+    }
+
+    /// The key expression subscribed to.
+    pub fn key(&self) -> &str {
+        &self.key
+    }
+}
+
+/// Logs a rejected sample at error level, with its key and reason as fields.
+pub fn log_rejected(err: &DecodeError) {
+    tracing::error!(
+        key = %err.key,
+        message_type = err.expected_type,
+        reason = %err.kind,
+        "rejected message: {err}"
+    );
+}
+
+/// Fetches the current value of `key` from its queryable (e.g. the learner's
+/// policy), or `None` if no queryable answered within `timeout`. Replies that
+/// do not decode are logged and skipped.
+pub async fn fetch_latest<M: Message>(
+    session: &Session,
+    key: KeyExpr<'static>,
+    dims: &Dims,
+    timeout: Duration,
+) -> Result<Option<M>, BusError> {
+    let key_str = key.as_str().to_owned();
+    let replies = session
+        .get(key)
+        .timeout(timeout)
+        .await
+        .map_err(zenoh_err(format!("querying `{key_str}`")))?;
+    while let Ok(reply) = replies.recv_async().await {
+        match reply.result() {
+            Ok(sample) => match decode::<M>(sample, dims) {
+                Ok(msg) => return Ok(Some(msg)),
+                Err(err) => log_rejected(&err),
+            },
+            Err(err) => tracing::warn!(key = %key_str, reason = ?err, "query error reply"),
+        }
+    }
+    Ok(None)
+}
+
+/// Declares the liveliness token `pilco/<run>/alive/<node>`. The node is
+/// seen alive while the token is held; drop it to withdraw.
+pub async fn declare_alive(
+    session: &Session,
+    keys: &RunKeys,
+    node: &NodeName,
+) -> Result<LivelinessToken, BusError> {
+    let key = keys.alive(node);
+    let key_str = key.as_str().to_owned();
+    session
+        .liveliness()
+        .declare_token(key)
+        .await
+        .map_err(zenoh_err(format!(
+            "declaring the liveliness token `{key_str}`"
+        )))
+}
+
+/// Waits until every node of `nodes` has a liveliness token in the run, or
+/// fails with [`BusError::NotAlive`] naming the missing ones after `timeout`.
+pub async fn wait_for_alive(
+    session: &Session,
+    keys: &RunKeys,
+    nodes: &[NodeName],
+    timeout: Duration,
+) -> Result<(), BusError> {
+    let mut missing: BTreeSet<NodeName> = nodes.iter().cloned().collect();
+    if missing.is_empty() {
+        return Ok(());
+    }
+    let key = keys.alive_all();
+    let key_str = key.as_str().to_owned();
+    let subscriber = session
+        .liveliness()
+        .declare_subscriber(key)
+        .history(true)
+        .await
+        .map_err(zenoh_err(format!(
+            "declaring a liveliness subscriber on `{key_str}`"
+        )))?;
+    let wait = async {
+        while let Ok(sample) = subscriber.recv_async().await {
+            let Some(crate::keys::Channel::Alive(node)) = keys.classify(sample.key_expr()) else {
+                continue;
+            };
+            match sample.kind() {
+                SampleKind::Put => {
+                    missing.remove(&node);
+                }
+                SampleKind::Delete => {
+                    if nodes.contains(&node) {
+                        missing.insert(node);
+                    }
+                }
+            }
+            if missing.is_empty() {
+                return true;
+            }
+        }
+        false
+    };
+    let all_alive = tokio::time::timeout(timeout, wait).await.unwrap_or(false);
+    if all_alive {
+        Ok(())
+    } else {
+        Err(BusError::NotAlive {
+            missing: missing.iter().map(|n| n.to_string()).collect(),
+            waited: timeout,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser, Debug)]
+    struct Cli {
+        #[command(flatten)]
+        zenoh: ZenohArgs,
+    }
+
+    #[test]
+    fn defaults_are_an_isolated_peer() {
+        let cli = Cli::parse_from(["node"]);
+        assert_eq!(cli.zenoh, ZenohArgs::new(RunName::new("default").unwrap()));
+        let config = cli.zenoh.to_config().unwrap();
+        assert_eq!(config.get_json("mode").unwrap(), "\"peer\"");
+        assert_eq!(
+            config.get_json("scouting/multicast/enabled").unwrap(),
+            "false"
+        );
+    }
+
+    #[test]
+    fn flags_reach_the_zenoh_config() {
+        let cli = Cli::parse_from([
+            "node",
+            "--mode",
+            "client",
+            "--connect",
+            "tcp/127.0.0.1:7447",
+            "--connect",
+            "tcp/127.0.0.1:7448",
+            "--listen",
+            "tcp/127.0.0.1:0",
+            "--multicast-scouting",
+            "--run",
+            "valve-3",
+        ]);
+        assert_eq!(cli.zenoh.mode, ZenohMode::Client);
+        assert_eq!(cli.zenoh.run.as_str(), "valve-3");
+        assert_eq!(
+            cli.zenoh.keys().unwrap().state().as_str(),
+            "pilco/valve-3/state"
+        );
+        let config = cli.zenoh.to_config().unwrap();
+        assert_eq!(config.get_json("mode").unwrap(), "\"client\"");
+        assert_eq!(
+            config.get_json("scouting/multicast/enabled").unwrap(),
+            "true"
+        );
+        let connect = config.get_json("connect/endpoints").unwrap();
+        assert!(
+            connect.contains("tcp/127.0.0.1:7447") && connect.contains("tcp/127.0.0.1:7448"),
+            "{connect}"
+        );
+        let listen = config.get_json("listen/endpoints").unwrap();
+        assert!(listen.contains("tcp/127.0.0.1:0"), "{listen}");
+    }
+
+    #[test]
+    fn bad_run_names_and_endpoints_are_refused() {
+        let err = Cli::try_parse_from(["node", "--run", "a/b"]).unwrap_err();
+        assert!(err.to_string().contains("forbidden character"), "{err}");
+        let mut args = ZenohArgs::new(RunName::new("r").unwrap());
+        args.connect = vec!["not an endpoint".into()];
+        let err = args.to_config().unwrap_err();
+        assert!(err.to_string().contains("connect/endpoints"), "{err}");
+    }
+}

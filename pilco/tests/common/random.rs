@@ -1,0 +1,57 @@
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+//! Random GP problems for Monte Carlo and finite-difference tests.
+
+use faer::Mat;
+use pilco::gp::{fixed_mean_params, GpModel, MeanKind, OutputHyper};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+pub fn normal(rng: &mut ChaCha8Rng) -> f64 {
+    rng.sample(StandardNormal)
+}
+
+/// A random SPD matrix `scale * (B Bᵀ / d) + floor * I`.
+pub fn random_spd(rng: &mut ChaCha8Rng, d: usize, scale: f64, floor: f64) -> Mat<f64> {
+    let b = Mat::from_fn(d, d, |_, _| normal(rng));
+    let mut s = &b * b.transpose();
+    for j in 0..d {
+        for i in 0..d {
+            s[(i, j)] *= scale / d as f64;
+        }
+        s[(j, j)] += floor;
+    }
+    pilco::linalg::symmetrise(&mut s);
+    s
+}
+
+/// A GP with random inputs, nonlinear targets and random hyperparameters.
+/// For `MeanKind::Linear` the mean weights and bias are random and
+/// non-trivial (|a| ~ 0.5, |b| ~ 1).
+pub fn random_gp(rng: &mut ChaCha8Rng, n: usize, d: usize, e: usize, mean: MeanKind) -> GpModel {
+    let x = Mat::from_fn(n, d, |_, _| normal(rng));
+    let w = Mat::from_fn(d, e, |_, _| normal(rng));
+    let y = Mat::from_fn(n, e, |i, o| {
+        let mut s = 0.0;
+        for c in 0..d {
+            s += w[(c, o)] * x[(i, c)];
+        }
+        (s).sin() + 0.3 * x[(i, o % d)] + 0.05 * normal(rng)
+    });
+    let hypers = (0..e)
+        .map(|o| {
+            let (a, b) = match mean {
+                MeanKind::Linear => ((0..d).map(|_| 0.5 * normal(rng)).collect(), normal(rng)),
+                other => fixed_mean_params(other, o, d),
+            };
+            OutputHyper {
+                log_lengthscales: (0..d).map(|_| rng.gen_range(-0.3..0.7)).collect(),
+                log_signal_std: rng.gen_range(-0.5..0.3),
+                log_noise_std: rng.gen_range(-3.0..-1.5),
+                mean_weights: a,
+                mean_bias: b,
+            }
+        })
+        .collect();
+    GpModel::new(x, y, mean, hypers).expect("random GP")
+}
