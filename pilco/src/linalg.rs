@@ -299,3 +299,99 @@ mod tests {
         );
     }
 }
+
+/// Below this, `exp` is under the smallest normal double; [`exp_slice`]
+/// returns 0 there (the subnormal range holds no value that changes a GP sum).
+const EXP_MIN_ARG: f64 = -708.39;
+/// Above this, `exp` overflows.
+const EXP_MAX_ARG: f64 = 709.78;
+
+/// `exp(x)` to within two ulp of the correctly rounded result, written so
+/// that loops over it vectorise (no libm call, no branch on the hot path).
+/// Arguments below -708.39 give 0, above 709.78 give +∞, NaN gives NaN.
+///
+/// glibc's `exp` takes a slow path for arguments that underflow, which kernel
+/// matrices between distant points are full of; this keeps those at full speed.
+#[inline(always)]
+pub fn exp_fast(x: f64) -> f64 {
+    const LOG2E: f64 = std::f64::consts::LOG2_E;
+    const LN2_HI: f64 = 6.931_471_803_691_238e-1;
+    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+    // 1.5 * 2^52: adding it rounds to an integer held in the low mantissa bits.
+    const SHIFT: f64 = 6_755_399_441_055_744.0;
+    let xc = x.clamp(EXP_MIN_ARG, EXP_MAX_ARG);
+    let t = xc * LOG2E + SHIFT;
+    let n = t - SHIFT;
+    let r = (xc - n * LN2_HI) - n * LN2_LO;
+    // Taylor polynomial of degree 12 on |r| <= ln2/2: truncation < 2e-16 relative.
+    let mut p = 1.0 / 479_001_600.0;
+    p = p * r + 1.0 / 39_916_800.0;
+    p = p * r + 1.0 / 3_628_800.0;
+    p = p * r + 1.0 / 362_880.0;
+    p = p * r + 1.0 / 40_320.0;
+    p = p * r + 1.0 / 5_040.0;
+    p = p * r + 1.0 / 720.0;
+    p = p * r + 1.0 / 120.0;
+    p = p * r + 1.0 / 24.0;
+    p = p * r + 1.0 / 6.0;
+    p = p * r + 0.5;
+    p = p * r + 1.0;
+    p = p * r + 1.0;
+    // 2^n from the integer in t's low bits; n is in [-1022, 1024].
+    let ni = (t.to_bits() as i64).wrapping_sub(SHIFT.to_bits() as i64);
+    let scale = f64::from_bits(((ni + 1023) as u64) << 52);
+    let v = if ni > 1023 {
+        // n = 1024 only near the overflow threshold: 2^1023 * 2p.
+        f64::from_bits(2046_u64 << 52) * (2.0 * p)
+    } else {
+        p * scale
+    };
+    let v = if x < EXP_MIN_ARG { 0.0 } else { v };
+    let v = if x > EXP_MAX_ARG { f64::INFINITY } else { v };
+    if x.is_nan() {
+        x
+    } else {
+        v
+    }
+}
+
+/// Replace every entry of `xs` by its exponential ([`exp_fast`]).
+#[inline]
+pub fn exp_slice(xs: &mut [f64]) {
+    for x in xs.iter_mut() {
+        *x = exp_fast(*x);
+    }
+}
+
+#[cfg(test)]
+mod exp_tests {
+    use super::exp_fast;
+
+    #[test]
+    fn exp_fast_is_within_two_ulp_of_libm() {
+        let mut worst = 0.0_f64;
+        let mut x = -708.0;
+        while x < 709.0 {
+            for dx in [0.0, 1e-9, 0.123_456_789, 0.5, std::f64::consts::LN_2] {
+                let v = x + dx;
+                let (a, b) = (exp_fast(v), v.exp());
+                let ulp = f64::EPSILON * b;
+                worst = worst.max((a - b).abs() / ulp);
+            }
+            x += 0.731;
+        }
+        assert!(worst <= 2.0, "worst error {worst} ulp");
+        for v in [-1e-300, 0.0, 1e-300, 1e-12, -1e-12, 1.0, -1.0] {
+            assert!((exp_fast(v) - v.exp()).abs() <= 2.0 * f64::EPSILON * v.exp());
+        }
+    }
+
+    #[test]
+    fn exp_fast_edges() {
+        assert_eq!(exp_fast(-800.0), 0.0);
+        assert_eq!(exp_fast(f64::NEG_INFINITY), 0.0);
+        assert_eq!(exp_fast(710.0), f64::INFINITY);
+        assert!(exp_fast(f64::NAN).is_nan());
+        assert!((exp_fast(709.7) - 709.7_f64.exp()).abs() <= 2.0 * f64::EPSILON * 709.7_f64.exp());
+    }
+}

@@ -162,7 +162,7 @@ pub fn se_ard(x1: &[f64], x2: &[f64], inv_lsq: &[f64], signal_var: f64) -> f64 {
         let r = x1[d] - x2[d];
         s += r * r * inv_lsq[d];
     }
-    signal_var * (-0.5 * s).exp()
+    signal_var * crate::linalg::exp_fast(-0.5 * s)
 }
 
 /// Kernel matrix `K(X, X)` of one output (no noise).

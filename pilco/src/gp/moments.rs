@@ -35,7 +35,7 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par};
 
 use super::{GpError, GpModel};
-use crate::linalg::{symmetrise_cov_columns, vec_index, Cholesky};
+use crate::linalg::{exp_fast, symmetrise_cov_columns, vec_index, Cholesky};
 
 /// A Gaussian input `N(mean, cov)`.
 #[derive(Debug, Clone)]
@@ -254,7 +254,44 @@ struct OutputMean {
 }
 
 /// Moment matching of `parts` at `x ~ N(mu, sigma)`.
+///
+/// The body is compiled for the best instruction set the CPU offers
+/// (runtime dispatch through `pulp`), so the exponential loops over the
+/// `n x n` matrices run on full-width SIMD registers.
 pub fn moment_match(
+    parts: &GpParts<'_>,
+    mu: &[f64],
+    sigma: MatRef<'_, f64>,
+    opts: MomentOptions,
+) -> Result<Moments, GpError> {
+    pulp::Arch::new().dispatch(MomentMatch {
+        parts,
+        mu,
+        sigma,
+        opts,
+    })
+}
+
+/// The moment-matching call as a `pulp` operation, so its body is inlined
+/// into code compiled with the CPU's vector extensions.
+struct MomentMatch<'p, 'a> {
+    parts: &'p GpParts<'a>,
+    mu: &'p [f64],
+    sigma: MatRef<'p, f64>,
+    opts: MomentOptions,
+}
+
+impl pulp::WithSimd for MomentMatch<'_, '_> {
+    type Output = Result<Moments, GpError>;
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) -> Self::Output {
+        moment_match_impl(self.parts, self.mu, self.sigma, self.opts)
+    }
+}
+
+#[inline(always)]
+fn moment_match_impl(
     parts: &GpParts<'_>,
     mu: &[f64],
     sigma: MatRef<'_, f64>,
@@ -311,7 +348,7 @@ pub fn moment_match(
             for c in 0..d {
                 quad += zeta[(i, c)] * h[(i, c)];
             }
-            let wi = o.beta[i] * (log_c - 0.5 * quad).exp();
+            let wi = o.beta[i] * exp_fast(log_c - 0.5 * quad);
             w[i] = wi;
             m += wi;
         }
@@ -419,28 +456,26 @@ pub fn moment_match(
             let ik = if diag { oa.inv_k } else { None };
             let mut t = 0.0;
             for j in 0..n {
-                let gjj = gj[j];
-                let bbj = ob.beta[j];
                 let col = q.col_as_slice_mut(j);
-                for i in 0..n {
-                    col[i] = (fi[i] + gjj + col[i]).exp();
+                let gjj = gj[j];
+                for (c, f) in col.iter_mut().zip(&fi) {
+                    *c = exp_fast(*c + f + gjj);
                 }
                 // Ω = W ∘ Q stored in place of Q.
+                let bbj = ob.beta[j];
                 match ik {
                     Some(ik) => {
-                        for i in 0..n {
-                            let wgt = oa.beta[i] * bbj - ik[(i, j)];
-                            col[i] *= wgt;
-                            t += col[i];
+                        for ((c, ba), k) in col.iter_mut().zip(oa.beta).zip(ik.col(j).iter()) {
+                            *c *= ba * bbj - k;
                         }
                     }
                     None => {
-                        for i in 0..n {
-                            col[i] *= oa.beta[i] * bbj;
-                            t += col[i];
+                        for (c, ba) in col.iter_mut().zip(oa.beta) {
+                            *c *= ba * bbj;
                         }
                     }
                 }
+                t += col.iter().sum::<f64>();
             }
             let (ma, mb) = (outs[a].m, outs[bidx].m);
             let mut s_ab = t - ma * mb;
