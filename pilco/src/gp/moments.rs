@@ -229,6 +229,25 @@ fn check_input(d: usize, mu: &[f64], sigma: MatRef<'_, f64>) -> Result<(), GpErr
     Ok(())
 }
 
+/// Sum with eight independent accumulators, so the loop vectorises and is
+/// not bound by the latency of one long chain of additions.
+#[inline(always)]
+fn sum_lanes(xs: &[f64]) -> f64 {
+    let mut acc = [0.0_f64; 8];
+    let chunks = xs.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for k in 0..8 {
+            acc[k] += c[k];
+        }
+    }
+    let mut s = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
+    for v in rest {
+        s += v;
+    }
+    s
+}
+
 #[inline]
 fn mm(dst: &mut Mat<f64>, lhs: MatRef<'_, f64>, rhs: MatRef<'_, f64>) {
     matmul(dst.as_mut(), Accum::Replace, lhs, rhs, 1.0, Par::Seq);
@@ -465,8 +484,19 @@ fn moment_match_impl(
                 let bbj = ob.beta[j];
                 match ik {
                     Some(ik) => {
-                        for ((c, ba), k) in col.iter_mut().zip(oa.beta).zip(ik.col(j).iter()) {
-                            *c *= ba * bbj - k;
+                        let ikc = ik.col(j);
+                        match ikc.try_as_col_major() {
+                            Some(ikc) => {
+                                for ((c, ba), k) in col.iter_mut().zip(oa.beta).zip(ikc.as_slice())
+                                {
+                                    *c *= ba * bbj - k;
+                                }
+                            }
+                            None => {
+                                for ((c, ba), k) in col.iter_mut().zip(oa.beta).zip(ikc.iter()) {
+                                    *c *= ba * bbj - k;
+                                }
+                            }
                         }
                     }
                     None => {
@@ -475,7 +505,7 @@ fn moment_match_impl(
                         }
                     }
                 }
-                t += col.iter().sum::<f64>();
+                t += sum_lanes(col);
             }
             let (ma, mb) = (outs[a].m, outs[bidx].m);
             let mut s_ab = t - ma * mb;
