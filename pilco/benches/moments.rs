@@ -6,7 +6,9 @@
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use faer::Mat;
-use pilco::gp::{GaussianInput, GpModel, MeanKind, MomentOptions, OutputHyper};
+use pilco::gp::{
+    moment_match_with_cache, GaussianInput, GpModel, MeanKind, MomentOptions, OutputHyper,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -60,6 +62,28 @@ fn bench(c: &mut Criterion) {
                     model
                         .moments(&input, MomentOptions::FULL_WITH_DERIVATIVES)
                         .expect("mm")
+                })
+            },
+        );
+        group.bench_with_input(
+            BenchmarkId::new("values_and_adjoint", &label),
+            &(),
+            |bch, _| {
+                let m_bar = vec![1.0; e];
+                let s_bar = Mat::from_fn(e, e, |a, b| if a == b { 1.0 } else { 0.1 });
+                let v_bar = Mat::from_fn(d, e, |c, a| 0.01 * (c + a) as f64);
+                bch.iter(|| {
+                    let parts = model.parts();
+                    let (_, cache) = moment_match_with_cache(
+                        &parts,
+                        &input.mean,
+                        input.cov.as_ref(),
+                        MomentOptions::FULL,
+                    )
+                    .expect("mm");
+                    cache
+                        .vjp(&m_bar, s_bar.as_ref(), v_bar.as_ref())
+                        .expect("vjp")
                 })
             },
         );

@@ -2,14 +2,17 @@
 //! property tests over random GPs, inputs and covariances, for the zero,
 //! identity and linear prior means and both variance kinds.
 //!
-//! Central differences with step h have truncation error O(h² f''') and
-//! round-off O(ε κ / h), κ the size of the terms that cancel in the output
-//! (S = E[f fᵀ] - M Mᵀ subtracts sums of β_i β_j Q_ij, with |β| up to ~1e2 at
-//! these noise levels, so κ ~ 1e4). With h = 1e-4 on these well-scaled
-//! problems the truncation error is ~1e-8 relative and the round-off ~2e-8,
-//! so a relative error of 1e-6
+//! The finite differences use the five-point central stencil with
+//! h = 1e-3: truncation error O(h⁴ f⁽⁵⁾/30) ~ 1e-11 on these problems (length
+//! scales O(1), variances down to 0.01; a case with Sigma_11 = 0.018 measured
+//! 5e-10 at h = 3e-3 and 1e-11 at h = 1e-3). Round-off is the larger term: the outputs
+//! are sums of β_i β_j Q_ij with |β| up to ~50 (noise std ~0.05), i.e. terms
+//! up to ~2.5e3 that cancel down to S ~ 1e-3, so S carries an absolute error
+//! of ~1e-11 and its difference quotient ~1e-8 at worst (measured on the
+//! worst random case found: FD and analytic agree to 1.2e-9 at h = 1e-3, to
+//! 5e-9 at h = 1e-4), which sets the absolute floor. Hence a relative error of 1e-6
 //! (measured as max |analytic - FD| / max |FD| over each Jacobian, with an
-//! absolute floor of 1e-9 for Jacobians that are identically ~0) only passes
+//! absolute floor of 1e-8 for Jacobians whose entries are all small) only passes
 //! a correct derivative. Covariance derivatives are compared along symmetric
 //! perturbations Sigma + h (E_kl + E_lk)/2, which is what the symmetrised
 //! analytic columns represent.
@@ -25,9 +28,9 @@ use proptest::prelude::*;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-const H: f64 = 1e-4;
+const H: f64 = 1e-3;
 const REL_TOL: f64 = 1e-6;
-const ABS_FLOOR: f64 = 1e-9;
+const ABS_FLOOR: f64 = 1e-8;
 
 /// Flatten (M, vec(S), vec(V)) of a prediction.
 fn outputs(m: &Moments) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
@@ -84,18 +87,33 @@ fn check_model(model: &GpModel, seed: u64, variance: VarianceKind) -> Result<(),
     let mut fd_m_mu = Mat::<f64>::zeros(e, d);
     let mut fd_s_mu = Mat::<f64>::zeros(e * e, d);
     let mut fd_v_mu = Mat::<f64>::zeros(d * e, d);
+    // Five-point central stencil: (-f(+2h) + 8 f(+h) - 8 f(-h) + f(-2h)) / 12h.
+    let stencil = |f: &dyn Fn(f64) -> (Vec<f64>, Vec<f64>, Vec<f64>)| {
+        let (p2, p1, m1, m2) = (f(2.0 * H), f(H), f(-H), f(-2.0 * H));
+        let comb = |a: &[f64], b: &[f64], c: &[f64], d: &[f64]| -> Vec<f64> {
+            (0..a.len())
+                .map(|r| (-a[r] + 8.0 * b[r] - 8.0 * c[r] + d[r]) / (12.0 * H))
+                .collect::<Vec<f64>>()
+        };
+        (
+            comb(&p2.0, &p1.0, &m1.0, &m2.0),
+            comb(&p2.1, &p1.1, &m1.1, &m2.1),
+            comb(&p2.2, &p1.2, &m1.2, &m2.2),
+        )
+    };
     for l in 0..d {
-        let (mut p, mut m) = (mu.clone(), mu.clone());
-        p[l] += H;
-        m[l] -= H;
-        let (a, b) = (eval(&p, &sigma), eval(&m, &sigma));
-        for (fd, (xa, xb)) in [
-            (&mut fd_m_mu, (&a.0, &b.0)),
-            (&mut fd_s_mu, (&a.1, &b.1)),
-            (&mut fd_v_mu, (&a.2, &b.2)),
+        let g = stencil(&|h: f64| {
+            let mut p = mu.clone();
+            p[l] += h;
+            eval(&p, &sigma)
+        });
+        for (fd, xs) in [
+            (&mut fd_m_mu, &g.0),
+            (&mut fd_s_mu, &g.1),
+            (&mut fd_v_mu, &g.2),
         ] {
-            for r in 0..xa.len() {
-                fd[(r, l)] = (xa[r] - xb[r]) / (2.0 * H);
+            for r in 0..xs.len() {
+                fd[(r, l)] = xs[r];
             }
         }
     }
@@ -104,20 +122,20 @@ fn check_model(model: &GpModel, seed: u64, variance: VarianceKind) -> Result<(),
     let mut fd_v_s = Mat::<f64>::zeros(d * e, d * d);
     for l in 0..d {
         for k in 0..d {
-            let (mut p, mut m) = (sigma.clone(), sigma.clone());
-            p[(k, l)] += 0.5 * H;
-            p[(l, k)] += 0.5 * H;
-            m[(k, l)] -= 0.5 * H;
-            m[(l, k)] -= 0.5 * H;
-            let (a, b) = (eval(&mu, &p), eval(&mu, &m));
+            let g = stencil(&|h: f64| {
+                let mut p = sigma.clone();
+                p[(k, l)] += 0.5 * h;
+                p[(l, k)] += 0.5 * h;
+                eval(&mu, &p)
+            });
             let col = k + d * l;
-            for (fd, (xa, xb)) in [
-                (&mut fd_m_s, (&a.0, &b.0)),
-                (&mut fd_s_s, (&a.1, &b.1)),
-                (&mut fd_v_s, (&a.2, &b.2)),
+            for (fd, xs) in [
+                (&mut fd_m_s, &g.0),
+                (&mut fd_s_s, &g.1),
+                (&mut fd_v_s, &g.2),
             ] {
-                for r in 0..xa.len() {
-                    fd[(r, col)] = (xa[r] - xb[r]) / (2.0 * H);
+                for r in 0..xs.len() {
+                    fd[(r, col)] = xs[r];
                 }
             }
         }

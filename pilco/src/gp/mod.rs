@@ -16,6 +16,7 @@
 //! * [`train`] fits hyperparameters by maximising the marginal likelihood.
 
 pub mod moments;
+pub mod param_derivs;
 pub mod train;
 
 use faer::Mat;
@@ -24,8 +25,8 @@ use serde::{Deserialize, Serialize};
 use crate::linalg::{Cholesky, LinalgError};
 
 pub use moments::{
-    moment_match, GaussianInput, GpParts, MomentDerivatives, MomentOptions, Moments, OutputParts,
-    VarianceKind,
+    moment_match, moment_match_with_cache, GaussianInput, GpParts, MomentCache, MomentDerivatives,
+    MomentOptions, Moments, OutputParts, VarianceKind,
 };
 
 /// The prior mean family of a GP dynamics model.

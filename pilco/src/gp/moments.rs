@@ -283,12 +283,172 @@ pub fn moment_match(
     sigma: MatRef<'_, f64>,
     opts: MomentOptions,
 ) -> Result<Moments, GpError> {
-    pulp::Arch::new().dispatch(MomentMatch {
+    pulp::Arch::new()
+        .dispatch(MomentMatch {
+            parts,
+            mu,
+            sigma,
+            opts,
+            cache: false,
+        })
+        .map(|(m, _)| m)
+}
+
+/// Moment matching that also keeps what a reverse (adjoint) sweep needs:
+/// [`MomentCache::vjp`] then maps adjoints of `(M, S, V)` to adjoints of
+/// `(mu, Sigma)` with a few `D x D` products per output and output pair,
+/// without forming any `E² x D²` Jacobian. `opts.derivatives` still selects
+/// whether the forward Jacobians are computed as well.
+pub fn moment_match_with_cache(
+    parts: &GpParts<'_>,
+    mu: &[f64],
+    sigma: MatRef<'_, f64>,
+    opts: MomentOptions,
+) -> Result<(Moments, MomentCache), GpError> {
+    let (m, cache) = pulp::Arch::new().dispatch(MomentMatch {
         parts,
         mu,
         sigma,
         opts,
-    })
+        cache: true,
+    })?;
+    match cache {
+        Some(c) => Ok((m, c)),
+        None => Err(GpError::Dimension("moment cache was not built".into())),
+    }
+}
+
+/// Per-output quantities kept for the adjoint.
+#[derive(Debug, Clone)]
+struct CachedOutput {
+    p: Mat<f64>,
+    m: f64,
+    vt: Vec<f64>,
+    z: Mat<f64>,
+    /// `H = ζ P` (n x D).
+    h: Mat<f64>,
+    /// `w_i = β_i q_i`.
+    w: Vec<f64>,
+}
+
+/// Per-pair quantities kept for the adjoint: `dT/dmu = pm1`,
+/// `dT/dSigma = -½ T P + ½ Y`.
+#[derive(Debug, Clone)]
+struct CachedPair {
+    a: usize,
+    b: usize,
+    p: Mat<f64>,
+    t: f64,
+    pm1: Vec<f64>,
+    y: Mat<f64>,
+}
+
+/// What the adjoint of one moment-matching call needs (see
+/// [`moment_match_with_cache`]).
+#[derive(Debug, Clone)]
+pub struct MomentCache {
+    amat: Mat<f64>,
+    sigma: Mat<f64>,
+    outs: Vec<CachedOutput>,
+    pairs: Vec<CachedPair>,
+}
+
+impl MomentCache {
+    /// Adjoints of `(mu, Sigma)` from adjoints of the outputs: `m_bar` (E),
+    /// `s_bar` (E x E, entries of S treated as independent; only its
+    /// symmetric part matters) and `v_bar` (D x E). The `Sigma` adjoint is
+    /// symmetrised, matching the Jacobian columns of [`MomentDerivatives`]:
+    /// `mu_bar = dM/dmuᵀ m_bar + dS/dmuᵀ vec(s_bar) + dV/dmuᵀ vec(v_bar)`.
+    pub fn vjp(
+        &self,
+        m_bar: &[f64],
+        s_bar: MatRef<'_, f64>,
+        v_bar: MatRef<'_, f64>,
+    ) -> Result<(Vec<f64>, Mat<f64>), GpError> {
+        let (e, d) = (self.amat.nrows(), self.amat.ncols());
+        if m_bar.len() != e
+            || s_bar.nrows() != e
+            || s_bar.ncols() != e
+            || v_bar.nrows() != d
+            || v_bar.ncols() != e
+        {
+            return Err(GpError::Dimension(format!(
+                "adjoints of sizes {}, {}x{}, {}x{} for E = {e}, D = {d}",
+                m_bar.len(),
+                s_bar.nrows(),
+                s_bar.ncols(),
+                v_bar.nrows(),
+                v_bar.ncols()
+            )));
+        }
+        let sh = Mat::from_fn(e, e, |a, b| 0.5 * (s_bar[(a, b)] + s_bar[(b, a)]));
+        let a = &self.amat;
+        let vt = Mat::from_fn(d, e, |c, o| self.outs[o].vt[c]);
+        // Affine part: M = Mg + A mu + b, S = Sg + AΣAᵀ + A Cg + Cgᵀ Aᵀ, Cg = Σ Ṽ, V = Ṽ + Aᵀ.
+        let mut mu_bar: Vec<f64> = (0..d)
+            .map(|c| (0..e).map(|o| a[(o, c)] * m_bar[o]).sum())
+            .collect();
+        let mut sig_bar = Mat::<f64>::zeros(d, d);
+        let mut ash = Mat::<f64>::zeros(d, e); // Aᵀ Ŝ
+        mm(&mut ash, a.transpose(), sh.as_ref());
+        mm_acc(&mut sig_bar, ash.as_ref(), a.as_ref(), 1.0);
+        // C̄g = 2 Aᵀ Ŝ; Σ̄ += C̄g Ṽᵀ; V̄t = Σ C̄g + V̄.
+        mm_acc(&mut sig_bar, ash.as_ref(), vt.transpose(), 2.0);
+        let mut vt_bar = v_bar.to_owned();
+        mm_acc(&mut vt_bar, self.sigma.as_ref(), ash.as_ref(), 2.0);
+        // M̄g = M̄ - 2 Ŝ Mg (from Sg = T - Mg Mgᵀ).
+        let mg_bar: Vec<f64> = (0..e)
+            .map(|o| m_bar[o] - 2.0 * (0..e).map(|b| sh[(o, b)] * self.outs[b].m).sum::<f64>())
+            .collect();
+        let n = self.outs.first().map_or(0, |o| o.h.nrows());
+        let mut hu = vec![0.0; n];
+        let mut wh = Mat::<f64>::zeros(n, d);
+        for (o, c) in self.outs.iter().enumerate() {
+            let ub: Vec<f64> = (0..d).map(|r| vt_bar[(r, o)]).collect();
+            let pu: Vec<f64> = (0..d)
+                .map(|k| (0..d).map(|r| c.p[(k, r)] * ub[r]).sum())
+                .collect();
+            let zu: Vec<f64> = (0..d)
+                .map(|k| (0..d).map(|r| c.z[(k, r)] * ub[r]).sum())
+                .collect();
+            let uv: f64 = (0..d).map(|r| ub[r] * c.vt[r]).sum();
+            for l in 0..d {
+                mu_bar[l] += mg_bar[o] * c.vt[l] + zu[l] - c.m * pu[l];
+            }
+            for l in 0..d {
+                for k in 0..d {
+                    sig_bar[(k, l)] += mg_bar[o] * (-0.5 * c.m * c.p[(k, l)] + 0.5 * c.z[(k, l)])
+                        - pu[k] * c.vt[l]
+                        - 0.5 * uv * c.p[(k, l)];
+                }
+            }
+            // ½ Σ_i w_i (ū·η_i) η_i η_iᵀ = ½ Hᵀ diag(w ∘ H ū) H.
+            for i in 0..n {
+                hu[i] = c.w[i] * (0..d).map(|r| c.h[(i, r)] * ub[r]).sum::<f64>();
+            }
+            for k in 0..d {
+                for i in 0..n {
+                    wh[(i, k)] = hu[i] * c.h[(i, k)];
+                }
+            }
+            mm_acc(&mut sig_bar, c.h.transpose(), wh.as_ref(), 0.5);
+        }
+        for pr in &self.pairs {
+            let tau = if pr.a == pr.b {
+                sh[(pr.a, pr.a)]
+            } else {
+                2.0 * sh[(pr.a, pr.b)]
+            };
+            for l in 0..d {
+                mu_bar[l] += tau * pr.pm1[l];
+                for k in 0..d {
+                    sig_bar[(k, l)] += tau * (-0.5 * pr.t * pr.p[(k, l)] + 0.5 * pr.y[(k, l)]);
+                }
+            }
+        }
+        crate::linalg::symmetrise(&mut sig_bar);
+        Ok((mu_bar, sig_bar))
+    }
 }
 
 /// The moment-matching call as a `pulp` operation, so its body is inlined
@@ -298,14 +458,15 @@ struct MomentMatch<'p, 'a> {
     mu: &'p [f64],
     sigma: MatRef<'p, f64>,
     opts: MomentOptions,
+    cache: bool,
 }
 
 impl pulp::WithSimd for MomentMatch<'_, '_> {
-    type Output = Result<Moments, GpError>;
+    type Output = Result<(Moments, Option<MomentCache>), GpError>;
 
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _simd: S) -> Self::Output {
-        moment_match_impl(self.parts, self.mu, self.sigma, self.opts)
+        moment_match_impl(self.parts, self.mu, self.sigma, self.opts, self.cache)
     }
 }
 
@@ -315,7 +476,8 @@ fn moment_match_impl(
     mu: &[f64],
     sigma: MatRef<'_, f64>,
     opts: MomentOptions,
-) -> Result<Moments, GpError> {
+    want_cache: bool,
+) -> Result<(Moments, Option<MomentCache>), GpError> {
     let x = parts.inputs;
     let (n, d) = (x.nrows(), x.ncols());
     let e = parts.outputs.len();
@@ -341,7 +503,11 @@ fn moment_match_impl(
         }
     }
     let derivs = opts.derivatives;
+    // The D x D ingredients of the derivatives: needed for the Jacobians and the cache.
+    let need = derivs || want_cache;
     let full = opts.variance == VarianceKind::Full;
+    let mut cached_outs: Vec<CachedOutput> = Vec::new();
+    let mut cached_pairs: Vec<CachedPair> = Vec::new();
 
     // ζ = X - mu.
     let zeta = Mat::from_fn(n, d, |i, c| x[(i, c)] - mu[c]);
@@ -375,22 +541,37 @@ fn moment_match_impl(
             let col = h.col_as_slice(c);
             vt[c] = col.iter().zip(&w).map(|(hv, wv)| hv * wv).sum();
         }
-        let (z, t3) = if derivs {
+        let (z, t3) = if need {
             let wh = Mat::from_fn(n, d, |i, c| w[i] * h[(i, c)]);
             let mut z = Mat::<f64>::zeros(d, d);
             mm(&mut z, h.transpose(), wh.as_ref());
             crate::linalg::symmetrise(&mut z);
-            // Y[i, (k, l)] = w_i η_ik η_il; T3 = Hᵀ Y.
-            let y = Mat::from_fn(n, d * d, |i, kl| {
-                let (k, l) = (kl % d, kl / d);
-                wh[(i, k)] * h[(i, l)]
-            });
-            let mut t3 = Mat::<f64>::zeros(d, d * d);
-            mm(&mut t3, h.transpose(), y.as_ref());
+            let t3 = if derivs {
+                // Y[i, (k, l)] = w_i η_ik η_il; T3 = Hᵀ Y.
+                let y = Mat::from_fn(n, d * d, |i, kl| {
+                    let (k, l) = (kl % d, kl / d);
+                    wh[(i, k)] * h[(i, l)]
+                });
+                let mut t3 = Mat::<f64>::zeros(d, d * d);
+                mm(&mut t3, h.transpose(), y.as_ref());
+                t3
+            } else {
+                Mat::zeros(0, 0)
+            };
             (z, t3)
         } else {
             (Mat::zeros(0, 0), Mat::zeros(0, 0))
         };
+        if want_cache {
+            cached_outs.push(CachedOutput {
+                p: p.clone(),
+                m,
+                vt: vt.clone(),
+                z: z.clone(),
+                h: h.clone(),
+                w: w.clone(),
+            });
+        }
         outs.push(OutputMean { p, m, vt, z, t3 });
     }
 
@@ -515,7 +696,9 @@ fn moment_match_impl(
             sg[(a, bidx)] = s_ab;
             sg[(bidx, a)] = s_ab;
 
-            if derivs {
+            let mut m1 = Vec::new();
+            let mut y = Mat::<f64>::zeros(0, 0);
+            if need {
                 let omega = &q;
                 let mut r = vec![0.0; n];
                 let mut cs = vec![0.0; n];
@@ -528,7 +711,7 @@ fn moment_match_impl(
                     }
                     cs[j] = s;
                 }
-                let mut m1 = vec![0.0; d];
+                m1 = vec![0.0; d];
                 for c in 0..d {
                     let mut s = 0.0;
                     for i in 0..n {
@@ -548,8 +731,22 @@ fn moment_match_impl(
                 mm_acc(&mut z2, ov.transpose(), u.as_ref(), 1.0);
                 let mut pz = Mat::<f64>::zeros(d, d);
                 mm(&mut pz, pab.as_ref(), z2.as_ref());
-                let mut y = Mat::<f64>::zeros(d, d);
+                y = Mat::<f64>::zeros(d, d);
                 mm(&mut y, pz.as_ref(), pab.as_ref());
+                if want_cache {
+                    cached_pairs.push(CachedPair {
+                        a,
+                        b: bidx,
+                        p: pab.clone(),
+                        t,
+                        pm1: (0..d)
+                            .map(|l| (0..d).map(|c| pab[(l, c)] * m1[c]).sum())
+                            .collect(),
+                        y: y.clone(),
+                    });
+                }
+            }
+            if derivs {
                 let (oa_m, ob_m) = (&outs[a], &outs[bidx]);
                 for l in 0..d {
                     let dt: f64 = (0..d).map(|c| pab[(l, c)] * m1[c]).sum();
@@ -665,11 +862,20 @@ fn moment_match_impl(
         None
     };
 
-    Ok(Moments {
-        mean,
-        cov,
-        io_cov,
-        v,
-        derivs,
-    })
+    let cache = want_cache.then(|| MomentCache {
+        amat,
+        sigma: sigma.to_owned(),
+        outs: cached_outs,
+        pairs: cached_pairs,
+    });
+    Ok((
+        Moments {
+            mean,
+            cov,
+            io_cov,
+            v,
+            derivs,
+        },
+        cache,
+    ))
 }
