@@ -27,4 +27,6 @@ pub mod cost;
 pub mod gp;
 pub mod linalg;
 pub mod optim;
+pub mod policy_search;
+pub mod propagate;
 pub mod squash;
