@@ -1,4 +1,68 @@
 //! Records all bus traffic to MCAP; replays, recovers and exports logs.
 //!
-//! Not built yet: see the open issues. This crate exists so the workspace
-//! layout of the design is in place from the start.
+//! This crate depends on `bus` (message types, keys, codec, session setup),
+//! Zenoh, tokio and the `mcap` crate; nothing of `pilco`. The `recorder`
+//! binary is thin wiring over it.
+//!
+//! | module | does |
+//! |---|---|
+//! | [`record`] | subscribe to `pilco/<run>/**` (or any key expression) and write every sample to MCAP, crash-safe |
+//! | [`read`] | open and check a log, its summary and metadata, stream its messages, typed reading for offline learning |
+//! | [`recover`] | rewrite every intact message of a truncated or damaged log into a finished file |
+//! | [`replay`] | republish a log with its original timing and encodings, optionally into another run |
+//! | [`export`] | CSV per channel, and JSON-encoded MCAP for Foxglove |
+//! | [`channel`] | the mapping between Zenoh samples and MCAP channels |
+//! | [`types`] | the bus message types: schema names, JSON Schemas, decoding |
+//!
+//! # The file format
+//!
+//! An MCAP file, profile `pilco`, chunked (zstd by default), with a chunk
+//! closed at least every 100 ms. One channel per key expression; its
+//! `message_encoding` is `bincode` or `json` for bus messages (from the
+//! sample's Zenoh encoding, kept verbatim in the channel metadata
+//! `zenoh.encoding`), or the Zenoh encoding string for anything else, which
+//! is kept as raw bytes. Known message types have a schema record named
+//! `pilco.<Type>.v1`, encoding `jsonschema`. `log_time` is the receive time,
+//! `publish_time` the Zenoh timestamp if the sample had one (else the
+//! receive time), in ns since the UNIX epoch; `sequence` counts each
+//! channel's messages from 0. Metadata records: `pilco.recording` (run, key
+//! expression, versions, start), `pilco.experiment` (the configuration, if
+//! given) and `pilco.recording.end` (counts, why it stopped). See
+//! [`channel`] for the full table.
+//!
+//! # Example
+//!
+//! ```no_run
+//! # async fn run() -> Result<(), Box<dyn std::error::Error>> {
+//! use recorder::{record, read::LogFile};
+//! let args = bus::ZenohArgs::new(bus::RunName::new("valve-1")?);
+//! let session = bus::open_session(&args).await?;
+//! let handle = record::start(&session, "log.mcap".as_ref(), record::RecordOptions::new(args.keys()?)).await?;
+//! // ... the experiment runs ...
+//! let stats = handle.stop("done").await?;
+//! assert_eq!(stats.dropped, 0);
+//! let log = LogFile::open("log.mcap".as_ref())?;
+//! let rollouts = log.read_typed::<bus::RolloutMsg>("/rollout")?;
+//! # Ok(()) }
+//! ```
+
+pub mod channel;
+pub mod error;
+pub mod export;
+pub mod read;
+pub mod record;
+pub mod recover;
+pub mod replay;
+pub mod types;
+
+pub use channel::RecordedChannel;
+pub use error::{RecorderError, Result};
+pub use export::{export_csv, export_json_mcap, ExportFormat, ExportReport};
+pub use read::{LogEvent, LogFile, LoggedMessage};
+pub use record::{
+    start, Compression, ExperimentConfig, Progress, RecordOptions, RecordStats, RecordingHandle,
+    StopReason,
+};
+pub use recover::{recover, RecoverOptions, RecoverReport};
+pub use replay::{replay, Pace, ReplayOptions, ReplayReport, SkippedChannel};
+pub use types::{AnyMessage, KnownType};
