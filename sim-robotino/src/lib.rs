@@ -85,8 +85,9 @@
 //!
 //! # Dependencies
 //!
-//! Plain simulation: no I/O, no Zenoh, no async. The API maps onto
-//! `bus::Plant`: [`Robotino::reset`]`(seed)` → observation,
+//! The simulation modules do no I/O; [`plant`] adapts them to `bus::Plant`
+//! for the `sim-robotino` binary, and [`paths`] renders path plots. The API
+//! maps onto `bus::Plant`: [`Robotino::reset`]`(seed)` → observation,
 //! [`Robotino::step`]`(action)` → observation and applied action,
 //! [`Robotino::action_bounds`], [`Robotino::dt_secs`], dims 9 / 9;
 //! [`TaskCost::evaluate_slice`] is a `bus::CostFn`.
@@ -109,6 +110,8 @@ pub mod config;
 pub mod cost;
 pub mod error;
 pub mod kinematics;
+pub mod paths;
+pub mod plant;
 pub mod robotino;
 
 pub use config::{
@@ -119,6 +122,8 @@ pub use config::{
 pub use cost::TaskCost;
 pub use error::{ConfigError, KinematicsError, RobotinoError};
 pub use kinematics::{wrap_angle, zyx_euler_rad, ArcParams, SMALL_BEND_RAD};
+pub use paths::{plot_episode_paths, PathPlotError, PathPlots};
+pub use plant::{episode_seed, RobotinoPlant};
 pub use robotino::{
     Robotino, RobotinoState, StepResult, ACTION_DIM, ACTION_NAMES, BELLOWS, STATE_DIM, STATE_NAMES,
 };

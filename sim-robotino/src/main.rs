@@ -1,0 +1,196 @@
+//! `sim-robotino`: the Robotino XT simulator as a plant node on the bus.
+
+use anyhow::{Context, Result};
+use bus::{Fallback, NodeName, PlantNode, StepTiming, WireFormat, ZenohArgs};
+use clap::Parser;
+use sim_robotino::{RobotinoConfig, RobotinoPlant, TargetId};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+/// Festo Robotino XT (omni base and two-segment pneumatic continuum arm,
+/// PILCO paper §III-B) served over Zenoh.
+///
+/// State (9): base x_b, y_b, θ_b, then the TCP x, y, z, roll, pitch, yaw in
+/// the world (m, rad). Action (9): base v_x, v_y (±0.1 m/s), ω_z
+/// (±0.3 rad/s), then six bellow pressure changes Δp (±0.3 bar). Period
+/// 0.5 s.
+///
+/// Waits for episode requests on `pilco/<run>/episode`, publishes states on
+/// `pilco/<run>/state`, applies the actions received on `pilco/<run>/action`
+/// and publishes each finished rollout on `pilco/<run>/rollout`, with the
+/// task cost c_wide + c_peak on the TCP pose error per state. Declares the
+/// liveliness token `pilco/<run>/alive/<node>` once ready. Stops on Ctrl-C or
+/// SIGTERM.
+///
+/// Example: sim-robotino --run mug-1 --mode client --connect tcp/127.0.0.1:7447 --target mug
+#[derive(Debug, Parser)]
+#[command(name = "sim-robotino", version)]
+struct Cli {
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+    /// Step on the wall clock every dt (0.5 s) instead of waiting for each
+    /// action (lockstep, the default, exactly reproducible); a late action is
+    /// replaced by the fallback and counted in the rollout's late_steps.
+    #[arg(long)]
+    realtime: bool,
+    /// What replaces a late action in real-time mode.
+    #[arg(long, value_enum, default_value_t = Fallback::HoldLast, requires = "realtime")]
+    fallback: Fallback,
+    /// Deadline for an action after its state, milliseconds (real-time mode;
+    /// default one control period).
+    #[arg(long, value_name = "MS", requires = "realtime")]
+    action_deadline_ms: Option<u64>,
+    /// Robotino configuration (TOML, fields of sim_robotino::RobotinoConfig;
+    /// missing fields take the specification's values, unknown fields are
+    /// errors).
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// The grasp target the cost aims at; overrides `cost.target` of the
+    /// configuration (default: the configuration's, the mug).
+    #[arg(long, value_enum)]
+    target: Option<TargetArg>,
+    /// Plant seed, mixed with every episode's seed to seed the noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Wire format of the published states and rollouts.
+    #[arg(long, value_enum, default_value_t = WireFormat::Bincode)]
+    format: WireFormat,
+    /// Node name (status and liveliness keys).
+    #[arg(long, default_value = "sim-robotino")]
+    node: NodeName,
+}
+
+/// `--target` values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum TargetArg {
+    /// The mug on the floor (learning task).
+    Mug,
+    /// The watering-can handle (generalisation task).
+    WateringCan,
+}
+
+impl From<TargetArg> for TargetId {
+    fn from(t: TargetArg) -> Self {
+        match t {
+            TargetArg::Mug => TargetId::Mug,
+            TargetArg::WateringCan => TargetId::WateringCan,
+        }
+    }
+}
+
+fn load_config(path: Option<&PathBuf>, target: Option<TargetArg>) -> Result<RobotinoConfig> {
+    let mut config = match path {
+        None => RobotinoConfig::default(),
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| {
+                format!("reading the Robotino configuration {}", path.display())
+            })?;
+            toml::from_str(&text)
+                .with_context(|| format!("parsing the Robotino configuration {}", path.display()))?
+        }
+    };
+    if let Some(target) = target {
+        config.cost.target = target.into();
+    }
+    config
+        .validate()
+        .context("invalid Robotino configuration")?;
+    Ok(config)
+}
+
+fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_writer(std::io::stderr)
+        .init();
+}
+
+async fn shutdown_signal() -> Result<()> {
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+        .context("installing the SIGTERM handler")?;
+    tokio::select! {
+        r = tokio::signal::ctrl_c() => r.context("waiting for Ctrl-C")?,
+        _ = term.recv() => {}
+    }
+    Ok(())
+}
+
+async fn run(cli: Cli) -> Result<()> {
+    let config = load_config(cli.config.as_ref(), cli.target)?;
+    let target = config.cost.target;
+    let plant = RobotinoPlant::new(config, cli.seed).context("building the Robotino")?;
+    let cost = plant.cost_fn();
+    let timing = if cli.realtime {
+        StepTiming::RealTime {
+            fallback: cli.fallback,
+            action_deadline: cli.action_deadline_ms.map(Duration::from_millis),
+        }
+    } else {
+        StepTiming::Lockstep
+    };
+    let keys = cli.zenoh.keys()?;
+    let session = bus::open_session(&cli.zenoh).await?;
+    let mut node = PlantNode::builder(plant, cost)
+        .timing(timing)
+        .format(cli.format)
+        .alive_as(cli.node.clone())
+        .build(&session, &keys)
+        .await?;
+    tracing::info!(run = %keys.run(), node = %cli.node, ?timing, ?target, "robotino ready");
+    let result = tokio::select! {
+        r = node.run() => r.map_err(anyhow::Error::from),
+        r = shutdown_signal() => r,
+    };
+    drop(node);
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow::anyhow!("closing the Zenoh session: {e}"))?;
+    result
+}
+
+#[tokio::main]
+async fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_tracing();
+    match run(cli).await {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("sim-robotino: error: {err:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)] // test code: panics are the assertions
+    use super::*;
+
+    #[test]
+    fn cli_parses_the_documented_flags() {
+        let cli = Cli::try_parse_from([
+            "sim-robotino",
+            "--run",
+            "r1",
+            "--connect",
+            "tcp/127.0.0.1:7447",
+            "--realtime",
+            "--target",
+            "watering-can",
+        ])
+        .unwrap();
+        assert!(cli.realtime);
+        assert_eq!(cli.target, Some(TargetArg::WateringCan));
+        assert_eq!(cli.zenoh.connect, vec!["tcp/127.0.0.1:7447".to_owned()]);
+        assert_eq!(cli.node.as_str(), "sim-robotino");
+        let config = load_config(None, cli.target).unwrap();
+        assert_eq!(config.cost.target, TargetId::WateringCan);
+        assert_eq!(load_config(None, None).unwrap(), RobotinoConfig::default());
+        assert!(Cli::try_parse_from(["sim-robotino", "--run", "r", "--fallback", "zero"]).is_err());
+    }
+}
