@@ -22,6 +22,7 @@
 //! * `V = Sigma^-1 Cov[x, f(x)]` is reported alongside the input-output
 //!   covariance, as PILCO propagates it.
 
+pub mod adjoint;
 pub mod controller;
 pub mod cost;
 pub mod gp;

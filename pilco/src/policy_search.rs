@@ -4,8 +4,10 @@
 //! [`PolicySearch`] owns the pieces (a [`Dynamics`] model, the initial state
 //! distribution, a [`Cost`], a [`Controller`]) and the conventions (a
 //! [`PlantStructure`] and a [`Horizon`]); [`PolicySearch::value`] and
-//! [`PolicySearch::value_and_grad`] evaluate `J` and `dJ/dθ` by the forward
-//! propagation of [`crate::propagate`], and [`PolicySearch::optimise`]
+//! [`PolicySearch::value_and_grad`] evaluate `J` and `dJ/dθ` by the
+//! propagation of [`crate::propagate`] (the gradient by the reverse sweep of
+//! [`crate::adjoint`] by default, or in forward mode: [`GradientMode`]),
+//! and [`PolicySearch::optimise`]
 //! minimises `J` with [`crate::optim::minimize`] (BFGS or L-BFGS, strong
 //! Wolfe line search, evaluation and line-search budgets, back-off from
 //! failed evaluations).
@@ -47,6 +49,21 @@ pub enum PolicySearchError {
     Optim(#[from] OptimError<PropagateError>),
 }
 
+/// How [`PolicySearch::value_and_grad`] (and the optimiser) computes `dJ/dθ`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[non_exhaustive]
+pub enum GradientMode {
+    /// Forward mode: state tangents `dm_t/dθ`, `dS_t/dθ` carried along the
+    /// horizon ([`Propagator::value`]); `O(D² P)` per step. The oracle.
+    Forward,
+    /// Reverse mode: one backward sweep of adjoints through the cost, the
+    /// dynamics model, the joint Gaussian and the controller
+    /// ([`Propagator::value_adjoint`]). Same result to rounding, much faster
+    /// for large `D` and `P`.
+    #[default]
+    Adjoint,
+}
+
 /// The record of one [`PolicySearch::optimise`] run.
 #[derive(Debug, Clone)]
 pub struct PolicyTrace {
@@ -83,7 +100,8 @@ impl PolicyTrace {
 ///
 /// Defaults: [`PlantStructure::direct`] (the model predicts the next state,
 /// the controller sees the state), every state `x_0 .. x_H` costed
-/// ([`CostedStates::All`], DESIGN.md), no discount.
+/// ([`CostedStates::All`], DESIGN.md), no discount, gradients by the
+/// reverse sweep ([`GradientMode::Adjoint`]).
 pub struct PolicySearch<Dy, Co, Ct> {
     dynamics: Dy,
     initial: GaussianInput,
@@ -91,6 +109,7 @@ pub struct PolicySearch<Dy, Co, Ct> {
     controller: Ct,
     structure: PlantStructure,
     horizon: Horizon,
+    gradient_mode: GradientMode,
 }
 
 impl<Dy, Co, Ct> fmt::Debug for PolicySearch<Dy, Co, Ct> {
@@ -99,6 +118,7 @@ impl<Dy, Co, Ct> fmt::Debug for PolicySearch<Dy, Co, Ct> {
             .field("initial", &self.initial)
             .field("structure", &self.structure)
             .field("horizon", &self.horizon)
+            .field("gradient_mode", &self.gradient_mode)
             .finish_non_exhaustive()
     }
 }
@@ -139,6 +159,7 @@ where
             controller,
             structure,
             horizon: Horizon::new(horizon),
+            gradient_mode: GradientMode::default(),
         };
         search.check()?;
         Ok(search)
@@ -176,6 +197,22 @@ where
         self.horizon.discount = discount;
         self.check()?;
         Ok(self)
+    }
+
+    /// Compute `dJ/dθ` by `mode`.
+    pub fn with_gradient_mode(mut self, mode: GradientMode) -> Self {
+        self.gradient_mode = mode;
+        self
+    }
+
+    /// Change how `dJ/dθ` is computed.
+    pub fn set_gradient_mode(&mut self, mode: GradientMode) {
+        self.gradient_mode = mode;
+    }
+
+    /// How `dJ/dθ` is computed.
+    pub fn gradient_mode(&self) -> GradientMode {
+        self.gradient_mode
     }
 
     /// The horizon and costing convention.
@@ -221,7 +258,12 @@ where
         }
         self.controller.set_params(theta)?;
         let prop = Propagator::new(&self.structure, &self.dynamics, &self.controller)?;
-        prop.value(&self.initial, &self.horizon, &self.cost, gradient)
+        match (gradient, self.gradient_mode) {
+            (true, GradientMode::Adjoint) => {
+                prop.value_adjoint(&self.initial, &self.horizon, &self.cost)
+            }
+            _ => prop.value(&self.initial, &self.horizon, &self.cost, gradient),
+        }
     }
 
     fn check_len(&self, theta: &[f64]) -> Result<(), PolicySearchError> {

@@ -65,7 +65,8 @@ use faer::{Accum, Col, ColRef, Mat, MatRef, Par};
 use crate::controller::{Controller, ControllerError};
 use crate::cost::{Cost, CostError, CostMoments};
 use crate::gp::{
-    moment_match, GaussianInput, GpError, GpModel, MomentOptions, Moments, VarianceKind,
+    moment_match, moment_match_with_cache, GaussianInput, GpError, GpModel, MomentCache,
+    MomentOptions, Moments, VarianceKind,
 };
 use crate::linalg::vec_index;
 use crate::squash::{SquashError, SquashMoments, TrigAugment};
@@ -109,7 +110,7 @@ pub enum PropagateError {
 }
 
 impl PropagateError {
-    fn at(step: usize, err: PropagateError) -> Self {
+    pub(crate) fn at(step: usize, err: PropagateError) -> Self {
         PropagateError::AtStep {
             step,
             source: Box::new(err),
@@ -138,6 +139,18 @@ pub trait Dynamics {
         cov: MatRef<'_, f64>,
         derivatives: bool,
     ) -> Result<Moments, GpError>;
+
+    /// Moments at `N(mean, cov)` for a reverse (adjoint) sweep: either the
+    /// moments with a [`MomentCache`] (no forward Jacobians), or, by
+    /// default, the moments with their forward Jacobians and no cache, whose
+    /// transposes the sweep then applies.
+    fn moments_with_cache(
+        &self,
+        mean: &[f64],
+        cov: MatRef<'_, f64>,
+    ) -> Result<(Moments, Option<MomentCache>), GpError> {
+        Ok((self.moments(mean, cov, true)?, None))
+    }
 }
 
 /// A [`GpModel`] predicts with the full variance (PILCO's `gp0d`).
@@ -160,6 +173,18 @@ impl Dynamics for GpModel {
         };
         moment_match(&self.parts(), mean, cov, opts)
     }
+    fn moments_with_cache(
+        &self,
+        mean: &[f64],
+        cov: MatRef<'_, f64>,
+    ) -> Result<(Moments, Option<MomentCache>), GpError> {
+        let opts = MomentOptions {
+            variance: VarianceKind::Full,
+            derivatives: false,
+        };
+        let (m, cache) = moment_match_with_cache(&self.parts(), mean, cov, opts)?;
+        Ok((m, Some(cache)))
+    }
 }
 
 impl<T: Dynamics + ?Sized> Dynamics for &T {
@@ -176,6 +201,13 @@ impl<T: Dynamics + ?Sized> Dynamics for &T {
         derivatives: bool,
     ) -> Result<Moments, GpError> {
         (**self).moments(mean, cov, derivatives)
+    }
+    fn moments_with_cache(
+        &self,
+        mean: &[f64],
+        cov: MatRef<'_, f64>,
+    ) -> Result<(Moments, Option<MomentCache>), GpError> {
+        (**self).moments_with_cache(mean, cov)
     }
 }
 
@@ -323,6 +355,10 @@ impl PlantStructure {
     /// Whether the model output of state coordinate `d` is a change.
     pub fn is_difference(&self, d: usize) -> bool {
         self.difference.get(d).copied().unwrap_or(false)
+    }
+    /// The angle augmentation, if the plant has angles.
+    pub(crate) fn trig(&self) -> Option<&TrigAugment> {
+        self.trig.as_ref()
     }
     /// The difference-target coordinates.
     pub fn difference_targets(&self) -> Vec<usize> {
@@ -837,7 +873,7 @@ impl<Dy: ?Sized, Ct: ?Sized> std::fmt::Debug for Propagator<'_, Dy, Ct> {
     }
 }
 
-fn check_state(d: usize, m: &[f64], s: MatRef<'_, f64>) -> Result<(), PropagateError> {
+pub(crate) fn check_state(d: usize, m: &[f64], s: MatRef<'_, f64>) -> Result<(), PropagateError> {
     if m.len() != d || s.nrows() != d || s.ncols() != d {
         return Err(PropagateError::Dimension(format!(
             "state distribution of mean length {} and covariance {}x{} for D = {d}",
@@ -932,6 +968,21 @@ where
     /// Number of controller parameters `P`.
     pub fn num_params(&self) -> usize {
         self.num_params
+    }
+
+    /// The dynamics model.
+    pub(crate) fn dynamics(&self) -> &'a Dy {
+        self.dynamics
+    }
+
+    /// The controller.
+    pub(crate) fn controller(&self) -> &'a Ct {
+        self.controller
+    }
+
+    /// Action dimension `F`.
+    pub(crate) fn action_dim(&self) -> usize {
+        self.action_dim
     }
 
     /// One step from `N(m, s)`, with PILCO's one-step Jacobians if `jacobians`.

@@ -45,7 +45,7 @@ use faer::{Accum, Mat, MatRef, Par};
 
 use super::moments::{moment_match, GpParts, MomentOptions, Moments, OutputParts};
 use super::{validate_data, GpError};
-use crate::linalg::{check_finite, Cholesky};
+use crate::linalg::{check_finite, exp_fast, Cholesky};
 
 /// Jacobians of the mean-only moments with respect to the GP's parameters.
 ///
@@ -332,7 +332,7 @@ impl MeanOnlyGp {
             let q: Vec<f64> = (0..n)
                 .map(|i| {
                     let quad: f64 = (0..d).map(|c| zeta[(i, c)] * h[(i, c)]).sum();
-                    (log_c - 0.5 * quad).exp()
+                    exp_fast(log_c - 0.5 * quad)
                 })
                 .collect();
             let w: Vec<f64> = (0..n).map(|i| o.beta[i] * q[i]).collect();
@@ -432,7 +432,7 @@ impl MeanOnlyGp {
                 let mut qm = mm(zk.as_ref(), zeta.transpose());
                 for j in 0..n {
                     for i in 0..n {
-                        qm[(i, j)] = (fi[i] + gj[j] + qm[(i, j)]).exp();
+                        qm[(i, j)] = exp_fast(fi[i] + gj[j] + qm[(i, j)]);
                     }
                 }
                 let qb: Vec<f64> = (0..n)
