@@ -1,4 +1,22 @@
-//! Collects rollouts, trains the GP dynamics model, optimises the policy and publishes its parameters.
+//! The learner: collects rollouts, trains the GP dynamics model, optimises
+//! the policy on it and publishes the parameters.
 //!
-//! Not built yet: see the open issues. This crate exists so the workspace
-//! layout of the design is in place from the start.
+//! * [`experiment`]: the experiment file (TOML) and its validation; seeds.
+//! * [`dataset`]: the transitions `(x, u) → x'`.
+//! * [`improve`]: one learning iteration, pure maths over `pilco`
+//!   (GP training, policy search), seeded and deterministic.
+//! * [`node`]: the protocol on the bus (episode requests, rollouts, policy
+//!   publication and queryable, status).
+//!
+//! Depends on `pilco` (maths) and `bus` (wire contract); the maths modules
+//! use neither Zenoh nor tokio.
+
+pub mod dataset;
+pub mod experiment;
+pub mod improve;
+pub mod node;
+
+pub use dataset::Dataset;
+pub use experiment::{derive_seed, Experiment, ExperimentError, MeanChoice, SeedUse};
+pub use improve::{improve, Improvement, LearnConfig, LearnedController, Progress};
+pub use node::{EpisodeRecord, LearnerError, LearnerNode, NodeConfig, Outcome};

@@ -1,4 +1,369 @@
-//! Evaluates the current policy on each plant state and publishes actions.
+//! The policy runner: evaluates the current policy on each plant state and
+//! publishes the action.
 //!
-//! Not built yet: see the open issues. This crate exists so the workspace
-//! layout of the design is in place from the start.
+//! # Protocol
+//!
+//! * **Policies** arrive on `pilco/<run>/policy` ([`PolicyMsg`]); the runner
+//!   keeps the newest version. At start-up, and whenever an episode asks for
+//!   a version newer than the one it holds, it queries the learner's
+//!   queryable on the same key ([`bus::fetch_latest`]), so a runner started
+//!   late, or restarted, catches up.
+//! * **Episodes** ([`EpisodeRequest`] on `pilco/<run>/episode`) fix the
+//!   policy: it is built once when the request arrives and kept until the
+//!   next request, so a policy published mid-episode is used from the next
+//!   episode on. Random episodes, and policies of the
+//!   [`bus::ControllerParams::Random`] kind, give uniform random actions
+//!   seeded by the request's seed (see [`policy`]).
+//! * **States** ([`StateMsg`] on `pilco/<run>/state`) of the current episode
+//!   are answered with an [`ActionMsg`] carrying the same episode and step
+//!   and the request's `policy_version`. A state that arrives before its
+//!   episode's request is held (a few at most) and answered once the request
+//!   is in. States of other episodes are ignored.
+//!
+//! Rejected samples (undecodable, wrong dimension, NaN) are logged at error
+//! level with the key and reason by [`bus`], and the runner carries on.
+//!
+//! Depends on `bus` (wire contract) and `pilco` (sine squashing); no files.
+
+pub mod policy;
+
+use bus::zenoh::Session;
+use bus::{
+    declare_alive, fetch_latest, ActionMsg, BusError, Dims, EpisodeRequest, NodeName, Phase,
+    PolicyMsg, RunKeys, StateMsg, StatusMsg, TypedPublisher, TypedSubscriber, WireFormat,
+};
+use policy::{EpisodePolicy, PolicyError};
+use std::collections::VecDeque;
+use std::fmt;
+use std::time::{Duration, Instant};
+use thiserror::Error;
+
+pub use policy::random_action_seed;
+
+/// Most states held while waiting for their episode's request.
+pub const MAX_HELD_STATES: usize = 64;
+
+/// Errors that stop the runner.
+#[derive(Debug, Error)]
+#[non_exhaustive]
+pub enum RunnerError {
+    /// Talking to Zenoh failed.
+    #[error(transparent)]
+    Bus(#[from] BusError),
+}
+
+/// Settings of a [`Runner`].
+#[derive(Debug, Clone)]
+pub struct RunnerConfig {
+    /// Node name (liveliness and status keys).
+    pub node: NodeName,
+    /// Wire format of the published actions.
+    pub format: WireFormat,
+    /// Dimensions every message is checked against (unknown ones unchecked).
+    pub dims: Dims,
+    /// Delay before each answer (tests of real-time mode).
+    pub answer_delay: Option<Duration>,
+    /// How long a policy query waits for the learner's answer.
+    pub fetch_timeout: Duration,
+}
+
+impl RunnerConfig {
+    /// Bincode, no dimension checks, no delay, a 2 s fetch timeout.
+    pub fn new(node: NodeName) -> Self {
+        RunnerConfig {
+            node,
+            format: WireFormat::Bincode,
+            dims: Dims::ANY,
+            answer_delay: None,
+            fetch_timeout: Duration::from_secs(2),
+        }
+    }
+}
+
+/// Counters of a runner, for logs and tests.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RunnerStats {
+    /// Actions published.
+    pub actions: u64,
+    /// Episodes started.
+    pub episodes: u64,
+    /// Policy queries made.
+    pub fetches: u64,
+}
+
+struct Active {
+    request: EpisodeRequest,
+    /// `None` when no policy of the requested version could be obtained.
+    policy: Option<EpisodePolicy>,
+}
+
+/// A running policy runner; see the crate docs.
+pub struct Runner {
+    session: Session,
+    keys: RunKeys,
+    config: RunnerConfig,
+    current: Option<PolicyMsg>,
+    active: Option<Active>,
+    held: VecDeque<StateMsg>,
+    episodes: TypedSubscriber<EpisodeRequest>,
+    policies: TypedSubscriber<PolicyMsg>,
+    states: TypedSubscriber<StateMsg>,
+    actions: TypedPublisher<ActionMsg>,
+    status: TypedPublisher<StatusMsg>,
+    _alive: bus::zenoh::liveliness::LivelinessToken,
+    started: Instant,
+    stats: RunnerStats,
+}
+
+impl fmt::Debug for Runner {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Runner")
+            .field("run", &self.keys.run())
+            .field("config", &self.config)
+            .field("current_version", &self.current.as_ref().map(|p| p.version))
+            .field("stats", &self.stats)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Runner {
+    /// Declares subscribers and publishers, fetches the current policy (if
+    /// a learner answers within the fetch timeout) and then declares the
+    /// liveliness token, so "alive" means "ready to answer".
+    pub async fn start(
+        session: Session,
+        keys: RunKeys,
+        config: RunnerConfig,
+    ) -> Result<Self, RunnerError> {
+        let dims = config.dims;
+        let episodes = TypedSubscriber::declare(&session, keys.episode(), dims).await?;
+        let policies = TypedSubscriber::declare(&session, keys.policy(), dims).await?;
+        let states = TypedSubscriber::declare(&session, keys.state(), dims).await?;
+        let actions = TypedPublisher::declare(&session, keys.action(), config.format, dims).await?;
+        let status = TypedPublisher::declare(
+            &session,
+            keys.status(&config.node),
+            WireFormat::Bincode,
+            dims,
+        )
+        .await?;
+        let alive = declare_alive(&session, &keys, &config.node).await?;
+        let mut runner = Runner {
+            session,
+            keys,
+            config,
+            current: None,
+            active: None,
+            held: VecDeque::new(),
+            episodes,
+            policies,
+            states,
+            actions,
+            status,
+            _alive: alive,
+            started: Instant::now(),
+            stats: RunnerStats::default(),
+        };
+        runner.fetch().await?;
+        runner.report(Phase::Idle, None, "ready").await;
+        Ok(runner)
+    }
+
+    /// The counters.
+    pub fn stats(&self) -> RunnerStats {
+        self.stats
+    }
+
+    /// The newest policy version held.
+    pub fn policy_version(&self) -> Option<u64> {
+        self.current.as_ref().map(|p| p.version)
+    }
+
+    /// Serves until the session closes. Cancel-safe between messages.
+    pub async fn run(&mut self) -> Result<(), RunnerError> {
+        loop {
+            tokio::select! {
+                request = self.episodes.recv_valid() => match request {
+                    Some(request) => self.on_request(request).await?,
+                    None => return Ok(()),
+                },
+                policy = self.policies.recv_valid() => match policy {
+                    Some(policy) => self.on_policy(policy),
+                    None => return Ok(()),
+                },
+                state = self.states.recv_valid() => match state {
+                    Some(state) => self.on_state(state).await?,
+                    None => return Ok(()),
+                },
+            }
+        }
+    }
+
+    async fn fetch(&mut self) -> Result<(), RunnerError> {
+        self.stats.fetches += 1;
+        let fetched: Option<PolicyMsg> = fetch_latest(
+            &self.session,
+            self.keys.policy(),
+            &self.config.dims,
+            self.config.fetch_timeout,
+        )
+        .await?;
+        match fetched {
+            Some(policy) => self.on_policy(policy),
+            None => tracing::info!(key = %self.keys.policy(), "no policy queryable answered"),
+        }
+        Ok(())
+    }
+
+    fn on_policy(&mut self, policy: PolicyMsg) {
+        let newer = self
+            .current
+            .as_ref()
+            .is_none_or(|c| policy.version > c.version);
+        if newer {
+            tracing::info!(version = policy.version, "new policy");
+            self.current = Some(policy);
+        } else {
+            tracing::debug!(
+                version = policy.version,
+                "policy not newer than the one held"
+            );
+        }
+    }
+
+    fn policy_for(&self, request: &EpisodeRequest) -> Result<Option<EpisodePolicy>, PolicyError> {
+        match &self.current {
+            Some(p) if p.version == request.policy_version => {
+                EpisodePolicy::new(p, request.mode, request.seed).map(Some)
+            }
+            _ => Ok(None),
+        }
+    }
+
+    async fn on_request(&mut self, request: EpisodeRequest) -> Result<(), RunnerError> {
+        if let Some(active) = &self.active {
+            if active.request.episode == request.episode {
+                tracing::debug!(
+                    episode = request.episode,
+                    "repeated episode request ignored"
+                );
+                return Ok(());
+            }
+        }
+        if self.policy_version() != Some(request.policy_version) {
+            self.fetch().await?;
+        }
+        let policy = match self.policy_for(&request) {
+            Ok(Some(policy)) => Some(policy),
+            Ok(None) => {
+                tracing::error!(
+                    key = %self.keys.policy(),
+                    episode = request.episode,
+                    requested = request.policy_version,
+                    held = ?self.policy_version(),
+                    "no policy of the requested version; this episode is not answered"
+                );
+                None
+            }
+            Err(err) => {
+                tracing::error!(episode = request.episode, reason = %err, "policy unusable; this episode is not answered");
+                None
+            }
+        };
+        self.stats.episodes += 1;
+        tracing::info!(
+            episode = request.episode,
+            policy_version = request.policy_version,
+            mode = ?request.mode,
+            "episode"
+        );
+        let episode = request.episode;
+        self.active = Some(Active { request, policy });
+        self.report(Phase::Rollout, Some(episode), "").await;
+        let held: Vec<StateMsg> = std::mem::take(&mut self.held).into_iter().collect();
+        for state in held {
+            if state.episode == episode {
+                self.on_state(state).await?;
+            }
+        }
+        Ok(())
+    }
+
+    async fn on_state(&mut self, state: StateMsg) -> Result<(), RunnerError> {
+        let Some(active) = &self.active else {
+            self.hold(state);
+            return Ok(());
+        };
+        if state.episode != active.request.episode {
+            self.hold(state);
+            return Ok(());
+        }
+        let Some(policy) = &active.policy else {
+            return Ok(());
+        };
+        let u = match policy.action(state.step, &state.x) {
+            Ok(u) => u,
+            Err(err) => {
+                tracing::error!(key = %self.keys.state(), episode = state.episode, step = state.step,
+                    reason = %err, "cannot compute an action");
+                return Ok(());
+            }
+        };
+        let action = ActionMsg {
+            episode: state.episode,
+            step: state.step,
+            policy_version: active.request.policy_version,
+            u,
+        };
+        if let Some(delay) = self.config.answer_delay {
+            tokio::time::sleep(delay).await;
+        }
+        match self.actions.put(&action).await {
+            Ok(()) => self.stats.actions += 1,
+            // An action that fails validation (dimension) is this policy's
+            // fault, not the bus's: log it and keep serving.
+            Err(BusError::Invalid { key, source }) => {
+                tracing::error!(%key, reason = %source, "computed action is invalid; not sent");
+            }
+            Err(err) => return Err(err.into()),
+        }
+        Ok(())
+    }
+
+    /// Keeps a state whose episode has not been requested (yet).
+    fn hold(&mut self, state: StateMsg) {
+        let stale = self
+            .active
+            .as_ref()
+            .is_some_and(|a| state.episode < a.request.episode);
+        if stale {
+            tracing::debug!(
+                episode = state.episode,
+                step = state.step,
+                "state of a past episode ignored"
+            );
+            return;
+        }
+        if self.held.len() == MAX_HELD_STATES {
+            self.held.pop_front();
+        }
+        self.held.push_back(state);
+    }
+
+    async fn report(&self, phase: Phase, episode: Option<u64>, message: &str) {
+        let status = StatusMsg {
+            node: self.config.node.to_string(),
+            phase,
+            episode,
+            iteration: None,
+            predicted_j: None,
+            nlml: None,
+            elapsed_secs: self.started.elapsed().as_secs_f64(),
+            timings: Vec::new(),
+            message: message.to_owned(),
+        };
+        if let Err(err) = self.status.put(&status).await {
+            tracing::warn!(reason = %err, "status not published");
+        }
+    }
+}

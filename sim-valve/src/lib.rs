@@ -51,8 +51,10 @@
 //!
 //! # Dependencies
 //!
-//! Plain simulation: no I/O, no Zenoh, no async. The `bus` plant-node loop
-//! wraps a [`Valve`]; this crate knows nothing about it.
+//! The simulation itself ([`config`], [`dynamics`], [`valve`], [`cost`]) is
+//! plain: no I/O, no Zenoh, no async. [`plant`] adapts a [`Valve`] to
+//! `bus::Plant`, so the shared plant-node loop serves it over Zenoh; the
+//! `sim-valve` binary (`src/main.rs`) is that loop with a command line.
 //!
 //! ```
 //! use sim_valve::{Valve, ValveConfig};
@@ -69,12 +71,14 @@ pub mod config;
 pub mod cost;
 pub mod dynamics;
 pub mod error;
+pub mod plant;
 pub mod valve;
 
 pub use config::{CostConfig, SuccessConfig, ValveConfig, MAX_SUBSTEPS_PER_STEP};
 pub use cost::{cost, success, SuccessReport};
 pub use dynamics::{advance, ValveState};
 pub use error::{ConfigError, ValveError};
+pub use plant::{episode_seed, ValvePlant};
 pub use valve::{StepResult, Valve, ACTION_DIM, STATE_DIM};
 
 #[cfg(test)]

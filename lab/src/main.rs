@@ -1,0 +1,136 @@
+//! `lab`: the user's entry point.
+
+use anyhow::Result;
+use clap::{Args, Parser, Subcommand};
+use lab::{LabError, Overrides, RunOptions};
+use learner::MeanChoice;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+/// PILCO Lab: learn a controller from little data, with the pipeline's
+/// processes talking over Zenoh.
+#[derive(Debug, Parser)]
+#[command(name = "lab", version)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run an experiment: start a Zenoh router and the experiment's
+    /// processes (plant, policy-runner, learner), show progress, and write
+    /// the results to <out>/<name>-<timestamp>/ (config.toml, summary.json,
+    /// rollouts.json, policies.json, learning-curve.svg/.png, logs/).
+    ///
+    /// Example: lab run valve --seed 3 --mean zero
+    Run(RunArgs),
+}
+
+#[derive(Debug, Args)]
+struct RunArgs {
+    /// Experiment name (experiments/<name>.toml) or path to a TOML file.
+    experiment: String,
+    /// Override the experiment's master seed.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Override the GP prior mean.
+    #[arg(long, value_enum)]
+    mean: Option<MeanChoice>,
+    /// Directory the run directory is created in.
+    #[arg(long, value_name = "DIR", default_value = "runs")]
+    out: PathBuf,
+    /// Join an existing Zenoh network (e.g. tcp/HOST:7447) instead of
+    /// embedding a router; repeatable.
+    #[arg(long, value_name = "ENDPOINT")]
+    connect: Vec<String>,
+    /// Where the embedded router listens (default tcp/127.0.0.1:<free port>).
+    #[arg(long, value_name = "ENDPOINT", conflicts_with = "connect")]
+    listen: Option<String>,
+    /// Run namespace (default: the run directory's name and lab's pid).
+    #[arg(long)]
+    run: Option<String>,
+    /// Do not start this node (sim-valve, policy-runner, learner): it is
+    /// started elsewhere with the same --run; repeatable.
+    #[arg(long, value_name = "NODE")]
+    no_spawn: Vec<String>,
+    /// Directory of the plant, policy-runner and learner binaries
+    /// (default: next to lab).
+    #[arg(long, value_name = "DIR")]
+    bin_dir: Option<PathBuf>,
+    /// Seconds to wait for every node's liveliness token.
+    #[arg(long, value_name = "SECS", default_value_t = 60)]
+    alive_timeout_secs: u64,
+    /// Run the plant on the wall clock (late actions replaced by a fallback).
+    #[arg(long)]
+    realtime: bool,
+    /// Another node (e.g. a recorder) that must be alive before the first
+    /// episode; repeatable.
+    #[arg(long, value_name = "NODE")]
+    wait_for: Vec<String>,
+}
+
+fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_writer(std::io::stderr)
+        .init();
+}
+
+async fn run(args: RunArgs) -> Result<(), LabError> {
+    let opts = RunOptions {
+        experiment: args.experiment,
+        overrides: Overrides {
+            seed: args.seed,
+            mean: args.mean,
+        },
+        out: args.out,
+        run: args.run,
+        connect: args.connect,
+        listen: args.listen,
+        no_spawn: args.no_spawn,
+        bin_dir: args.bin_dir,
+        alive_timeout: Duration::from_secs(args.alive_timeout_secs),
+        realtime: args.realtime,
+        wait_for: args.wait_for,
+    };
+    let report = lab::run(opts).await?;
+    let s = &report.summary;
+    let success = match s.final_success {
+        Some(true) => "success",
+        Some(false) => "no success",
+        None => "success not scored",
+    };
+    println!(
+        "done in {:.1} s: final cost {:.3} ({success}), {} transitions; results in {}",
+        s.wall_secs,
+        s.final_cost.unwrap_or(f64::NAN),
+        s.total_transitions,
+        report.dir.display()
+    );
+    Ok(())
+}
+
+#[tokio::main]
+async fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_tracing();
+    let result = match cli.command {
+        Command::Run(args) => run(args).await,
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err @ LabError::Interrupted(_)) => {
+            eprintln!("lab: {err}");
+            ExitCode::from(130)
+        }
+        Err(err) => {
+            eprintln!("lab: error: {err}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,208 @@
+//! What a run leaves in its directory: `summary.json`, `rollouts.json`,
+//! `policies.json` and the learning curve as `learning-curve.svg` and `.png`.
+
+use bus::{EpisodeMode, PolicyMsg, RolloutMsg};
+use plotters::prelude::*;
+use serde::Serialize;
+use std::path::Path;
+use thiserror::Error;
+
+/// Writing results failed.
+#[derive(Debug, Error)]
+#[non_exhaustive]
+pub enum ResultsError {
+    /// A file could not be written.
+    #[error("writing {path}: {reason}")]
+    Write {
+        /// The file.
+        path: String,
+        /// Why.
+        reason: String,
+    },
+}
+
+fn write_err(path: &Path, reason: impl ToString) -> ResultsError {
+    ResultsError::Write {
+        path: path.display().to_string(),
+        reason: reason.to_string(),
+    }
+}
+
+/// Learning timings of the iteration before an episode, from the learner's status.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct LearnTimings {
+    /// GP training, seconds.
+    pub train_secs: Option<f64>,
+    /// Policy optimisation, seconds.
+    pub optimise_secs: Option<f64>,
+    /// Predicted `J` of the policy.
+    pub predicted_j: Option<f64>,
+    /// nlml of the model.
+    pub nlml: Option<f64>,
+    /// From the previous rollout to this episode's request, as `lab` saw it.
+    pub wall_secs: Option<f64>,
+}
+
+/// One episode in `summary.json`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EpisodeSummary {
+    /// Episode index.
+    pub index: u32,
+    /// Random or policy.
+    pub mode: EpisodeMode,
+    /// Policy version used.
+    pub policy_version: u64,
+    /// Episode number on the wire (differs from the index after a re-issue).
+    pub wire_episode: u64,
+    /// The real cost `Σ_t c(x_t)` the plant reported.
+    pub cost: f64,
+    /// The plant's success criterion.
+    pub success: Option<bool>,
+    /// The plant's success score (valve: mean |α − 90°| over the last states, deg).
+    pub success_score: Option<f64>,
+    /// Transitions in this episode.
+    pub transitions: usize,
+    /// Transitions so far, this episode included.
+    pub total_transitions: usize,
+    /// Steps whose action came late (real-time mode).
+    pub late_steps: u32,
+    /// From the request to the rollout, seconds.
+    pub rollout_secs: f64,
+    /// The learning iteration before it (policy episodes).
+    pub learn: Option<LearnTimings>,
+}
+
+/// `summary.json`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Summary {
+    /// Experiment name.
+    pub experiment: String,
+    /// Run namespace.
+    pub run: String,
+    /// Master seed.
+    pub seed: u64,
+    /// GP prior mean.
+    pub mean: String,
+    /// Whether the plant stepped in real time.
+    pub realtime: bool,
+    /// Start time (UTC, RFC 3339).
+    pub started: String,
+    /// Wall time of the whole run, seconds.
+    pub wall_secs: f64,
+    /// Every episode.
+    pub episodes: Vec<EpisodeSummary>,
+    /// Cost of the last episode.
+    pub final_cost: Option<f64>,
+    /// Success of the last episode.
+    pub final_success: Option<bool>,
+    /// All transitions.
+    pub total_transitions: usize,
+}
+
+fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), ResultsError> {
+    let text = serde_json::to_string_pretty(value).map_err(|e| write_err(path, e))?;
+    std::fs::write(path, text + "\n").map_err(|e| write_err(path, e))
+}
+
+/// Writes `summary.json`, `rollouts.json`, `policies.json` and the plots
+/// into `dir`.
+pub fn write_all(
+    dir: &Path,
+    summary: &Summary,
+    rollouts: &[RolloutMsg],
+    policies: &[PolicyMsg],
+) -> Result<(), ResultsError> {
+    write_json(&dir.join("summary.json"), summary)?;
+    write_json(&dir.join("rollouts.json"), &rollouts)?;
+    write_json(&dir.join("policies.json"), &policies)?;
+    let points: Vec<(u32, f64, bool)> = summary
+        .episodes
+        .iter()
+        .map(|e| (e.index, e.cost, e.mode == EpisodeMode::Random))
+        .collect();
+    let title = format!(
+        "{}: cost per episode ({} mean, seed {})",
+        summary.experiment, summary.mean, summary.seed
+    );
+    let max_cost = rollouts.first().map_or(1.0, |r| r.step_costs.len() as f64);
+    let svg = dir.join("learning-curve.svg");
+    plot(
+        SVGBackend::new(&svg, (800, 500)).into_drawing_area(),
+        &title,
+        &points,
+        max_cost,
+    )
+    .map_err(|e| write_err(&svg, e))?;
+    let png = dir.join("learning-curve.png");
+    plot(
+        BitMapBackend::new(&png, (800, 500)).into_drawing_area(),
+        &title,
+        &points,
+        max_cost,
+    )
+    .map_err(|e| write_err(&png, e))?;
+    Ok(())
+}
+
+/// The learning curve: real cost per episode, random episodes in grey.
+fn plot<DB: DrawingBackend>(
+    root: DrawingArea<DB, plotters::coord::Shift>,
+    title: &str,
+    points: &[(u32, f64, bool)],
+    max_cost: f64,
+) -> Result<(), String>
+where
+    DB::ErrorType: 'static,
+{
+    let err = |e: &dyn std::fmt::Display| e.to_string();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let last = points.last().map_or(1, |p| p.0).max(1);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(15)
+        .x_label_area_size(45)
+        .y_label_area_size(60)
+        .build_cartesian_2d(-0.5f64..f64::from(last) + 0.5, 0.0f64..max_cost)
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc("episode")
+        .y_desc("cost  Σₜ c(xₜ)")
+        .x_labels((last as usize + 2).min(20))
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .draw()
+        .map_err(|e| err(&e))?;
+    chart
+        .draw_series(LineSeries::new(
+            points.iter().map(|&(i, c, _)| (f64::from(i), c)),
+            BLUE.stroke_width(2),
+        ))
+        .map_err(|e| err(&e))?
+        .label("real cost")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE.stroke_width(2)));
+    chart
+        .draw_series(
+            points
+                .iter()
+                .filter(|p| !p.2)
+                .map(|&(i, c, _)| Circle::new((f64::from(i), c), 5, BLUE.filled())),
+        )
+        .map_err(|e| err(&e))?;
+    chart
+        .draw_series(
+            points.iter().filter(|p| p.2).map(|&(i, c, _)| {
+                Circle::new((f64::from(i), c), 5, RGBColor(150, 150, 150).filled())
+            }),
+        )
+        .map_err(|e| err(&e))?
+        .label("random episode")
+        .legend(|(x, y)| Circle::new((x + 10, y), 5, RGBColor(150, 150, 150).filled()));
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(|e| err(&e))?;
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
+}

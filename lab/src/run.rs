@@ -1,0 +1,647 @@
+//! `lab run`: one experiment, start to finish.
+//!
+//! 1. Resolve the experiment ([`crate::resolve`]) and create
+//!    `<out>/<name>-<UTC timestamp>/` with `config.toml` (the resolved
+//!    experiment), `plant.toml` and `logs/`.
+//! 2. Open the bus: an embedded Zenoh router listening on loopback (a free
+//!    port, or `--listen`), or a client of an existing network (`--connect`).
+//! 3. Subscribe to the run's episode requests, rollouts, policies and
+//!    statuses, declare `alive/lab`, and spawn the plant, the runner and the
+//!    learner (binaries next to `lab`'s own) as clients of that network,
+//!    each in its own process group with stderr to `logs/<node>.log`.
+//! 4. Wait for their liveliness tokens; then follow the run, showing
+//!    progress, until the learner exits 0. A child that exits early fails
+//!    the run with its exit status and last log lines; so does Ctrl-C.
+//! 5. Stop the children (runner, plant, then anything left), close the
+//!    session, and write `summary.json`, `rollouts.json`, `policies.json`
+//!    and the learning curve.
+
+use crate::children::{describe, ChildSpec, Children, SpawnError};
+use crate::resolve::{find_experiment, resolve, Overrides, ResolveError, Resolved};
+use crate::results::{self, EpisodeSummary, LearnTimings, ResultsError, Summary};
+use bus::{
+    declare_alive, open_session, wait_for_alive, BusError, Dims, EpisodeRequest, NodeName, Phase,
+    PolicyMsg, RolloutMsg, RunKeys, StatusMsg, TypedSubscriber, ZenohArgs, ZenohMode,
+};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::collections::BTreeMap;
+use std::ffi::OsString;
+use std::net::TcpListener;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+use thiserror::Error;
+
+/// Node names of the processes `lab` starts.
+pub const RUNNER: &str = "policy-runner";
+/// The learner's node name.
+pub const LEARNER: &str = "learner";
+/// `lab`'s own node name.
+pub const LAB: &str = "lab";
+
+/// Why a run failed.
+#[derive(Debug, Error)]
+#[non_exhaustive]
+pub enum LabError {
+    /// The experiment could not be resolved.
+    #[error(transparent)]
+    Resolve(#[from] ResolveError),
+    /// A file or directory could not be written.
+    #[error("{context}: {source}")]
+    Io {
+        /// What was being done.
+        context: String,
+        /// The OS error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// Zenoh failed.
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    /// A child could not be started.
+    #[error(transparent)]
+    Spawn(#[from] SpawnError),
+    /// A child ended before the run was done.
+    #[error("{name} exited early ({status}); its last log lines:\n{tail}")]
+    ChildFailed {
+        /// Node name.
+        name: String,
+        /// Exit status.
+        status: String,
+        /// Last stderr lines.
+        tail: String,
+    },
+    /// The nodes did not all come alive.
+    #[error("nodes not alive after {waited:?}: {missing}; see the logs in {logs}")]
+    NotAlive {
+        /// The missing nodes.
+        missing: String,
+        /// How long was waited.
+        waited: Duration,
+        /// The log directory.
+        logs: String,
+    },
+    /// Some rollouts never arrived.
+    #[error("the learner finished but only {got} of {expected} rollouts arrived")]
+    Incomplete {
+        /// Rollouts received.
+        got: usize,
+        /// Rollouts expected.
+        expected: usize,
+    },
+    /// Stopped by Ctrl-C or SIGTERM.
+    #[error("interrupted; partial results in {0}")]
+    Interrupted(String),
+    /// The results could not be written.
+    #[error(transparent)]
+    Results(#[from] ResultsError),
+}
+
+fn io(context: impl Into<String>) -> impl FnOnce(std::io::Error) -> LabError {
+    let context = context.into();
+    move |source| LabError::Io { context, source }
+}
+
+/// Options of `lab run`.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// Experiment name (`experiments/<name>.toml`) or path.
+    pub experiment: String,
+    /// Seed and mean overrides.
+    pub overrides: Overrides,
+    /// Parent directory of the run directory.
+    pub out: PathBuf,
+    /// Run namespace (default: the run directory's name and `lab`'s pid).
+    pub run: Option<String>,
+    /// Join an existing Zenoh network instead of embedding a router.
+    pub connect: Vec<String>,
+    /// Where the embedded router listens (default tcp/127.0.0.1:<free port>).
+    pub listen: Option<String>,
+    /// Nodes not to start (they are started elsewhere with the same `--run`).
+    pub no_spawn: Vec<String>,
+    /// Where the binaries are (default: next to `lab`).
+    pub bin_dir: Option<PathBuf>,
+    /// How long to wait for every node's liveliness token.
+    pub alive_timeout: Duration,
+    /// Run the plant in real-time mode.
+    pub realtime: bool,
+    /// Further nodes (e.g. a recorder) that must be alive before the first
+    /// episode; `lab` and the learner wait for them.
+    pub wait_for: Vec<String>,
+}
+
+/// A finished run.
+#[derive(Debug, Clone)]
+pub struct RunReport {
+    /// The run directory.
+    pub dir: PathBuf,
+    /// What `summary.json` holds.
+    pub summary: Summary,
+}
+
+fn free_loopback_port() -> Result<u16, LabError> {
+    let listener = TcpListener::bind("127.0.0.1:0").map_err(io("finding a free loopback port"))?;
+    let port = listener
+        .local_addr()
+        .map_err(io("finding a free loopback port"))?
+        .port();
+    Ok(port)
+}
+
+fn create_run_dir(out: &Path, base: &str) -> Result<PathBuf, LabError> {
+    std::fs::create_dir_all(out).map_err(io(format!("creating {}", out.display())))?;
+    for n in 1.. {
+        let name = if n == 1 {
+            base.to_owned()
+        } else {
+            format!("{base}-{n}")
+        };
+        let dir = out.join(name);
+        match std::fs::create_dir(&dir) {
+            Ok(()) => return Ok(dir),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+            Err(e) => return Err(io(format!("creating {}", dir.display()))(e)),
+        }
+    }
+    unreachable!("the loop only ends by returning")
+}
+
+fn bin_dir(opts: &RunOptions) -> Result<PathBuf, LabError> {
+    if let Some(dir) = &opts.bin_dir {
+        return Ok(dir.clone());
+    }
+    let exe = std::env::current_exe().map_err(io("locating the lab binary"))?;
+    Ok(exe
+        .parent()
+        .map_or_else(|| PathBuf::from("."), Path::to_path_buf))
+}
+
+/// Everything `lab` learns about the run from the bus.
+#[derive(Debug, Default)]
+struct Monitor {
+    /// The latest request: (wire episode, policy version, mode, when).
+    request: Option<(EpisodeRequest, Instant)>,
+    last_rollout_at: Option<Instant>,
+    rollouts: Vec<RolloutMsg>,
+    episodes: Vec<EpisodeSummary>,
+    policies: Vec<PolicyMsg>,
+    learn: BTreeMap<u32, LearnTimings>,
+    learn_wall: BTreeMap<u32, f64>,
+    learner_done: bool,
+    last_status: Option<StatusMsg>,
+}
+
+impl Monitor {
+    fn next_index(&self) -> u32 {
+        u32::try_from(self.rollouts.len()).unwrap_or(u32::MAX)
+    }
+
+    fn on_request(&mut self, request: EpisodeRequest) {
+        let index = self.next_index();
+        if let Some(at) = self.last_rollout_at {
+            self.learn_wall
+                .entry(index)
+                .or_insert(at.elapsed().as_secs_f64());
+        }
+        self.request = Some((request, Instant::now()));
+    }
+
+    /// Accepts the rollout of the latest request; returns its summary.
+    fn on_rollout(&mut self, rollout: RolloutMsg, resolved: &Resolved) -> Option<&EpisodeSummary> {
+        let Some((request, at)) = &self.request else {
+            tracing::warn!(
+                episode = rollout.episode,
+                "rollout before any request ignored"
+            );
+            return None;
+        };
+        if rollout.episode != request.episode || rollout.policy_version != request.policy_version {
+            tracing::warn!(
+                episode = rollout.episode,
+                expected = request.episode,
+                "rollout of a superseded request ignored"
+            );
+            return None;
+        }
+        let index = self.next_index();
+        let transitions = rollout.actions_applied.len();
+        let total = self.episodes.last().map_or(0, |e| e.total_transitions) + transitions;
+        let success = resolved.plant.success(&rollout.states);
+        let mut learn = self.learn.get(&index).cloned();
+        if let Some(wall) = self.learn_wall.get(&index) {
+            learn.get_or_insert_with(LearnTimings::default).wall_secs = Some(*wall);
+        }
+        if request.mode == bus::EpisodeMode::Random {
+            learn = None;
+        }
+        self.episodes.push(EpisodeSummary {
+            index,
+            mode: request.mode,
+            policy_version: request.policy_version,
+            wire_episode: rollout.episode,
+            cost: rollout.cost,
+            success: success.map(|s| s.0),
+            success_score: success.map(|s| s.1),
+            transitions,
+            total_transitions: total,
+            late_steps: rollout.late_steps,
+            rollout_secs: at.elapsed().as_secs_f64(),
+            learn,
+        });
+        self.rollouts.push(rollout);
+        self.last_rollout_at = Some(Instant::now());
+        self.episodes.last()
+    }
+
+    fn on_status(&mut self, status: StatusMsg) {
+        if status.node == LEARNER {
+            if status.phase == Phase::Done {
+                self.learner_done = true;
+            }
+            if let (Some(episode), false) = (status.episode, status.timings.is_empty()) {
+                let index = u32::try_from(episode).unwrap_or(u32::MAX);
+                let t = self.learn.entry(index).or_default();
+                for timing in &status.timings {
+                    match timing.label.as_str() {
+                        "train" => t.train_secs = Some(timing.secs),
+                        "optimise" => t.optimise_secs = Some(timing.secs),
+                        _ => {}
+                    }
+                }
+                t.predicted_j = status.predicted_j;
+                t.nlml = status.nlml;
+            }
+        }
+        self.last_status = Some(status);
+    }
+
+    fn progress_message(&self) -> String {
+        let mut parts = Vec::new();
+        if let Some(s) = &self.last_status {
+            if s.node == LEARNER {
+                let phase = format!("{:?}", s.phase).to_lowercase();
+                parts.push(phase);
+                if s.phase == Phase::Optimising {
+                    if let Some(it) = s.iteration {
+                        parts.push(format!("eval {it}"));
+                    }
+                    if let Some(j) = s.predicted_j {
+                        parts.push(format!("J {j:.3}"));
+                    }
+                }
+            }
+        }
+        if let Some(e) = self.episodes.last() {
+            parts.push(format!("last cost {:.3}", e.cost));
+        }
+        parts.join(" · ")
+    }
+}
+
+struct Bus {
+    episodes: TypedSubscriber<EpisodeRequest>,
+    rollouts: TypedSubscriber<RolloutMsg>,
+    policies: TypedSubscriber<PolicyMsg>,
+    statuses: TypedSubscriber<StatusMsg>,
+}
+
+fn episode_line(e: &EpisodeSummary) -> String {
+    let success = match e.success {
+        Some(true) => "success",
+        Some(false) => "no success",
+        None => "",
+    };
+    let score = e
+        .success_score
+        .map(|s| format!(" (final error {s:.2})"))
+        .unwrap_or_default();
+    let mode = match e.mode {
+        bus::EpisodeMode::Random => "random",
+        bus::EpisodeMode::Policy => "policy",
+    };
+    format!(
+        "episode {} ({mode}, policy v{}): cost {:.3}, {success}{score}, {} transitions",
+        e.index, e.policy_version, e.cost, e.total_transitions
+    )
+}
+
+async fn shutdown_signal() {
+    let term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate());
+    match term {
+        Ok(mut term) => {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+        }
+        Err(_) => {
+            let _ = tokio::signal::ctrl_c().await;
+        }
+    }
+}
+
+/// Runs an experiment; see the module docs.
+pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
+    let path = find_experiment(&opts.experiment)?;
+    let resolved = resolve(&path, &opts.overrides)?;
+    let exp = resolved.experiment.clone();
+    let started = chrono::Utc::now();
+    let base = format!("{}-{}", exp.name, started.format("%Y%m%d-%H%M%S"));
+    let dir = create_run_dir(&opts.out, &base)?;
+    let logs = dir.join("logs");
+    std::fs::create_dir_all(&logs).map_err(io(format!("creating {}", logs.display())))?;
+    let config_path = dir.join("config.toml");
+    std::fs::write(
+        &config_path,
+        exp.to_toml_string().map_err(ResolveError::from)?,
+    )
+    .map_err(io(format!("writing {}", config_path.display())))?;
+    let plant_path = dir.join("plant.toml");
+    std::fs::write(&plant_path, resolved.plant.to_toml_string()?)
+        .map_err(io(format!("writing {}", plant_path.display())))?;
+    let dir_name = dir
+        .file_name()
+        .map_or_else(|| base.clone(), |n| n.to_string_lossy().into_owned());
+    let run_name = opts
+        .run
+        .clone()
+        .unwrap_or_else(|| format!("{dir_name}-{}", std::process::id()));
+    let keys = RunKeys::for_run(&run_name).map_err(BusError::from)?;
+
+    // The bus: an embedded router, or a client of an existing network.
+    let mut zargs = ZenohArgs::new(keys.run().clone());
+    let child_connect = if opts.connect.is_empty() {
+        let listen = match &opts.listen {
+            Some(l) => l.clone(),
+            None => format!("tcp/127.0.0.1:{}", free_loopback_port()?),
+        };
+        zargs.mode = ZenohMode::Router;
+        zargs.listen = vec![listen.clone()];
+        vec![listen]
+    } else {
+        zargs.mode = ZenohMode::Client;
+        zargs.connect = opts.connect.clone();
+        opts.connect.clone()
+    };
+    let session = open_session(&zargs).await?;
+    let dims = Dims::new(exp.state_dim(), exp.action_dim());
+    let bus = Bus {
+        episodes: TypedSubscriber::declare(&session, keys.episode(), dims).await?,
+        rollouts: TypedSubscriber::declare(&session, keys.rollout(), dims).await?,
+        policies: TypedSubscriber::declare(&session, keys.policy(), dims).await?,
+        statuses: TypedSubscriber::declare(&session, keys.status_all(), dims).await?,
+    };
+    let lab_node = NodeName::new(LAB).map_err(BusError::from)?;
+    let alive = declare_alive(&session, &keys, &lab_node).await?;
+
+    let result = follow(
+        &opts,
+        &resolved,
+        &dir,
+        &keys,
+        &session,
+        &bus,
+        &child_connect,
+        &config_path,
+        &plant_path,
+        started,
+    )
+    .await;
+    drop(alive);
+    drop(bus);
+    if let Err(e) = session.close().await {
+        tracing::warn!(reason = %e, "closing the Zenoh session");
+    }
+    result
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn follow(
+    opts: &RunOptions,
+    resolved: &Resolved,
+    dir: &Path,
+    keys: &RunKeys,
+    session: &bus::zenoh::Session,
+    bus: &Bus,
+    connect: &[String],
+    config_path: &Path,
+    plant_path: &Path,
+    started: chrono::DateTime<chrono::Utc>,
+) -> Result<RunReport, LabError> {
+    let exp = &resolved.experiment;
+    let t0 = Instant::now();
+    let bins = bin_dir(opts)?;
+    let plant_node = resolved.plant.node();
+    let common = |name: &str| -> Vec<OsString> {
+        let mut args: Vec<OsString> = vec![
+            "--run".into(),
+            keys.run().as_str().into(),
+            "--mode".into(),
+            "client".into(),
+        ];
+        for c in connect {
+            args.push("--connect".into());
+            args.push(c.into());
+        }
+        args.push("--node".into());
+        args.push(name.into());
+        args
+    };
+    let mut plant_args = common(plant_node);
+    plant_args.extend(["--config".into(), plant_path.as_os_str().to_owned()]);
+    if opts.realtime {
+        plant_args.push("--realtime".into());
+    }
+    let mut runner_args = common(RUNNER);
+    runner_args.extend([
+        "--state-dim".into(),
+        exp.state_dim().to_string().into(),
+        "--action-dim".into(),
+        exp.action_dim().to_string().into(),
+    ]);
+    let mut learner_args = common(LEARNER);
+    learner_args.extend([
+        "--experiment".into(),
+        config_path.as_os_str().to_owned(),
+        "--plant-node".into(),
+        plant_node.into(),
+        "--runner-node".into(),
+        RUNNER.into(),
+        "--wait-for".into(),
+        LAB.into(),
+    ]);
+    for node in &opts.wait_for {
+        learner_args.extend(["--wait-for".into(), node.into()]);
+    }
+    let env: Vec<(String, String)> = match std::env::var("RUST_LOG") {
+        Ok(_) => Vec::new(),
+        Err(_) => vec![("RUST_LOG".into(), "info,zenoh=warn".into())],
+    };
+    let specs = [
+        (plant_node, resolved.plant.binary(), plant_args),
+        (RUNNER, "policy-runner", runner_args),
+        (LEARNER, "learner", learner_args),
+    ];
+    let mut children = Children::new();
+    let mut nodes = Vec::new();
+    for (node, binary, args) in specs {
+        nodes.push(NodeName::new(node).map_err(BusError::from)?);
+        if opts.no_spawn.iter().any(|n| n == node) {
+            continue;
+        }
+        children
+            .spawn(ChildSpec {
+                name: node.to_owned(),
+                program: bins.join(binary),
+                args,
+                env: env.clone(),
+                log: dir.join("logs").join(format!("{node}.log")),
+            })
+            .await?;
+    }
+    for node in &opts.wait_for {
+        nodes.push(NodeName::new(node).map_err(BusError::from)?);
+    }
+    let learner_spawned = children.is_running(LEARNER);
+
+    let failed = |children: &Children, name: &str, status| LabError::ChildFailed {
+        name: name.to_owned(),
+        status: describe(status),
+        tail: children.tail(name).join("\n"),
+    };
+
+    // Every node alive, or a clear error.
+    let alive = tokio::select! {
+        r = wait_for_alive(session, keys, &nodes, opts.alive_timeout) => r.map_err(|e| match e {
+            BusError::NotAlive { missing, waited } => LabError::NotAlive {
+                missing: missing.join(", "),
+                waited,
+                logs: dir.join("logs").display().to_string(),
+            },
+            other => other.into(),
+        }),
+        exit = children.next_exit() => match exit {
+            Some(exit) => Err(failed(&children, &exit.name, exit.status)),
+            None => Ok(()),
+        },
+        () = shutdown_signal() => Err(LabError::Interrupted(dir.display().to_string())),
+    };
+    if let Err(err) = alive {
+        children
+            .shutdown(&[RUNNER, plant_node, LEARNER], Duration::from_secs(5))
+            .await;
+        return Err(err);
+    }
+
+    let total = exp.total_episodes() as u64;
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} [{elapsed_precise}] episode {pos}/{len} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.enable_steady_tick(Duration::from_millis(200));
+    let say = |bar: &ProgressBar, line: String| {
+        if bar.is_hidden() {
+            println!("{line}");
+        } else {
+            bar.println(line);
+        }
+    };
+    say(
+        &bar,
+        format!(
+            "run {} in {} ({} random + {} learned episodes, {} mean, seed {})",
+            keys.run(),
+            dir.display(),
+            exp.protocol.random_episodes,
+            exp.protocol.learn_episodes,
+            exp.model.mean,
+            exp.seed
+        ),
+    );
+
+    let mut monitor = Monitor::default();
+    let outcome: Result<(), LabError> = loop {
+        let done_without_learner =
+            !learner_spawned && monitor.learner_done && monitor.rollouts.len() as u64 >= total;
+        if done_without_learner {
+            break Ok(());
+        }
+        tokio::select! {
+            exit = children.next_exit() => match exit {
+                Some(exit) if exit.name == LEARNER && exit.status.is_some_and(|s| s.success()) => break Ok(()),
+                Some(exit) => break Err(failed(&children, &exit.name, exit.status)),
+                None => {
+                    // Nothing of ours is running; only an external learner can finish.
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                }
+            },
+            request = bus.episodes.recv_valid() => if let Some(r) = request { monitor.on_request(r) },
+            rollout = bus.rollouts.recv_valid() => if let Some(r) = rollout {
+                if let Some(e) = monitor.on_rollout(r, resolved) {
+                    let line = episode_line(e);
+                    bar.set_position(monitor.rollouts.len() as u64);
+                    say(&bar, line);
+                }
+            },
+            policy = bus.policies.recv_valid() => if let Some(p) = policy {
+                if monitor.policies.last().is_none_or(|l| p.version > l.version) {
+                    monitor.policies.push(p);
+                }
+            },
+            status = bus.statuses.recv_valid() => if let Some(s) = status {
+                monitor.on_status(s);
+                bar.set_message(monitor.progress_message());
+            },
+            () = shutdown_signal() => break Err(LabError::Interrupted(dir.display().to_string())),
+        }
+    };
+    // The learner has what it needs once it exits; the last rollout may
+    // still be on its way to us.
+    if outcome.is_ok() {
+        let deadline = tokio::time::Instant::now() + Duration::from_secs(5);
+        while (monitor.rollouts.len() as u64) < total {
+            match tokio::time::timeout_at(deadline, bus.rollouts.recv_valid()).await {
+                Ok(Some(r)) => {
+                    if let Some(e) = monitor.on_rollout(r, resolved) {
+                        let line = episode_line(e);
+                        say(&bar, line);
+                    }
+                }
+                Ok(None) | Err(_) => break,
+            }
+        }
+    }
+    bar.finish_and_clear();
+    let ended = children
+        .shutdown(&[RUNNER, plant_node, LEARNER], Duration::from_secs(5))
+        .await;
+    for exit in ended {
+        tracing::debug!(name = %exit.name, status = %describe(exit.status), "stopped");
+    }
+
+    let summary = Summary {
+        experiment: exp.name.clone(),
+        run: keys.run().to_string(),
+        seed: exp.seed,
+        mean: exp.model.mean.to_string(),
+        realtime: opts.realtime,
+        started: started.to_rfc3339(),
+        wall_secs: t0.elapsed().as_secs_f64(),
+        final_cost: monitor.episodes.last().map(|e| e.cost),
+        final_success: monitor.episodes.last().and_then(|e| e.success),
+        total_transitions: monitor.episodes.last().map_or(0, |e| e.total_transitions),
+        episodes: monitor.episodes.clone(),
+    };
+    results::write_all(dir, &summary, &monitor.rollouts, &monitor.policies)?;
+    outcome?;
+    if (monitor.rollouts.len() as u64) < total {
+        return Err(LabError::Incomplete {
+            got: monitor.rollouts.len(),
+            expected: total as usize,
+        });
+    }
+    Ok(RunReport {
+        dir: dir.to_owned(),
+        summary,
+    })
+}

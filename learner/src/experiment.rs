@@ -1,0 +1,540 @@
+//! Experiment definitions: the TOML files under `experiments/`.
+//!
+//! ```toml
+//! name = "valve"
+//! seed = 1
+//!
+//! [plant]                 # which plant binary, and its own settings (opaque here)
+//! kind = "valve"
+//!
+//! [protocol]
+//! random_episodes = 1
+//! learn_episodes = 4
+//! horizon = 15
+//!
+//! [task]
+//! action_max = [20.0]     # actions in [-20, 20]
+//! start_mean = [10.0, 0.0]
+//! start_std = [0.2, 1.0]
+//!
+//! [cost]                  # 1 - exp(-(x - target)ᵀ diag(weights) (x - target) / 2)
+//! target = [90.0, 0.0]
+//! weights = [0.01, 0.0]
+//!
+//! [model]
+//! mean = "linear"         # linear | zero | identity
+//!
+//! [policy]
+//! controller = "rbf"      # rbf | linear
+//! centres = 10
+//! ```
+//!
+//! Unknown fields are errors everywhere except in `[plant]`, which belongs
+//! to the plant binary (`lab` checks it). [`Experiment::validate`] checks
+//! every value once and names the offending field.
+
+use bus::RunName;
+use pilco::gp::MeanKind;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use thiserror::Error;
+
+/// Why an experiment file was refused.
+#[derive(Debug, Error)]
+#[non_exhaustive]
+pub enum ExperimentError {
+    /// The file could not be read.
+    #[error("reading experiment {path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The I/O error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The TOML does not parse or does not fit the schema (the message names
+    /// the line and the field).
+    #[error("parsing experiment {path}: {message}")]
+    Parse {
+        /// The file (or `<string>`).
+        path: String,
+        /// The parser's message.
+        message: String,
+    },
+    /// A value is out of range or inconsistent with another.
+    #[error("experiment field `{field}`: {reason}")]
+    Invalid {
+        /// Dotted field path, e.g. `cost.weights` or `protocol.horizon`.
+        field: String,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+fn invalid(field: impl Into<String>, reason: impl Into<String>) -> ExperimentError {
+    ExperimentError::Invalid {
+        field: field.into(),
+        reason: reason.into(),
+    }
+}
+
+/// A whole experiment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Experiment {
+    /// Experiment name: the run directory and namespace start with it.
+    pub name: String,
+    /// Master seed; every other seed derives from it ([`derive_seed`]).
+    pub seed: u64,
+    /// The plant and its settings.
+    pub plant: PlantSection,
+    /// Episodes and horizon.
+    pub protocol: Protocol,
+    /// Action bounds and start state distribution.
+    pub task: Task,
+    /// The saturating cost.
+    pub cost: CostSpec,
+    /// The dynamics model.
+    #[serde(default)]
+    pub model: ModelSpec,
+    /// The policy and its optimisation.
+    #[serde(default)]
+    pub policy: PolicySpec,
+}
+
+/// `[plant]`: which plant binary runs, and a table of its own settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlantSection {
+    /// Plant kind, e.g. `valve` (the `sim-valve` binary).
+    pub kind: String,
+    /// Everything else: the plant's own settings, checked by whoever starts it.
+    #[serde(flatten)]
+    pub settings: toml::Table,
+}
+
+/// `[protocol]`: `random_episodes` random episodes, then `learn_episodes`
+/// times {train, optimise, run}, every episode `horizon` steps long.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Protocol {
+    /// Episodes with uniformly random actions (at least 1).
+    pub random_episodes: u32,
+    /// Learning iterations, each ending with one episode of the new policy.
+    pub learn_episodes: u32,
+    /// Steps per episode `H` (the rollout has `H + 1` states).
+    pub horizon: u32,
+}
+
+/// `[task]`: action bounds and the start state distribution.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Task {
+    /// Actions lie in `[-action_max, action_max]`, one positive bound per
+    /// action dimension (the sine squashing is symmetric).
+    pub action_max: Vec<f64>,
+    /// Mean of the start state, one entry per state dimension.
+    pub start_mean: Vec<f64>,
+    /// Standard deviations of the (diagonal) start state distribution the
+    /// policy is optimised for.
+    pub start_std: Vec<f64>,
+}
+
+/// `[cost]`: `c(x) = 1 - exp(-½ (x - target)ᵀ diag(weights) (x - target))`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CostSpec {
+    /// Goal state.
+    pub target: Vec<f64>,
+    /// Diagonal of `W`, non-negative (`1/σ_c²` per costed dimension, 0 elsewhere).
+    pub weights: Vec<f64>,
+}
+
+/// The prior mean of the dynamics GP.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum MeanChoice {
+    /// `m(x̃) = A x̃ + b`, learned with the kernel (the paper's proposal).
+    Linear,
+    /// `m = 0` (PILCO without prior knowledge).
+    Zero,
+    /// `m(x̃) = x` (PILCO's difference targets).
+    Identity,
+}
+
+impl MeanChoice {
+    /// The pilco mean family.
+    pub fn kind(self) -> MeanKind {
+        match self {
+            MeanChoice::Linear => MeanKind::Linear,
+            MeanChoice::Zero => MeanKind::Zero,
+            MeanChoice::Identity => MeanKind::Identity,
+        }
+    }
+}
+
+impl std::fmt::Display for MeanChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            MeanChoice::Linear => "linear",
+            MeanChoice::Zero => "zero",
+            MeanChoice::Identity => "identity",
+        })
+    }
+}
+
+/// `[model]`: the GP dynamics model and its training.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelSpec {
+    /// Prior mean. Default linear.
+    pub mean: MeanChoice,
+    /// Extra random starts of the hyperparameter optimisation. Default 0.
+    pub train_restarts: usize,
+    /// Line searches per start. Default 300 (PILCO).
+    pub train_line_searches: usize,
+}
+
+impl Default for ModelSpec {
+    fn default() -> Self {
+        Self {
+            mean: MeanChoice::Linear,
+            train_restarts: 0,
+            train_line_searches: 300,
+        }
+    }
+}
+
+/// Controller family.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ControllerChoice {
+    /// RBF network (PILCO's `congp`), squashed.
+    Rbf,
+    /// Linear controller, squashed.
+    Linear,
+}
+
+/// `[policy]`: the controller and its optimisation on the model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PolicySpec {
+    /// Controller family. Default rbf.
+    pub controller: ControllerChoice,
+    /// RBF support points. Default 10.
+    pub centres: usize,
+    /// Initial RBF length scales per state dimension; default: the standard
+    /// deviation of each state dimension in the data.
+    pub init_lengthscales: Option<Vec<f64>>,
+    /// Standard deviation of the initial RBF pseudo targets (PILCO: 0.1),
+    /// in units of the unsquashed action.
+    pub init_target_std: f64,
+    /// Line searches of one optimisation run. Default 150.
+    pub max_line_searches: usize,
+    /// Evaluations of `J` and `∇J` of one run. Default 1500.
+    pub max_evals: usize,
+    /// Extra optimisation runs from fresh random controllers; the lowest
+    /// predicted `J` wins. Default 0 (PILCO warm-starts from the previous policy).
+    pub restarts: usize,
+}
+
+impl Default for PolicySpec {
+    fn default() -> Self {
+        Self {
+            controller: ControllerChoice::Rbf,
+            centres: 10,
+            init_lengthscales: None,
+            init_target_std: 0.1,
+            max_line_searches: 150,
+            max_evals: 1500,
+            restarts: 0,
+        }
+    }
+}
+
+impl Experiment {
+    /// Parses and validates TOML text; `origin` names it in errors.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ExperimentError> {
+        let exp: Experiment = toml::from_str(text).map_err(|e| ExperimentError::Parse {
+            path: origin.to_owned(),
+            message: e.to_string(),
+        })?;
+        exp.validate()?;
+        Ok(exp)
+    }
+
+    /// Reads, parses and validates a file.
+    pub fn load(path: &Path) -> Result<Self, ExperimentError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ExperimentError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// The TOML text of the experiment (what `lab` writes as `config.toml`).
+    pub fn to_toml_string(&self) -> Result<String, ExperimentError> {
+        toml::to_string_pretty(self).map_err(|e| ExperimentError::Parse {
+            path: "<serialise>".into(),
+            message: e.to_string(),
+        })
+    }
+
+    /// State dimension (`task.start_mean`).
+    pub fn state_dim(&self) -> usize {
+        self.task.start_mean.len()
+    }
+
+    /// Action dimension (`task.action_max`).
+    pub fn action_dim(&self) -> usize {
+        self.task.action_max.len()
+    }
+
+    /// Total number of episodes.
+    pub fn total_episodes(&self) -> u32 {
+        self.protocol.random_episodes + self.protocol.learn_episodes
+    }
+
+    /// Checks every value; the error names the first bad field.
+    pub fn validate(&self) -> Result<(), ExperimentError> {
+        RunName::new(&self.name).map_err(|e| invalid("name", e.to_string()))?;
+        if self.plant.kind.trim().is_empty() {
+            return Err(invalid("plant.kind", "is empty"));
+        }
+        let p = &self.protocol;
+        if p.random_episodes == 0 {
+            return Err(invalid(
+                "protocol.random_episodes",
+                "must be at least 1: the first model is trained on random data",
+            ));
+        }
+        if p.horizon == 0 || p.horizon > bus::messages::MAX_HORIZON {
+            return Err(invalid(
+                "protocol.horizon",
+                format!("{} is not in 1..={}", p.horizon, bus::messages::MAX_HORIZON),
+            ));
+        }
+        if u64::from(p.random_episodes) * u64::from(p.horizon) < 2 {
+            return Err(invalid(
+                "protocol.horizon",
+                "the random episodes must give at least 2 transitions to train on",
+            ));
+        }
+        let d = self.state_dim();
+        let f = self.action_dim();
+        check_vec("task.start_mean", &self.task.start_mean, None)?;
+        check_vec("task.action_max", &self.task.action_max, None)?;
+        if let Some(i) = self.task.action_max.iter().position(|&u| u <= 0.0) {
+            return Err(invalid(
+                format!("task.action_max[{i}]"),
+                format!("{} is not positive", self.task.action_max[i]),
+            ));
+        }
+        check_vec("task.start_std", &self.task.start_std, Some(d))?;
+        if let Some(i) = self.task.start_std.iter().position(|&s| s < 0.0) {
+            return Err(invalid(format!("task.start_std[{i}]"), "is negative"));
+        }
+        check_vec("cost.target", &self.cost.target, Some(d))?;
+        check_vec("cost.weights", &self.cost.weights, Some(d))?;
+        if let Some(i) = self.cost.weights.iter().position(|&w| w < 0.0) {
+            return Err(invalid(format!("cost.weights[{i}]"), "is negative"));
+        }
+        if self.cost.weights.iter().all(|&w| w == 0.0) {
+            return Err(invalid("cost.weights", "are all zero: nothing is costed"));
+        }
+        if self.model.mean == MeanChoice::Identity && d == 0 {
+            return Err(invalid("model.mean", "identity needs a state"));
+        }
+        if self.model.train_line_searches == 0 {
+            return Err(invalid("model.train_line_searches", "must be at least 1"));
+        }
+        let pol = &self.policy;
+        if pol.controller == ControllerChoice::Rbf && pol.centres == 0 {
+            return Err(invalid("policy.centres", "must be at least 1"));
+        }
+        if let Some(ls) = &pol.init_lengthscales {
+            check_vec("policy.init_lengthscales", ls, Some(d))?;
+            if let Some(i) = ls.iter().position(|&l| l <= 0.0) {
+                return Err(invalid(
+                    format!("policy.init_lengthscales[{i}]"),
+                    "is not positive",
+                ));
+            }
+        }
+        if !(pol.init_target_std.is_finite() && pol.init_target_std >= 0.0) {
+            return Err(invalid(
+                "policy.init_target_std",
+                "must be finite and non-negative",
+            ));
+        }
+        if pol.max_line_searches == 0 {
+            return Err(invalid("policy.max_line_searches", "must be at least 1"));
+        }
+        if pol.max_evals == 0 {
+            return Err(invalid("policy.max_evals", "must be at least 1"));
+        }
+        let _ = f;
+        Ok(())
+    }
+}
+
+fn check_vec(field: &str, v: &[f64], len: Option<usize>) -> Result<(), ExperimentError> {
+    if v.is_empty() {
+        return Err(invalid(field, "is empty"));
+    }
+    if let Some(len) = len {
+        if v.len() != len {
+            return Err(invalid(
+                field,
+                format!(
+                    "has {} entries, expected {len} (one per state dimension)",
+                    v.len()
+                ),
+            ));
+        }
+    }
+    if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+        return Err(invalid(format!("{field}[{i}]"), "is not finite"));
+    }
+    Ok(())
+}
+
+/// What a derived seed is for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum SeedUse {
+    /// The seed of the `k`-th episode (plant noise, random actions).
+    Episode,
+    /// GP training restarts of learning iteration `k`.
+    Train,
+    /// Policy initialisation and restarts of learning iteration `k`.
+    Policy,
+}
+
+/// The seed for `what` number `index`, from the master seed: SplitMix64 of
+/// the three, so the streams of different uses and indices are unrelated.
+pub fn derive_seed(master: u64, what: SeedUse, index: u64) -> u64 {
+    let tag: u64 = match what {
+        SeedUse::Episode => 0x0065_7069_736f_6465, // "episode"
+        SeedUse::Train => 0x0000_0074_7261_696e,   // "train"
+        SeedUse::Policy => 0x0000_706f_6c69_6379,  // "policy"
+    };
+    splitmix64(splitmix64(master ^ tag) ^ index)
+}
+
+fn splitmix64(x: u64) -> u64 {
+    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GOOD: &str = r#"
+name = "valve"
+seed = 1
+[plant]
+kind = "valve"
+[plant.valve]
+kd = 3.0
+[protocol]
+random_episodes = 1
+learn_episodes = 4
+horizon = 15
+[task]
+action_max = [20.0]
+start_mean = [10.0, 0.0]
+start_std = [0.2, 1.0]
+[cost]
+target = [90.0, 0.0]
+weights = [0.01, 0.0]
+"#;
+
+    fn with(replace: &str, by: &str) -> Result<Experiment, ExperimentError> {
+        assert!(GOOD.contains(replace), "{replace}");
+        Experiment::from_toml_str(&GOOD.replace(replace, by), "test")
+    }
+
+    fn field_of(err: ExperimentError) -> String {
+        match err {
+            ExperimentError::Invalid { field, .. } => field,
+            other => panic!("not a field error: {other}"),
+        }
+    }
+
+    #[test]
+    fn defaults_and_round_trip() {
+        let e = Experiment::from_toml_str(GOOD, "test").unwrap();
+        assert_eq!(e.model.mean, MeanChoice::Linear);
+        assert_eq!(e.policy.centres, 10);
+        assert_eq!(
+            (e.state_dim(), e.action_dim(), e.total_episodes()),
+            (2, 1, 5)
+        );
+        assert!(e.plant.settings.contains_key("valve"));
+        let again = Experiment::from_toml_str(&e.to_toml_string().unwrap(), "again").unwrap();
+        assert_eq!(again, e);
+    }
+
+    #[test]
+    fn bad_values_name_their_field() {
+        let cases = [
+            (
+                "random_episodes = 1",
+                "random_episodes = 0",
+                "protocol.random_episodes",
+            ),
+            ("horizon = 15", "horizon = 0", "protocol.horizon"),
+            (
+                "action_max = [20.0]",
+                "action_max = [-1.0]",
+                "task.action_max[0]",
+            ),
+            (
+                "start_std = [0.2, 1.0]",
+                "start_std = [0.2]",
+                "task.start_std",
+            ),
+            (
+                "weights = [0.01, 0.0]",
+                "weights = [0.01, -1.0]",
+                "cost.weights[1]",
+            ),
+            (
+                "weights = [0.01, 0.0]",
+                "weights = [0.0, 0.0]",
+                "cost.weights",
+            ),
+            (
+                "target = [90.0, 0.0]",
+                "target = [90.0, nan]",
+                "cost.target[1]",
+            ),
+            ("name = \"valve\"", "name = \"a/b\"", "name"),
+        ];
+        for (from, to, field) in cases {
+            assert_eq!(field_of(with(from, to).unwrap_err()), field, "{to}");
+        }
+        let e = with("[cost]", "[policy]\ncentres = 0\n[cost]").unwrap_err();
+        assert_eq!(field_of(e), "policy.centres");
+    }
+
+    #[test]
+    fn unknown_fields_are_errors_outside_plant() {
+        let err = with("horizon = 15", "horizon = 15\nhorizn = 3").unwrap_err();
+        assert!(err.to_string().contains("horizn"), "{err}");
+        let err = with("[cost]", "[model]\nmean = \"quadratic\"\n[cost]").unwrap_err();
+        assert!(err.to_string().contains("quadratic"), "{err}");
+    }
+
+    #[test]
+    fn derived_seeds_differ_by_use_and_index() {
+        let a = derive_seed(1, SeedUse::Episode, 0);
+        assert_eq!(a, derive_seed(1, SeedUse::Episode, 0));
+        assert_ne!(a, derive_seed(1, SeedUse::Episode, 1));
+        assert_ne!(a, derive_seed(1, SeedUse::Train, 0));
+        assert_ne!(a, derive_seed(2, SeedUse::Episode, 0));
+    }
+}

@@ -1,0 +1,523 @@
+//! One learning iteration, pure computation: train the dynamics GP on all
+//! transitions, then optimise the policy on the model.
+//!
+//! * **Model**: [`pilco::gp::train::train`] with the configured prior mean
+//!   (linear by default), inputs `x̃ = (x, u)`, targets `x'` (the GP predicts
+//!   the next state; with a zero mean that is PILCO's direct targets, with
+//!   the identity mean its difference targets).
+//! * **Policy**: a [`Squashed`] RBF network (PILCO's `congp`) or linear
+//!   controller, optimised on the model by
+//!   [`pilco::policy_search::PolicySearch`]: `J(θ) = Σ_{t=0}^{H} E[c(x_t)]`
+//!   from the start distribution `N(start_mean, diag(start_std²))` with
+//!   analytic `∇J`, BFGS with a strong-Wolfe line search. The first
+//!   iteration starts from a random controller (RBF centres drawn from the
+//!   observed states, pseudo targets `N(0, init_target_std²)`, length scales
+//!   the data's state standard deviations unless configured); later
+//!   iterations warm-start from the previous policy, as PILCO does.
+//!   `restarts` adds runs from fresh random controllers; the lowest `J` wins.
+//!
+//! Everything is seeded by the caller, and the maths is single-threaded, so
+//! the same data and seeds give bit-identical policies.
+
+use crate::dataset::Dataset;
+use crate::experiment::{ControllerChoice, Experiment};
+use bus::ControllerParams;
+use faer::{Col, Mat};
+use pilco::controller::{Controller, ControllerError, LinearController, RbfController, Squashed};
+use pilco::cost::{CostError, SaturatingCost};
+use pilco::gp::train::{train, TrainOptions};
+use pilco::gp::GpModel;
+use pilco::gp::{GaussianInput, GpError, MeanKind};
+use pilco::optim::{minimize, Objective, OptimOptions};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use search::Search;
+use std::time::Instant;
+use thiserror::Error;
+
+/// Why a learning iteration failed.
+#[derive(Debug, Error)]
+#[non_exhaustive]
+pub enum ImproveError {
+    /// GP training failed.
+    #[error("training the dynamics model on {n} transitions: {source}")]
+    Train {
+        /// Transitions.
+        n: usize,
+        /// pilco's error.
+        #[source]
+        source: GpError,
+    },
+    /// The controller could not be built.
+    #[error("building the controller: {0}")]
+    Controller(#[from] ControllerError),
+    /// The cost could not be built.
+    #[error("building the cost: {0}")]
+    Cost(#[from] CostError),
+    /// Policy search could not start or evaluate.
+    #[error("policy search: {0}")]
+    Search(SearchFailure),
+}
+
+/// The learner's settings for every iteration, built once from the experiment.
+#[derive(Debug, Clone)]
+pub struct LearnConfig {
+    /// Prior mean of the GP.
+    pub mean: MeanKind,
+    /// GP training options (the seed is set per iteration).
+    pub train: TrainOptions,
+    /// Controller family.
+    pub controller: ControllerChoice,
+    /// RBF centres.
+    pub centres: usize,
+    /// Initial RBF length scales (None: the data's state std).
+    pub init_lengthscales: Option<Vec<f64>>,
+    /// Std of the initial pseudo targets.
+    pub init_target_std: f64,
+    /// Optimiser options of one run.
+    pub optim: OptimOptions,
+    /// Extra random restarts.
+    pub restarts: usize,
+    /// Horizon `H`.
+    pub horizon: usize,
+    /// Start state distribution.
+    pub initial: GaussianInput,
+    /// Immediate cost.
+    pub cost: SaturatingCost,
+    /// Squashing bounds.
+    pub u_max: Vec<f64>,
+}
+
+impl LearnConfig {
+    /// The settings of an (already validated) experiment.
+    pub fn from_experiment(exp: &Experiment) -> Result<Self, ImproveError> {
+        let d = exp.state_dim();
+        let mut cov = Mat::<f64>::zeros(d, d);
+        for (i, s) in exp.task.start_std.iter().enumerate() {
+            cov[(i, i)] = s * s;
+        }
+        let target = Col::from_fn(d, |i| exp.cost.target[i]);
+        let mut weight = Mat::<f64>::zeros(d, d);
+        for (i, w) in exp.cost.weights.iter().enumerate() {
+            weight[(i, i)] = *w;
+        }
+        let train = TrainOptions {
+            restarts: exp.model.train_restarts,
+            max_line_searches: exp.model.train_line_searches,
+            max_evals: 10 * exp.model.train_line_searches,
+            ..TrainOptions::default()
+        };
+        let optim = OptimOptions {
+            max_iters: exp.policy.max_line_searches,
+            max_evals: exp.policy.max_evals,
+            ..OptimOptions::default()
+        };
+        Ok(LearnConfig {
+            mean: exp.model.mean.kind(),
+            train,
+            controller: exp.policy.controller,
+            centres: exp.policy.centres,
+            init_lengthscales: exp.policy.init_lengthscales.clone(),
+            init_target_std: exp.policy.init_target_std,
+            optim,
+            restarts: exp.policy.restarts,
+            horizon: exp.protocol.horizon as usize,
+            initial: GaussianInput::new(exp.task.start_mean.clone(), cov),
+            cost: SaturatingCost::new(target, weight)?,
+            u_max: exp.task.action_max.clone(),
+        })
+    }
+}
+
+/// A squashed controller the learner optimises.
+#[derive(Debug, Clone)]
+pub enum LearnedController {
+    /// RBF network.
+    Rbf(Squashed<RbfController>),
+    /// Linear controller.
+    Linear(Squashed<LinearController>),
+}
+
+impl LearnedController {
+    /// The parameters on the wire: RBF weights `w_e = β_e` of the network
+    /// (see `bus::ControllerParams::Rbf`), linear `W`, `b`.
+    pub fn to_params(&self) -> ControllerParams {
+        let rows = |m: &Mat<f64>| -> Vec<Vec<f64>> {
+            (0..m.nrows())
+                .map(|i| (0..m.ncols()).map(|j| m[(i, j)]).collect())
+                .collect()
+        };
+        match self {
+            LearnedController::Rbf(c) => {
+                let rbf = c.inner();
+                let nc = rbf.num_centres();
+                let f = rbf.action_dim();
+                let betas: Vec<Vec<f64>> = (0..f)
+                    .map(|a| {
+                        rbf.model()
+                            .beta(a)
+                            .map(<[f64]>::to_vec)
+                            .unwrap_or_else(|| vec![0.0; nc])
+                    })
+                    .collect();
+                ControllerParams::Rbf {
+                    centres: rows(rbf.centres()),
+                    weights: (0..nc)
+                        .map(|i| (0..f).map(|a| betas[a][i]).collect())
+                        .collect(),
+                    log_lengthscales: rows(&rbf.log_lengthscales()),
+                }
+            }
+            LearnedController::Linear(c) => {
+                let lin = c.inner();
+                ControllerParams::Linear {
+                    w: rows(lin.weights()),
+                    b: lin.bias().to_vec(),
+                }
+            }
+        }
+    }
+
+    /// The squashed action at a deterministic state.
+    pub fn action(&self, x: &[f64]) -> Result<Vec<f64>, ControllerError> {
+        match self {
+            LearnedController::Rbf(c) => c.action(x),
+            LearnedController::Linear(c) => c.action(x),
+        }
+    }
+}
+
+/// What the caller hears while an iteration runs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[non_exhaustive]
+pub enum Progress {
+    /// GP training started.
+    Training,
+    /// GP trained.
+    Trained {
+        /// Total negative log marginal likelihood over the outputs.
+        nlml: f64,
+    },
+    /// One more evaluation of `J` and `∇J`.
+    Optimising {
+        /// Optimisation run (0: warm start or first random start).
+        start: usize,
+        /// Evaluations in this run so far.
+        evals: usize,
+        /// Lowest `J` of this run so far.
+        best_j: f64,
+    },
+}
+
+/// The outcome of one iteration.
+#[derive(Debug, Clone)]
+pub struct Improvement {
+    /// The optimised controller.
+    pub controller: LearnedController,
+    /// Predicted `J` at the optimum.
+    pub predicted_j: f64,
+    /// Predicted `J` of the starting controller of the winning run.
+    pub initial_j: f64,
+    /// Total nlml of the trained model.
+    pub nlml: f64,
+    /// Transitions trained on.
+    pub transitions: usize,
+    /// Seconds spent training.
+    pub train_secs: f64,
+    /// Seconds spent optimising.
+    pub optimise_secs: f64,
+    /// Evaluations of `J` over all runs.
+    pub evals: usize,
+    /// Line searches of the winning run.
+    pub iterations: usize,
+    /// Why the winning run stopped.
+    pub status: String,
+    /// Predicted state means `m_0 .. m_H` of the optimised policy.
+    pub predicted_means: Vec<Vec<f64>>,
+}
+
+fn random_controller(
+    config: &LearnConfig,
+    data: &Dataset,
+    rng: &mut ChaCha8Rng,
+) -> Result<LearnedController, ImproveError> {
+    let d = data.state_dim();
+    let f = config.u_max.len();
+    match config.controller {
+        ControllerChoice::Rbf => {
+            let nc = config.centres;
+            let states: Vec<&[f64]> = data.states().collect();
+            let centres = Mat::from_fn(nc, d, |_, _| 0.0);
+            let mut centres = centres;
+            for i in 0..nc {
+                let pick = states[rng.gen_range(0..states.len())];
+                for j in 0..d {
+                    centres[(i, j)] = pick[j];
+                }
+            }
+            let mut targets = Mat::<f64>::zeros(nc, f);
+            for i in 0..nc {
+                for a in 0..f {
+                    let z: f64 = rng.sample(StandardNormal);
+                    targets[(i, a)] = config.init_target_std * z;
+                }
+            }
+            let ls = config
+                .init_lengthscales
+                .clone()
+                .unwrap_or_else(|| data.state_std());
+            let log_ls = Mat::from_fn(f, d, |_, j| ls[j].ln());
+            let rbf = RbfController::new(centres, targets, log_ls)?;
+            Ok(LearnedController::Rbf(Squashed::new(
+                rbf,
+                config.u_max.clone(),
+            )?))
+        }
+        ControllerChoice::Linear => {
+            let std = data.state_std();
+            let w = Mat::from_fn(f, d, |_, j| {
+                let z: f64 = rng.sample(StandardNormal);
+                config.init_target_std * z / std[j]
+            });
+            let lin = LinearController::new(w, vec![0.0; f])?;
+            Ok(LearnedController::Linear(Squashed::new(
+                lin,
+                config.u_max.clone(),
+            )?))
+        }
+    }
+}
+
+/// `J` and `∇J` of a [`Search`], reporting each evaluation.
+struct Reporting<'a, 'b, C: Controller> {
+    search: &'a mut Search<'b, C>,
+    start: usize,
+    evals: usize,
+    best_j: f64,
+    progress: &'a mut dyn FnMut(Progress),
+}
+
+/// An evaluation failure of policy search (any error, as text).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SearchFailure(pub String);
+
+impl std::fmt::Display for SearchFailure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl<C: Controller> Objective for Reporting<'_, '_, C> {
+    type Error = SearchFailure;
+    fn dim(&self) -> usize {
+        self.search.num_params()
+    }
+    fn eval(&mut self, x: &[f64], grad: &mut [f64]) -> Result<f64, SearchFailure> {
+        let (j, g) = self.search.value_and_grad(x)?;
+        grad.copy_from_slice(&g);
+        self.evals += 1;
+        if j < self.best_j {
+            self.best_j = j;
+        }
+        (self.progress)(Progress::Optimising {
+            start: self.start,
+            evals: self.evals,
+            best_j: self.best_j,
+        });
+        Ok(j)
+    }
+}
+
+struct RunOutcome {
+    theta: Vec<f64>,
+    j: f64,
+    initial_j: f64,
+    evals: usize,
+    iterations: usize,
+    status: String,
+    means: Vec<Vec<f64>>,
+}
+
+fn optimise_one<C: Controller>(
+    config: &LearnConfig,
+    model: &GpModel,
+    controller: C,
+    start: usize,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<(RunOutcome, C), ImproveError> {
+    let theta0 = controller.params();
+    let mut search = Search::new(model, config, controller).map_err(ImproveError::Search)?;
+    let result = {
+        let mut objective = Reporting {
+            search: &mut search,
+            start,
+            evals: 0,
+            best_j: f64::INFINITY,
+            progress,
+        };
+        minimize(&mut objective, &theta0, &config.optim)
+            .map_err(|e| ImproveError::Search(SearchFailure(e.to_string())))?
+    };
+    let means = search
+        .trajectory_means(&result.x)
+        .map_err(ImproveError::Search)?;
+    let controller = search.into_controller();
+    Ok((
+        RunOutcome {
+            initial_j: result.trace.first().map_or(result.f, |t| t.f),
+            theta: result.x,
+            j: result.f,
+            evals: result.evals,
+            iterations: result.iterations,
+            status: result.status.to_string(),
+            means,
+        },
+        controller,
+    ))
+}
+
+fn optimise_any(
+    config: &LearnConfig,
+    model: &GpModel,
+    controller: LearnedController,
+    start: usize,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<(RunOutcome, LearnedController), ImproveError> {
+    match controller {
+        LearnedController::Rbf(c) => {
+            let (out, mut c) = optimise_one(config, model, c, start, progress)?;
+            c.set_params(&out.theta)?;
+            Ok((out, LearnedController::Rbf(c)))
+        }
+        LearnedController::Linear(c) => {
+            let (out, mut c) = optimise_one(config, model, c, start, progress)?;
+            c.set_params(&out.theta)?;
+            Ok((out, LearnedController::Linear(c)))
+        }
+    }
+}
+
+/// One iteration: train on `data`, optimise from `previous` (warm start) or
+/// a random controller, plus `restarts` random ones. `train_seed` seeds the
+/// GP restarts, `policy_seed` the random controllers.
+pub fn improve(
+    config: &LearnConfig,
+    data: &Dataset,
+    previous: Option<&LearnedController>,
+    train_seed: u64,
+    policy_seed: u64,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<Improvement, ImproveError> {
+    let n = data.len();
+    progress(Progress::Training);
+    let t0 = Instant::now();
+    let (inputs, targets) = data.matrices();
+    let options = TrainOptions {
+        seed: train_seed,
+        ..config.train.clone()
+    };
+    let (model, report) = train(inputs, targets, config.mean, &options)
+        .map_err(|source| ImproveError::Train { n, source })?;
+    let nlml = report.total_nlml();
+    let train_secs = t0.elapsed().as_secs_f64();
+    progress(Progress::Trained { nlml });
+
+    let t1 = Instant::now();
+    let mut rng = ChaCha8Rng::seed_from_u64(policy_seed);
+    let mut starts = Vec::with_capacity(config.restarts + 1);
+    match previous {
+        Some(p) => starts.push(p.clone()),
+        None => starts.push(random_controller(config, data, &mut rng)?),
+    }
+    for _ in 0..config.restarts {
+        starts.push(random_controller(config, data, &mut rng)?);
+    }
+    let mut best: Option<(RunOutcome, LearnedController)> = None;
+    let mut evals = 0;
+    for (start, controller) in starts.into_iter().enumerate() {
+        let (out, controller) = optimise_any(config, &model, controller, start, progress)?;
+        evals += out.evals;
+        tracing::debug!(start, j = out.j, status = %out.status, "optimisation run done");
+        if best.as_ref().is_none_or(|(b, _)| out.j < b.j) {
+            best = Some((out, controller));
+        }
+    }
+    let Some((out, controller)) = best else {
+        unreachable_empty()?
+    };
+    Ok(Improvement {
+        controller,
+        predicted_j: out.j,
+        initial_j: out.initial_j,
+        nlml,
+        transitions: n,
+        train_secs,
+        optimise_secs: t1.elapsed().as_secs_f64(),
+        evals,
+        iterations: out.iterations,
+        status: out.status,
+        predicted_means: out.means,
+    })
+}
+
+/// There is always at least one start; this keeps the code free of panics.
+fn unreachable_empty<T>() -> Result<T, ImproveError> {
+    Err(ImproveError::Controller(ControllerError::Dimension(
+        "no optimisation start".into(),
+    )))
+}
+
+mod search {
+    //! pilco's policy search behind the small interface the optimiser loop uses.
+    use super::{LearnConfig, SearchFailure};
+    use pilco::controller::Controller;
+    use pilco::cost::SaturatingCost;
+    use pilco::gp::GpModel;
+    use pilco::policy_search::PolicySearch;
+
+    fn fail(e: impl std::fmt::Display) -> SearchFailure {
+        SearchFailure(e.to_string())
+    }
+
+    pub(super) struct Search<'a, C>(PolicySearch<&'a GpModel, &'a SaturatingCost, C>);
+
+    impl<'a, C: Controller> Search<'a, C> {
+        pub(super) fn new(
+            model: &'a GpModel,
+            config: &'a LearnConfig,
+            controller: C,
+        ) -> Result<Self, SearchFailure> {
+            PolicySearch::new(
+                model,
+                config.initial.clone(),
+                &config.cost,
+                controller,
+                config.horizon,
+            )
+            .map(Search)
+            .map_err(fail)
+        }
+        pub(super) fn num_params(&self) -> usize {
+            self.0.num_params()
+        }
+        pub(super) fn value_and_grad(
+            &mut self,
+            theta: &[f64],
+        ) -> Result<(f64, Vec<f64>), SearchFailure> {
+            self.0.value_and_grad(theta).map_err(fail)
+        }
+        pub(super) fn trajectory_means(
+            &mut self,
+            theta: &[f64],
+        ) -> Result<Vec<Vec<f64>>, SearchFailure> {
+            self.0
+                .predict_trajectory(theta)
+                .map(|p| p.means)
+                .map_err(fail)
+        }
+        pub(super) fn into_controller(self) -> C {
+            self.0.into_controller()
+        }
+    }
+}

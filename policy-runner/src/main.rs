@@ -1,0 +1,104 @@
+//! `policy-runner`: answers every plant state with the current policy's action.
+
+use anyhow::{Context, Result};
+use bus::{Dims, NodeName, WireFormat, ZenohArgs};
+use clap::Parser;
+use policy_runner::{Runner, RunnerConfig};
+use std::process::ExitCode;
+use std::time::Duration;
+
+/// Evaluates the current policy on each plant state and publishes actions.
+///
+/// Holds the newest policy from `pilco/<run>/policy` (fetched from the
+/// learner's queryable at start-up, so a restarted runner catches up),
+/// fixes it at each episode request on `pilco/<run>/episode`, and answers
+/// every state on `pilco/<run>/state` with an action on `pilco/<run>/action`
+/// carrying the request's policy version. Random episodes draw uniform
+/// actions seeded by the request's seed. Stops on Ctrl-C or SIGTERM.
+///
+/// Example: policy-runner --run valve-1 --mode client --connect tcp/127.0.0.1:7447 --state-dim 2 --action-dim 1
+#[derive(Debug, Parser)]
+#[command(name = "policy-runner", version)]
+struct Cli {
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+    /// Plant state dimension; states, policies and actions of another
+    /// dimension are rejected (unchecked if not given).
+    #[arg(long, value_name = "N")]
+    state_dim: Option<usize>,
+    /// Plant action dimension (unchecked if not given).
+    #[arg(long, value_name = "N")]
+    action_dim: Option<usize>,
+    /// Wire format of the published actions (JSON for bridges that prefer it).
+    #[arg(long, value_enum, default_value_t = WireFormat::Bincode)]
+    format: WireFormat,
+    /// Delay every answer by this many milliseconds (to test real-time mode).
+    #[arg(long, value_name = "MS")]
+    slow_ms: Option<u64>,
+    /// How long a policy query waits for the learner, milliseconds.
+    #[arg(long, value_name = "MS", default_value_t = 2000)]
+    fetch_timeout_ms: u64,
+    /// Node name (status and liveliness keys).
+    #[arg(long, default_value = "policy-runner")]
+    node: NodeName,
+}
+
+fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_writer(std::io::stderr)
+        .init();
+}
+
+async fn shutdown_signal() -> Result<()> {
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+        .context("installing the SIGTERM handler")?;
+    tokio::select! {
+        r = tokio::signal::ctrl_c() => r.context("waiting for Ctrl-C")?,
+        _ = term.recv() => {}
+    }
+    Ok(())
+}
+
+async fn run(cli: Cli) -> Result<()> {
+    let keys = cli.zenoh.keys()?;
+    let mut config = RunnerConfig::new(cli.node.clone());
+    config.format = cli.format;
+    config.dims = Dims {
+        state_dim: cli.state_dim,
+        action_dim: cli.action_dim,
+    };
+    config.answer_delay = cli.slow_ms.map(Duration::from_millis);
+    config.fetch_timeout = Duration::from_millis(cli.fetch_timeout_ms);
+    let session = bus::open_session(&cli.zenoh).await?;
+    let result = tokio::select! {
+        r = async {
+            let mut runner = Runner::start(session.clone(), keys, config).await?;
+            tracing::info!(policy_version = ?runner.policy_version(), "runner ready");
+            runner.run().await?;
+            Ok::<_, anyhow::Error>(())
+        } => r,
+        r = shutdown_signal() => r,
+    };
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow::anyhow!("closing the Zenoh session: {e}"))?;
+    result
+}
+
+#[tokio::main]
+async fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_tracing();
+    match run(cli).await {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("policy-runner: error: {err:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

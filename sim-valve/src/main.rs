@@ -1,0 +1,130 @@
+//! `sim-valve`: the throttle valve as a plant node on the bus.
+
+use anyhow::{Context, Result};
+use bus::{Fallback, NodeName, PlantNode, StepTiming, WireFormat, ZenohArgs};
+use clap::Parser;
+use sim_valve::{ValveConfig, ValvePlant};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+/// Throttle-valve plant (PILCO paper Eq. 17) served over Zenoh.
+///
+/// Waits for episode requests on `pilco/<run>/episode`, publishes states on
+/// `pilco/<run>/state`, applies the actions received on `pilco/<run>/action`
+/// and publishes each finished rollout on `pilco/<run>/rollout`, with the
+/// specification's saturating cost per state. Declares the liveliness token
+/// `pilco/<run>/alive/<node>` once ready. Stops on Ctrl-C or SIGTERM.
+///
+/// Example: sim-valve --run valve-1 --mode client --connect tcp/127.0.0.1:7447
+#[derive(Debug, Parser)]
+#[command(name = "sim-valve", version)]
+struct Cli {
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+    /// Step on the wall clock every dt (0.2 s) instead of waiting for each
+    /// action (lockstep, the default, exactly reproducible); a late action is
+    /// replaced by the fallback and counted in the rollout's late_steps.
+    #[arg(long)]
+    realtime: bool,
+    /// What replaces a late action in real-time mode.
+    #[arg(long, value_enum, default_value_t = Fallback::HoldLast, requires = "realtime")]
+    fallback: Fallback,
+    /// Deadline for an action after its state, milliseconds (real-time mode;
+    /// default one control period).
+    #[arg(long, value_name = "MS", requires = "realtime")]
+    action_deadline_ms: Option<u64>,
+    /// Valve configuration (TOML, fields of sim_valve::ValveConfig; missing
+    /// fields take the specification's values, unknown fields are errors).
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Plant seed, mixed with every episode's seed to seed the noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Wire format of the published states and rollouts.
+    #[arg(long, value_enum, default_value_t = WireFormat::Bincode)]
+    format: WireFormat,
+    /// Node name (status and liveliness keys).
+    #[arg(long, default_value = "sim-valve")]
+    node: NodeName,
+}
+
+fn load_config(path: Option<&PathBuf>) -> Result<ValveConfig> {
+    let config = match path {
+        None => ValveConfig::default(),
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading the valve configuration {}", path.display()))?;
+            toml::from_str(&text)
+                .with_context(|| format!("parsing the valve configuration {}", path.display()))?
+        }
+    };
+    config.validate().context("invalid valve configuration")?;
+    Ok(config)
+}
+
+fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_writer(std::io::stderr)
+        .init();
+}
+
+async fn shutdown_signal() -> Result<()> {
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+        .context("installing the SIGTERM handler")?;
+    tokio::select! {
+        r = tokio::signal::ctrl_c() => r.context("waiting for Ctrl-C")?,
+        _ = term.recv() => {}
+    }
+    Ok(())
+}
+
+async fn run(cli: Cli) -> Result<()> {
+    let config = load_config(cli.config.as_ref())?;
+    let plant = ValvePlant::new(config, cli.seed).context("building the valve")?;
+    let cost = plant.cost_fn();
+    let timing = if cli.realtime {
+        StepTiming::RealTime {
+            fallback: cli.fallback,
+            action_deadline: cli.action_deadline_ms.map(Duration::from_millis),
+        }
+    } else {
+        StepTiming::Lockstep
+    };
+    let keys = cli.zenoh.keys()?;
+    let session = bus::open_session(&cli.zenoh).await?;
+    let mut node = PlantNode::builder(plant, cost)
+        .timing(timing)
+        .format(cli.format)
+        .alive_as(cli.node.clone())
+        .build(&session, &keys)
+        .await?;
+    tracing::info!(run = %keys.run(), node = %cli.node, ?timing, "valve ready");
+    let result = tokio::select! {
+        r = node.run() => r.map_err(anyhow::Error::from),
+        r = shutdown_signal() => r,
+    };
+    drop(node);
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow::anyhow!("closing the Zenoh session: {e}"))?;
+    result
+}
+
+#[tokio::main]
+async fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_tracing();
+    match run(cli).await {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("sim-valve: error: {err:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
