@@ -219,7 +219,9 @@ fn check_input(d: usize, mu: &[f64], sigma: MatRef<'_, f64>) -> Result<(), GpErr
                 )));
             }
         }
-        if sigma[(j, j)] < 0.0 {
+        // Propagated covariances carry rounding: a variance of -1e-14 next to
+        // entries of order one is a zero variance, not an error.
+        if sigma[(j, j)] < -1e-10 * scale.max(1.0) {
             return Err(GpError::Dimension(format!(
                 "input covariance has a negative variance {} at ({j}, {j})",
                 sigma[(j, j)]
@@ -231,6 +233,22 @@ fn check_input(d: usize, mu: &[f64], sigma: MatRef<'_, f64>) -> Result<(), GpErr
 
 /// Sum with eight independent accumulators, so the loop vectorises and is
 /// not bound by the latency of one long chain of additions.
+#[cfg(test)]
+mod input_tests {
+    use super::check_input;
+    use faer::Mat;
+
+    #[test]
+    fn rounding_sized_negative_variances_are_accepted_real_ones_rejected() {
+        let mut s = Mat::<f64>::identity(3, 3);
+        s[(2, 2)] = -5.7e-14;
+        assert!(check_input(3, &[0.0; 3], s.as_ref()).is_ok());
+        s[(2, 2)] = -1e-3;
+        let err = check_input(3, &[0.0; 3], s.as_ref()).unwrap_err().to_string();
+        assert!(err.contains("negative variance"), "{err}");
+    }
+}
+
 #[inline(always)]
 fn sum_lanes(xs: &[f64]) -> f64 {
     let mut acc = [0.0_f64; 8];
