@@ -244,7 +244,9 @@ mod input_tests {
         s[(2, 2)] = -5.7e-14;
         assert!(check_input(3, &[0.0; 3], s.as_ref()).is_ok());
         s[(2, 2)] = -1e-3;
-        let err = check_input(3, &[0.0; 3], s.as_ref()).unwrap_err().to_string();
+        let err = check_input(3, &[0.0; 3], s.as_ref())
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("negative variance"), "{err}");
     }
 }
