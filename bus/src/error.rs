@@ -56,4 +56,13 @@ pub enum BusError {
     /// The plant's parameters are unusable (e.g. a non-positive `dt_secs`).
     #[error("plant configuration: {0}")]
     PlantConfig(String),
+    /// A signal handler could not be installed ([`crate::cli::shutdown_signal`]).
+    #[error("installing the {signal} handler: {source}")]
+    Signal {
+        /// Which signal.
+        signal: &'static str,
+        /// The operating system's error.
+        #[source]
+        source: std::io::Error,
+    },
 }

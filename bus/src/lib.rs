@@ -84,8 +84,10 @@
 //!
 //! Nodes declare a liveliness token `pilco/<run>/alive/<node>`
 //! ([`declare_alive`]) once they are ready; [`wait_for_alive`] waits for a
-//! set of them. Seeing a peer's token is also how a process knows that its
-//! link to that peer is up.
+//! set of them and a [`LivelinessWatch`] reports them coming and going
+//! (one shared Zenoh subscriber per session, see [`liveliness`] for the
+//! Zenoh 1.10 quirk this avoids). Seeing a peer's token is also how a
+//! process knows that its link to that peer is up.
 //!
 //! # A bridge in Python (`eclipse-zenoh`)
 //!
@@ -128,10 +130,12 @@
 //! implement [`Plant`] and run a [`PlantNode`]. Zenoh needs a multi-threaded
 //! tokio runtime.
 
+pub mod cli;
 pub mod clock;
 pub mod codec;
 pub mod error;
 pub mod keys;
+pub mod liveliness;
 pub mod messages;
 pub mod plant;
 pub mod session;
@@ -143,6 +147,7 @@ pub use codec::{
 };
 pub use error::BusError;
 pub use keys::{Channel, NameError, NodeName, RunKeys, RunName};
+pub use liveliness::{AliveEvent, LivelinessWatch};
 pub use messages::{
     ActionBounds, ActionMsg, ControllerParams, Dims, EpisodeMode, EpisodeRequest, Message, Phase,
     PolicyMsg, Qos, RolloutMsg, StateMsg, StatusMsg, Timing, ValidationError, SCHEMA_VERSION,

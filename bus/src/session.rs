@@ -3,8 +3,8 @@
 use crate::codec::{decode, encode_payload, encoding_for, DecodeError, WireFormat};
 use crate::error::BusError;
 use crate::keys::{NodeName, RunKeys, RunName};
+use crate::liveliness::LivelinessWatch;
 use crate::messages::{Dims, Message};
-use std::collections::BTreeSet;
 use std::fmt;
 use std::marker::PhantomData;
 use std::path::PathBuf;
@@ -13,7 +13,7 @@ use zenoh::handlers::FifoChannelHandler;
 use zenoh::key_expr::KeyExpr;
 use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::{Publisher, Subscriber};
-use zenoh::sample::{Sample, SampleKind};
+use zenoh::sample::Sample;
 use zenoh::{Config, Session};
 
 /// Zenoh role of a process.
@@ -339,56 +339,24 @@ pub async fn declare_alive(
 
 /// Waits until every node of `nodes` has a liveliness token in the run, or
 /// fails with [`BusError::NotAlive`] naming the missing ones after `timeout`.
+///
+/// Uses the session's shared liveliness subscriber ([`LivelinessWatch`]), so
+/// calling it never disturbs another watch of the same session: a process
+/// that keeps watching afterwards should make one [`LivelinessWatch`] and
+/// call [`LivelinessWatch::wait_for`] on it instead.
 pub async fn wait_for_alive(
     session: &Session,
     keys: &RunKeys,
     nodes: &[NodeName],
     timeout: Duration,
 ) -> Result<(), BusError> {
-    let mut missing: BTreeSet<NodeName> = nodes.iter().cloned().collect();
-    if missing.is_empty() {
+    if nodes.is_empty() {
         return Ok(());
     }
-    let key = keys.alive_all();
-    let key_str = key.as_str().to_owned();
-    let subscriber = session
-        .liveliness()
-        .declare_subscriber(key)
-        .history(true)
+    LivelinessWatch::declare(session, keys)
+        .await?
+        .wait_for(nodes, timeout)
         .await
-        .map_err(zenoh_err(format!(
-            "declaring a liveliness subscriber on `{key_str}`"
-        )))?;
-    let wait = async {
-        while let Ok(sample) = subscriber.recv_async().await {
-            let Some(crate::keys::Channel::Alive(node)) = keys.classify(sample.key_expr()) else {
-                continue;
-            };
-            match sample.kind() {
-                SampleKind::Put => {
-                    missing.remove(&node);
-                }
-                SampleKind::Delete => {
-                    if nodes.contains(&node) {
-                        missing.insert(node);
-                    }
-                }
-            }
-            if missing.is_empty() {
-                return true;
-            }
-        }
-        false
-    };
-    let all_alive = tokio::time::timeout(timeout, wait).await.unwrap_or(false);
-    if all_alive {
-        Ok(())
-    } else {
-        Err(BusError::NotAlive {
-            missing: missing.iter().map(|n| n.to_string()).collect(),
-            waited: timeout,
-        })
-    }
 }
 
 #[cfg(test)]

@@ -24,20 +24,50 @@ enum Command {
     /// the results to <out>/<name>-<timestamp>/ (config.toml, summary.json,
     /// rollouts.json, policies.json, learning-curve.svg/.png, logs/).
     ///
+    /// The run is recorded to <run dir>/log.mcap (see `recorder record
+    /// --help` for what is in it) unless --no-record. An interrupted run
+    /// continues with --resume <run dir>: from its log, the completed
+    /// episodes are kept and the experiment goes on from the next one.
+    ///
     /// Example: lab run valve --seed 3 --mean zero
+    ///
+    /// Example: lab run --resume runs/valve-20261213-155516
+    ///
+    /// Example: lab run robotino-can --from runs/robotino-mug-20261213-171049
     Run(RunArgs),
 }
 
 #[derive(Debug, Args)]
 struct RunArgs {
     /// Experiment name (experiments/<name>.toml) or path to a TOML file.
-    experiment: String,
+    #[arg(required_unless_present = "resume")]
+    experiment: Option<String>,
     /// Override the experiment's master seed.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     seed: Option<u64>,
     /// Override the GP prior mean.
-    #[arg(long, value_enum)]
+    #[arg(long, value_enum, conflicts_with = "resume")]
     mean: Option<MeanChoice>,
+    /// Continue the interrupted run in this run directory from its
+    /// log.mcap (its config.toml is the experiment; the results are
+    /// rewritten there and cover every episode).
+    #[arg(long, value_name = "RUN_DIR", conflicts_with = "experiment")]
+    resume: Option<PathBuf>,
+    /// With --resume: the learner re-learns the last policy from the log
+    /// (the resumed run is then bit-identical to an uninterrupted one, at
+    /// the cost of the learning time so far) instead of starting from the
+    /// logged parameters.
+    #[arg(long, requires = "resume")]
+    resume_exact: bool,
+    /// Start from this finished run (its log.mcap): its transitions are the
+    /// starting dataset (the GP is retrained on them) and its last policy the
+    /// first warm start; this experiment's random episodes are skipped and
+    /// its learned episodes run with its own cost and plant settings.
+    #[arg(long, value_name = "RUN_DIR", conflicts_with = "resume")]
+    from: Option<PathBuf>,
+    /// Do not record the run (no log.mcap, no recorder process).
+    #[arg(long, conflicts_with = "resume")]
+    no_record: bool,
     /// Directory the run directory is created in.
     #[arg(long, value_name = "DIR", default_value = "runs")]
     out: PathBuf,
@@ -51,8 +81,8 @@ struct RunArgs {
     /// Run namespace (default: the run directory's name and lab's pid).
     #[arg(long)]
     run: Option<String>,
-    /// Do not start this node (sim-valve, policy-runner, learner): it is
-    /// started elsewhere with the same --run; repeatable.
+    /// Do not start this node (sim-valve, policy-runner, learner,
+    /// recorder): it is started elsewhere with the same --run; repeatable.
     #[arg(long, value_name = "NODE")]
     no_spawn: Vec<String>,
     /// Directory of the plant, policy-runner and learner binaries
@@ -82,8 +112,18 @@ fn init_tracing() {
 }
 
 async fn run(args: RunArgs) -> Result<(), LabError> {
+    let experiment = match (&args.resume, args.experiment) {
+        (Some(dir), _) => lab::run::resume_config(dir)?.display().to_string(),
+        (None, Some(e)) => e,
+        (None, None) => {
+            return Err(LabError::Resume {
+                dir: String::new(),
+                reason: "give an experiment or --resume <run dir>".into(),
+            })
+        }
+    };
     let opts = RunOptions {
-        experiment: args.experiment,
+        experiment,
         overrides: Overrides {
             seed: args.seed,
             mean: args.mean,
@@ -97,6 +137,10 @@ async fn run(args: RunArgs) -> Result<(), LabError> {
         alive_timeout: Duration::from_secs(args.alive_timeout_secs),
         realtime: args.realtime,
         wait_for: args.wait_for,
+        record: !args.no_record,
+        resume: args.resume,
+        resume_exact: args.resume_exact,
+        from: args.from,
     };
     let report = lab::run(opts).await?;
     let s = &report.summary;

@@ -95,8 +95,12 @@ pub struct Summary {
     pub final_cost: Option<f64>,
     /// Success of the last episode.
     pub final_success: Option<bool>,
-    /// All transitions.
+    /// All transitions (with `--from`: this run's own).
     pub total_transitions: usize,
+    /// The run directory this run started from (`lab run --from`), whose
+    /// transitions and last policy it reused.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub from_run: Option<String>,
 }
 
 fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), ResultsError> {
@@ -124,7 +128,15 @@ pub fn write_all(
         "{}: cost per episode ({} mean, seed {})",
         summary.experiment, summary.mean, summary.seed
     );
-    let max_cost = rollouts.first().map_or(1.0, |r| r.step_costs.len() as f64);
+    // Room above the highest episode (valve: at most 1 per step; Robotino:
+    // wide + peaked, at most 2 per step).
+    let max_cost = summary
+        .episodes
+        .iter()
+        .map(|e| e.cost)
+        .filter(|c| c.is_finite())
+        .fold(1.0f64, f64::max)
+        * 1.1;
     let svg = dir.join("learning-curve.svg");
     plot(
         SVGBackend::new(&svg, (800, 500)).into_drawing_area(),
@@ -142,6 +154,29 @@ pub fn write_all(
     )
     .map_err(|e| write_err(&png, e))?;
     Ok(())
+}
+
+/// For the Robotino: the TCP and base paths of episode `index` (top and
+/// side view, start and goal marked) as `paths/episode-<index>.svg/.png`.
+/// Other plants have no path plot (`Ok(None)`).
+pub fn write_episode_paths(
+    dir: &Path,
+    plant: &crate::resolve::PlantConfig,
+    index: u32,
+    states: &[Vec<f64>],
+) -> Result<Option<sim_robotino::PathPlots>, ResultsError> {
+    let crate::resolve::PlantConfig::Robotino(config) = plant else {
+        return Ok(None);
+    };
+    let out = dir.join("paths");
+    let states: Vec<[f64; sim_robotino::STATE_DIM]> = states
+        .iter()
+        .filter_map(|s| <[f64; sim_robotino::STATE_DIM]>::try_from(s.as_slice()).ok())
+        .collect();
+    let name = format!("episode-{index}");
+    sim_robotino::plot_episode_paths(&states, &config.goal().tcp_pose, &out, &name)
+        .map(Some)
+        .map_err(|e| write_err(&out.join(format!("{name}.svg")), e))
 }
 
 /// The learning curve: real cost per episode, random episodes in grey.
@@ -205,4 +240,49 @@ where
         .map_err(|e| err(&e))?;
     root.present().map_err(|e| err(&e))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::resolve::PlantConfig;
+
+    #[test]
+    fn robotino_episodes_get_path_plots_and_the_valve_none() {
+        let dir = tempfile::tempdir().unwrap();
+        let plant = PlantConfig::Robotino(Box::default());
+        // A straight TCP path from s₀ towards the mug, the base following.
+        let states: Vec<Vec<f64>> = (0..=20)
+            .map(|t| {
+                let a = f64::from(t) / 20.0;
+                vec![
+                    0.3 * a,
+                    0.2 * a,
+                    0.4 * a,
+                    0.421 + 0.2 * a,
+                    0.4 * a,
+                    0.149 - 0.07 * a,
+                    0.0,
+                    0.5 * a,
+                    0.5 * a,
+                ]
+            })
+            .collect();
+        let plots = write_episode_paths(dir.path(), &plant, 3, &states)
+            .unwrap()
+            .unwrap();
+        for f in [&plots.svg, &plots.png] {
+            assert!(f.starts_with(dir.path().join("paths")), "{}", f.display());
+            assert!(
+                std::fs::metadata(f).unwrap().len() > 1000,
+                "{}",
+                f.display()
+            );
+        }
+        assert!(plots.svg.ends_with("episode-3.svg"));
+        let valve = PlantConfig::Valve(sim_valve::ValveConfig::default());
+        assert!(write_episode_paths(dir.path(), &valve, 0, &states)
+            .unwrap()
+            .is_none());
+    }
 }

@@ -6,18 +6,24 @@
 //! 2. Open the bus: an embedded Zenoh router listening on loopback (a free
 //!    port, or `--listen`), or a client of an existing network (`--connect`).
 //! 3. Subscribe to the run's episode requests, rollouts, policies and
-//!    statuses, declare `alive/lab`, and spawn the plant, the runner and the
-//!    learner (binaries next to `lab`'s own) as clients of that network,
-//!    each in its own process group with stderr to `logs/<node>.log`.
+//!    statuses, declare `alive/lab`, start the recorder (unless
+//!    `--no-record`: `log.mcap`, every sample of the run, see
+//!    `run/recording.rs`) and wait for it, then spawn the plant, the runner and
+//!    the learner (binaries next to `lab`'s own) as clients of that network,
+//!    each in its own process group with stderr to `logs/<node>.log`. With
+//!    `--resume` the learner continues from the run's own log; with `--from`
+//!    it starts from another run's log (its data and last policy, no random
+//!    phase).
 //! 4. Wait for their liveliness tokens; then follow the run, showing
 //!    progress, until the learner exits 0. A child that exits early fails
 //!    the run with its exit status and last log lines; so does Ctrl-C.
-//! 5. Stop the children (runner, plant, then anything left), close the
-//!    session, and write `summary.json`, `rollouts.json`, `policies.json`
-//!    and the learning curve.
+//! 5. Stop the children (runner, plant, learner, the recorder last so its
+//!    file is finished), close the session, and write `summary.json`,
+//!    `rollouts.json`, `policies.json`, the learning curve and (Robotino)
+//!    the path plots of every episode in `paths/`.
 
 use crate::children::{describe, ChildSpec, Children, SpawnError};
-use crate::resolve::{find_experiment, resolve, Overrides, ResolveError, Resolved};
+use crate::resolve::{find_experiment, resolve, resolve_with, Overrides, ResolveError, Resolved};
 use crate::results::{self, EpisodeSummary, LearnTimings, ResultsError, Summary};
 use bus::{
     declare_alive, open_session, wait_for_alive, BusError, Dims, EpisodeRequest, NodeName, Phase,
@@ -30,6 +36,9 @@ use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use thiserror::Error;
+
+mod recording;
+pub use recording::{resume_config, LOG_FILE, RECORDER};
 
 /// Node names of the processes `lab` starts.
 pub const RUNNER: &str = "policy-runner";
@@ -94,6 +103,22 @@ pub enum LabError {
     /// The results could not be written.
     #[error(transparent)]
     Results(#[from] ResultsError),
+    /// The run to start from (`--from`) cannot be used.
+    #[error("cannot start from {dir}: {reason}")]
+    From {
+        /// The run directory given.
+        dir: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A run cannot be resumed.
+    #[error("cannot resume {dir}: {reason}")]
+    Resume {
+        /// The run directory.
+        dir: String,
+        /// Why.
+        reason: String,
+    },
 }
 
 fn io(context: impl Into<String>) -> impl FnOnce(std::io::Error) -> LabError {
@@ -127,6 +152,19 @@ pub struct RunOptions {
     /// Further nodes (e.g. a recorder) that must be alive before the first
     /// episode; `lab` and the learner wait for them.
     pub wait_for: Vec<String>,
+    /// Record the run to `<run dir>/log.mcap` (the recorder starts first
+    /// and stops last).
+    pub record: bool,
+    /// Continue the interrupted run in this directory from its log (the
+    /// experiment is then its `config.toml`).
+    pub resume: Option<PathBuf>,
+    /// With `resume`: the learner re-learns its warm start from the log, so
+    /// the resumed run is bit-identical to an uninterrupted one.
+    pub resume_exact: bool,
+    /// Start from this finished run directory: its log's transitions are the
+    /// starting dataset and its last policy the first warm start; this
+    /// experiment's random phase is skipped.
+    pub from: Option<PathBuf>,
 }
 
 /// A finished run.
@@ -180,6 +218,14 @@ fn bin_dir(opts: &RunOptions) -> Result<PathBuf, LabError> {
 struct Monitor {
     /// The latest request: (wire episode, policy version, mode, when).
     request: Option<(EpisodeRequest, Instant)>,
+    /// Requests whose rollout has not arrived, by wire episode. A rollout
+    /// and the next request reach `lab` on different paths, so the next
+    /// request may be seen first; a re-issued request (same seed and
+    /// policy) supersedes the earlier one.
+    pending: BTreeMap<u64, (EpisodeRequest, Instant)>,
+    /// Rollouts seen before their request (both may be waiting when `lab`
+    /// looks), by wire episode; matched when the request arrives.
+    early: BTreeMap<u64, RolloutMsg>,
     last_rollout_at: Option<Instant>,
     rollouts: Vec<RolloutMsg>,
     episodes: Vec<EpisodeSummary>,
@@ -196,32 +242,60 @@ impl Monitor {
     }
 
     fn on_request(&mut self, request: EpisodeRequest) {
-        let index = self.next_index();
+        self.pending.retain(|_, (r, _)| {
+            !(r.seed == request.seed
+                && r.policy_version == request.policy_version
+                && r.mode == request.mode)
+        });
+        // Requests still waiting for their rollouts come before this one.
+        let ahead = u32::try_from(self.pending.len()).unwrap_or(u32::MAX);
+        let index = self.next_index().saturating_add(ahead);
         if let Some(at) = self.last_rollout_at {
             self.learn_wall
                 .entry(index)
                 .or_insert(at.elapsed().as_secs_f64());
         }
-        self.request = Some((request, Instant::now()));
+        let now = Instant::now();
+        let wire = request.episode;
+        self.pending.insert(wire, (request.clone(), now));
+        self.request = Some((request, now));
     }
 
-    /// Accepts the rollout of the latest request; returns its summary.
+    /// A rollout that arrived before its request, now that the request is
+    /// here; `None` if there is none.
+    fn take_early(&mut self, wire: u64) -> Option<RolloutMsg> {
+        self.early.remove(&wire)
+    }
+
+    /// Accepts the rollout of a pending request; returns its summary.
     fn on_rollout(&mut self, rollout: RolloutMsg, resolved: &Resolved) -> Option<&EpisodeSummary> {
-        let Some((request, at)) = &self.request else {
-            tracing::warn!(
-                episode = rollout.episode,
-                "rollout before any request ignored"
-            );
+        let Some((request, at)) = self.pending.get(&rollout.episode).cloned() else {
+            let newest = self.request.as_ref().map(|(r, _)| r.episode);
+            if newest.is_none_or(|n| rollout.episode > n) {
+                // Its request has not been seen yet: keep it (a few at most).
+                tracing::debug!(episode = rollout.episode, "rollout before its request");
+                self.early.insert(rollout.episode, rollout);
+                while self.early.len() > 16 {
+                    self.early.pop_first();
+                }
+            } else {
+                tracing::warn!(
+                    episode = rollout.episode,
+                    "rollout of a superseded or unknown request ignored"
+                );
+            }
             return None;
         };
-        if rollout.episode != request.episode || rollout.policy_version != request.policy_version {
+        if rollout.policy_version != request.policy_version {
             tracing::warn!(
                 episode = rollout.episode,
-                expected = request.episode,
-                "rollout of a superseded request ignored"
+                policy_version = rollout.policy_version,
+                expected = request.policy_version,
+                "rollout with another policy version than its request ignored"
             );
             return None;
         }
+        self.pending.remove(&rollout.episode);
         let index = self.next_index();
         let transitions = rollout.actions_applied.len();
         let total = self.episodes.last().map_or(0, |e| e.total_transitions) + transitions;
@@ -304,7 +378,20 @@ struct Bus {
     statuses: TypedSubscriber<StatusMsg>,
 }
 
-fn episode_line(e: &EpisodeSummary) -> String {
+/// The path plot of the episode just received (Robotino); a plot that
+/// cannot be drawn is logged, never fatal.
+fn plot_last_paths(dir: &Path, resolved: &Resolved, monitor: &Monitor) {
+    let (Some(e), Some(r)) = (monitor.episodes.last(), monitor.rollouts.last()) else {
+        return;
+    };
+    match results::write_episode_paths(dir, &resolved.plant, e.index, &r.states) {
+        Ok(Some(p)) => tracing::debug!(svg = %p.svg.display(), "path plot written"),
+        Ok(None) => {}
+        Err(err) => tracing::warn!(episode = e.index, reason = %err, "no path plot"),
+    }
+}
+
+fn episode_line(e: &EpisodeSummary, unit: &str) -> String {
     let success = match e.success {
         Some(true) => "success",
         Some(false) => "no success",
@@ -312,7 +399,7 @@ fn episode_line(e: &EpisodeSummary) -> String {
     };
     let score = e
         .success_score
-        .map(|s| format!(" (final error {s:.2})"))
+        .map(|s| format!(" (final error {s:.2}{unit})"))
         .unwrap_or_default();
     let mode = match e.mode {
         bus::EpisodeMode::Random => "random",
@@ -342,11 +429,39 @@ async fn shutdown_signal() {
 /// Runs an experiment; see the module docs.
 pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
     let path = find_experiment(&opts.experiment)?;
-    let resolved = resolve(&path, &opts.overrides)?;
+    let resolved = match &opts.from {
+        None => resolve(&path, &opts.overrides)?,
+        Some(from) => {
+            let log = from.join(LOG_FILE);
+            if !log.is_file() {
+                return Err(LabError::From {
+                    dir: from.display().to_string(),
+                    reason: format!("it has no {LOG_FILE} (a run recorded by lab is needed)"),
+                });
+            }
+            let mut r = resolve_with(&path, &opts.overrides, false)?;
+            // The other run's data replaces the random phase.
+            r.experiment.protocol.random_episodes = 0;
+            if r.experiment.protocol.learn_episodes == 0 {
+                return Err(LabError::From {
+                    dir: from.display().to_string(),
+                    reason: "the experiment has no learned episodes to add".into(),
+                });
+            }
+            r
+        }
+    };
     let exp = resolved.experiment.clone();
     let started = chrono::Utc::now();
     let base = format!("{}-{}", exp.name, started.format("%Y%m%d-%H%M%S"));
-    let dir = create_run_dir(&opts.out, &base)?;
+    let dir = match &opts.resume {
+        Some(dir) => dir.clone(),
+        None => create_run_dir(&opts.out, &base)?,
+    };
+    let resume = match &opts.resume {
+        Some(_) => Some(recording::prepare_resume(&dir, &resolved)?),
+        None => None,
+    };
     let logs = dir.join("logs");
     std::fs::create_dir_all(&logs).map_err(io(format!("creating {}", logs.display())))?;
     let config_path = dir.join("config.toml");
@@ -404,6 +519,7 @@ pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
         &config_path,
         &plant_path,
         started,
+        resume.as_ref(),
     )
     .await;
     drop(alive);
@@ -426,6 +542,7 @@ async fn follow(
     config_path: &Path,
     plant_path: &Path,
     started: chrono::DateTime<chrono::Utc>,
+    resume: Option<&recording::Resume>,
 ) -> Result<RunReport, LabError> {
     let exp = &resolved.experiment;
     let t0 = Instant::now();
@@ -472,6 +589,10 @@ async fn follow(
     for node in &opts.wait_for {
         learner_args.extend(["--wait-for".into(), node.into()]);
     }
+    learner_args.extend(recording::learner_args(resume, opts.resume_exact));
+    if let Some(from) = &opts.from {
+        learner_args.extend(["--from".into(), from.join(LOG_FILE).into_os_string()]);
+    }
     let env: Vec<(String, String)> = match std::env::var("RUST_LOG") {
         Ok(_) => Vec::new(),
         Err(_) => vec![("RUST_LOG".into(), "info,zenoh=warn".into())],
@@ -482,6 +603,22 @@ async fn follow(
         (LEARNER, "learner", learner_args),
     ];
     let mut children = Children::new();
+    if opts.record {
+        recording::start_recorder(
+            &mut children,
+            session,
+            keys,
+            bins.join("recorder"),
+            common(RECORDER),
+            env.clone(),
+            dir,
+            config_path,
+            resume,
+            opts.alive_timeout,
+            !opts.no_spawn.iter().any(|n| n == RECORDER),
+        )
+        .await?;
+    }
     let mut nodes = Vec::new();
     for (node, binary, args) in specs {
         nodes.push(NodeName::new(node).map_err(BusError::from)?);
@@ -527,7 +664,10 @@ async fn follow(
     };
     if let Err(err) = alive {
         children
-            .shutdown(&[RUNNER, plant_node, LEARNER], Duration::from_secs(5))
+            .shutdown(
+                &[RUNNER, plant_node, LEARNER, RECORDER],
+                Duration::from_secs(5),
+            )
             .await;
         return Err(err);
     }
@@ -560,6 +700,10 @@ async fn follow(
     );
 
     let mut monitor = Monitor::default();
+    if let Some(r) = resume {
+        recording::seed_monitor(&mut monitor, r, resolved);
+        bar.set_position(monitor.rollouts.len() as u64);
+    }
     let outcome: Result<(), LabError> = loop {
         let done_without_learner =
             !learner_spawned && monitor.learner_done && monitor.rollouts.len() as u64 >= total;
@@ -567,20 +711,35 @@ async fn follow(
             break Ok(());
         }
         tokio::select! {
+            // Requests before rollouts when both wait (fewer early rollouts).
+            biased;
             exit = children.next_exit() => match exit {
                 Some(exit) if exit.name == LEARNER && exit.status.is_some_and(|s| s.success()) => break Ok(()),
+                Some(exit) if exit.name == RECORDER => recording::recorder_died(&children, exit.status, dir),
                 Some(exit) => break Err(failed(&children, &exit.name, exit.status)),
                 None => {
                     // Nothing of ours is running; only an external learner can finish.
                     tokio::time::sleep(Duration::from_millis(50)).await;
                 }
             },
-            request = bus.episodes.recv_valid() => if let Some(r) = request { monitor.on_request(r) },
+            request = bus.episodes.recv_valid() => if let Some(r) = request {
+                let wire = r.episode;
+                monitor.on_request(r);
+                if let Some(early) = monitor.take_early(wire) {
+                    if let Some(e) = monitor.on_rollout(early, resolved) {
+                        let line = episode_line(e, resolved.plant.score_unit());
+                        bar.set_position(monitor.rollouts.len() as u64);
+                        say(&bar, line);
+                        plot_last_paths(dir, resolved, &monitor);
+                    }
+                }
+            },
             rollout = bus.rollouts.recv_valid() => if let Some(r) = rollout {
                 if let Some(e) = monitor.on_rollout(r, resolved) {
-                    let line = episode_line(e);
+                    let line = episode_line(e, resolved.plant.score_unit());
                     bar.set_position(monitor.rollouts.len() as u64);
                     say(&bar, line);
+                    plot_last_paths(dir, resolved, &monitor);
                 }
             },
             policy = bus.policies.recv_valid() => if let Some(p) = policy {
@@ -603,8 +762,9 @@ async fn follow(
             match tokio::time::timeout_at(deadline, bus.rollouts.recv_valid()).await {
                 Ok(Some(r)) => {
                     if let Some(e) = monitor.on_rollout(r, resolved) {
-                        let line = episode_line(e);
+                        let line = episode_line(e, resolved.plant.score_unit());
                         say(&bar, line);
+                        plot_last_paths(dir, resolved, &monitor);
                     }
                 }
                 Ok(None) | Err(_) => break,
@@ -613,7 +773,10 @@ async fn follow(
     }
     bar.finish_and_clear();
     let ended = children
-        .shutdown(&[RUNNER, plant_node, LEARNER], Duration::from_secs(5))
+        .shutdown(
+            &[RUNNER, plant_node, LEARNER, RECORDER],
+            Duration::from_secs(5),
+        )
         .await;
     for exit in ended {
         tracing::debug!(name = %exit.name, status = %describe(exit.status), "stopped");
@@ -630,6 +793,7 @@ async fn follow(
         final_cost: monitor.episodes.last().map(|e| e.cost),
         final_success: monitor.episodes.last().and_then(|e| e.success),
         total_transitions: monitor.episodes.last().map_or(0, |e| e.total_transitions),
+        from_run: opts.from.as_ref().map(|d| d.display().to_string()),
         episodes: monitor.episodes.clone(),
     };
     results::write_all(dir, &summary, &monitor.rollouts, &monitor.policies)?;
@@ -644,4 +808,62 @@ async fn follow(
         dir: dir.to_owned(),
         summary,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::resolve::resolve;
+
+    fn request(wire: u64, seed: u64) -> EpisodeRequest {
+        EpisodeRequest {
+            episode: wire,
+            policy_version: 0,
+            horizon: 2,
+            mode: bus::EpisodeMode::Random,
+            seed,
+        }
+    }
+
+    fn rollout(wire: u64, cost: f64) -> RolloutMsg {
+        RolloutMsg {
+            episode: wire,
+            policy_version: 0,
+            states: vec![vec![10.0, 0.0]; 3],
+            actions_applied: vec![vec![0.0]; 2],
+            late_steps: 0,
+            step_costs: vec![cost / 3.0; 3],
+            cost,
+        }
+    }
+
+    #[test]
+    fn monitor_matches_rollouts_to_requests_whatever_the_order() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../experiments/valve.toml");
+        let resolved = resolve(&path, &Overrides::default()).unwrap();
+        let mut m = Monitor::default();
+        // In order.
+        m.on_request(request(0, 100));
+        assert!(m.on_rollout(rollout(0, 1.0), &resolved).is_some());
+        // The next request seen before the rollout of the one before.
+        m.on_request(request(1, 101));
+        m.on_request(request(2, 102));
+        assert!(m.on_rollout(rollout(1, 2.0), &resolved).is_some());
+        // A rollout seen before its request.
+        assert!(m.on_rollout(rollout(3, 4.0), &resolved).is_none());
+        m.on_request(request(3, 103));
+        let early = m.take_early(3).unwrap();
+        assert!(m.on_rollout(rollout(2, 3.0), &resolved).is_some());
+        assert!(m.on_rollout(early, &resolved).is_some());
+        // A re-issued request (same seed) supersedes the old wire number.
+        m.on_request(request(4, 104));
+        m.on_request(request(5, 104));
+        assert!(m.on_rollout(rollout(4, 9.0), &resolved).is_none());
+        assert!(m.on_rollout(rollout(5, 5.0), &resolved).is_some());
+        let costs: Vec<f64> = m.episodes.iter().map(|e| e.cost).collect();
+        assert_eq!(costs, [1.0, 2.0, 3.0, 4.0, 5.0]);
+        let indices: Vec<u32> = m.episodes.iter().map(|e| e.index).collect();
+        assert_eq!(indices, [0, 1, 2, 3, 4]);
+        assert!(m.pending.is_empty() && m.early.is_empty());
+    }
 }

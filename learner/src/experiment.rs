@@ -112,17 +112,39 @@ pub struct PlantSection {
     pub settings: toml::Table,
 }
 
-/// `[protocol]`: `random_episodes` random episodes, then `learn_episodes`
-/// times {train, optimise, run}, every episode `horizon` steps long.
+/// `[protocol]`: `random_episodes` random episodes of `random_horizon`
+/// steps (default `horizon`), then `learn_episodes` times {train, optimise,
+/// run}, every learned episode `horizon` steps long (the horizon the policy
+/// is optimised for too).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Protocol {
-    /// Episodes with uniformly random actions (at least 1).
+    /// Episodes with uniformly random actions (at least 1, unless the run
+    /// starts from another run's data).
     pub random_episodes: u32,
     /// Learning iterations, each ending with one episode of the new policy.
     pub learn_episodes: u32,
-    /// Steps per episode `H` (the rollout has `H + 1` states).
+    /// Steps per learned episode `H` (the rollout has `H + 1` states), and
+    /// the prediction horizon of policy optimisation.
     pub horizon: u32,
+    /// Steps per random episode; default `horizon`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub random_horizon: Option<u32>,
+}
+
+impl Protocol {
+    /// Steps of a random episode.
+    pub fn random_horizon(&self) -> u32 {
+        self.random_horizon.unwrap_or(self.horizon)
+    }
+
+    /// Steps of an episode of `mode`.
+    pub fn horizon_of(&self, mode: bus::messages::EpisodeMode) -> u32 {
+        match mode {
+            bus::messages::EpisodeMode::Random => self.random_horizon(),
+            _ => self.horizon,
+        }
+    }
 }
 
 /// `[task]`: action bounds and the start state distribution.
@@ -139,14 +161,54 @@ pub struct Task {
     pub start_std: Vec<f64>,
 }
 
-/// `[cost]`: `c(x) = 1 - exp(-½ (x - target)ᵀ diag(weights) (x - target))`.
+/// `[cost]`: a saturating cost `1 - exp(-½ (x - target)ᵀ diag(w) (x - target))`,
+/// or the sum of several with the same target (one `w` per term, e.g. a wide
+/// and a peaked one), optionally with wrapped angle errors.
+///
+/// ```toml
+/// [cost]
+/// target = [90.0, 0.0]
+/// weights = [0.01, 0.0]                          # one term
+/// # weights = [[0.01, 0.0], [0.25, 0.0]]        # or a sum of terms
+/// # wrap_angles = [2]                            # 0-based angle dimensions
+/// ```
+///
+/// For a wrapped angle `θ` with goal `g` the cost sees the chord
+/// `(sin θ − sin g, cos θ − cos g)` instead of `θ − g`, both components
+/// weighted with that dimension's `w`: the squared chord `4 sin²((θ − g)/2)`
+/// equals `(θ − g)²` to fourth order near the goal and is 2π-periodic
+/// (PILCO's trigonometric augmentation, closed form at Gaussian states).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CostSpec {
     /// Goal state.
     pub target: Vec<f64>,
-    /// Diagonal of `W`, non-negative (`1/σ_c²` per costed dimension, 0 elsewhere).
-    pub weights: Vec<f64>,
+    /// Diagonal of `W` per term, non-negative (`1/σ_c²` per costed
+    /// dimension, 0 elsewhere).
+    pub weights: CostWeights,
+    /// State dimensions whose error wraps at ±π (0-based, distinct).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub wrap_angles: Vec<usize>,
+}
+
+/// `cost.weights`: one diagonal, or one per term of a sum.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum CostWeights {
+    /// A single saturating cost.
+    One(Vec<f64>),
+    /// A sum of saturating costs.
+    Sum(Vec<Vec<f64>>),
+}
+
+impl CostWeights {
+    /// The diagonals of the terms.
+    pub fn terms(&self) -> Vec<&[f64]> {
+        match self {
+            CostWeights::One(w) => vec![w.as_slice()],
+            CostWeights::Sum(ws) => ws.iter().map(Vec::as_slice).collect(),
+        }
+    }
 }
 
 /// The prior mean of the dynamics GP.
@@ -294,6 +356,28 @@ impl Experiment {
         self.protocol.random_episodes + self.protocol.learn_episodes
     }
 
+    /// [`Experiment::validate`], and that the random episodes give the
+    /// first model something to train on (a run that starts from another
+    /// run's data checks only [`Experiment::validate`]).
+    pub fn validate_standalone(&self) -> Result<(), ExperimentError> {
+        self.validate()?;
+        let p = &self.protocol;
+        if p.random_episodes == 0 {
+            return Err(invalid(
+                "protocol.random_episodes",
+                "must be at least 1: the first model is trained on random data \
+                 (or start from another run's data)",
+            ));
+        }
+        if u64::from(p.random_episodes) * u64::from(p.random_horizon()) < 2 {
+            return Err(invalid(
+                "protocol.random_horizon",
+                "the random episodes must give at least 2 transitions to train on",
+            ));
+        }
+        Ok(())
+    }
+
     /// Checks every value; the error names the first bad field.
     pub fn validate(&self) -> Result<(), ExperimentError> {
         RunName::new(&self.name).map_err(|e| invalid("name", e.to_string()))?;
@@ -301,23 +385,16 @@ impl Experiment {
             return Err(invalid("plant.kind", "is empty"));
         }
         let p = &self.protocol;
-        if p.random_episodes == 0 {
-            return Err(invalid(
-                "protocol.random_episodes",
-                "must be at least 1: the first model is trained on random data",
-            ));
-        }
-        if p.horizon == 0 || p.horizon > bus::messages::MAX_HORIZON {
-            return Err(invalid(
-                "protocol.horizon",
-                format!("{} is not in 1..={}", p.horizon, bus::messages::MAX_HORIZON),
-            ));
-        }
-        if u64::from(p.random_episodes) * u64::from(p.horizon) < 2 {
-            return Err(invalid(
-                "protocol.horizon",
-                "the random episodes must give at least 2 transitions to train on",
-            ));
+        for (field, h) in [
+            ("protocol.horizon", p.horizon),
+            ("protocol.random_horizon", p.random_horizon()),
+        ] {
+            if h == 0 || h > bus::messages::MAX_HORIZON {
+                return Err(invalid(
+                    field,
+                    format!("{h} is not in 1..={}", bus::messages::MAX_HORIZON),
+                ));
+            }
         }
         let d = self.state_dim();
         let f = self.action_dim();
@@ -334,12 +411,36 @@ impl Experiment {
             return Err(invalid(format!("task.start_std[{i}]"), "is negative"));
         }
         check_vec("cost.target", &self.cost.target, Some(d))?;
-        check_vec("cost.weights", &self.cost.weights, Some(d))?;
-        if let Some(i) = self.cost.weights.iter().position(|&w| w < 0.0) {
-            return Err(invalid(format!("cost.weights[{i}]"), "is negative"));
+        let terms = self.cost.weights.terms();
+        if terms.is_empty() {
+            return Err(invalid("cost.weights", "has no terms"));
         }
-        if self.cost.weights.iter().all(|&w| w == 0.0) {
-            return Err(invalid("cost.weights", "are all zero: nothing is costed"));
+        for (k, w) in terms.iter().enumerate() {
+            let field = match self.cost.weights {
+                CostWeights::One(_) => "cost.weights".to_owned(),
+                CostWeights::Sum(_) => format!("cost.weights[{k}]"),
+            };
+            check_vec(&field, w, Some(d))?;
+            if let Some(i) = w.iter().position(|&w| w < 0.0) {
+                return Err(invalid(format!("{field}[{i}]"), "is negative"));
+            }
+            if w.iter().all(|&w| w == 0.0) {
+                return Err(invalid(field, "are all zero: nothing is costed"));
+            }
+        }
+        for (k, &a) in self.cost.wrap_angles.iter().enumerate() {
+            if a >= d {
+                return Err(invalid(
+                    format!("cost.wrap_angles[{k}]"),
+                    format!("{a} is not a state dimension (0..{d})"),
+                ));
+            }
+            if self.cost.wrap_angles[..k].contains(&a) {
+                return Err(invalid(
+                    format!("cost.wrap_angles[{k}]"),
+                    format!("{a} is listed twice"),
+                ));
+            }
         }
         if self.model.mean == MeanChoice::Identity && d == 0 {
             return Err(invalid("model.mean", "identity needs a state"));
@@ -431,6 +532,7 @@ fn splitmix64(x: u64) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use bus::messages::EpisodeMode;
 
     const GOOD: &str = r#"
 name = "valve"
@@ -454,7 +556,9 @@ weights = [0.01, 0.0]
 
     fn with(replace: &str, by: &str) -> Result<Experiment, ExperimentError> {
         assert!(GOOD.contains(replace), "{replace}");
-        Experiment::from_toml_str(&GOOD.replace(replace, by), "test")
+        let e = Experiment::from_toml_str(&GOOD.replace(replace, by), "test")?;
+        e.validate_standalone()?;
+        Ok(e)
     }
 
     fn field_of(err: ExperimentError) -> String {
@@ -519,6 +623,50 @@ weights = [0.01, 0.0]
         }
         let e = with("[cost]", "[policy]\ncentres = 0\n[cost]").unwrap_err();
         assert_eq!(field_of(e), "policy.centres");
+        let e = with(
+            "weights = [0.01, 0.0]",
+            "weights = [[0.01, 0.0], [0.1, -2.0]]",
+        );
+        assert_eq!(field_of(e.unwrap_err()), "cost.weights[1][1]");
+        let e = with("weights = [0.01, 0.0]", "weights = [[0.01, 0.0], [0.1]]");
+        assert_eq!(field_of(e.unwrap_err()), "cost.weights[1]");
+        let e = with(
+            "weights = [0.01, 0.0]",
+            "weights = [0.01, 0.0]\nwrap_angles = [2]",
+        );
+        assert_eq!(field_of(e.unwrap_err()), "cost.wrap_angles[0]");
+        let e = with(
+            "weights = [0.01, 0.0]",
+            "weights = [0.01, 0.0]\nwrap_angles = [1, 1]",
+        );
+        assert_eq!(field_of(e.unwrap_err()), "cost.wrap_angles[1]");
+        let e = with("horizon = 15", "horizon = 15\nrandom_horizon = 0");
+        assert_eq!(field_of(e.unwrap_err()), "protocol.random_horizon");
+    }
+
+    #[test]
+    fn per_phase_horizons_and_cost_sums_parse() {
+        let e = with("horizon = 15", "horizon = 15\nrandom_horizon = 30").unwrap();
+        assert_eq!(e.protocol.horizon_of(EpisodeMode::Random), 30);
+        assert_eq!(e.protocol.horizon_of(EpisodeMode::Policy), 15);
+        let e = with(
+            "weights = [0.01, 0.0]",
+            "weights = [[0.01, 0.0], [1.0, 0.0]]\nwrap_angles = [0]",
+        )
+        .unwrap();
+        assert_eq!(e.cost.weights.terms().len(), 2);
+        let again = Experiment::from_toml_str(&e.to_toml_string().unwrap(), "again").unwrap();
+        assert_eq!(again, e);
+        // Without the random phase the file is valid, but not on its own.
+        let e = Experiment::from_toml_str(
+            &GOOD.replace("random_episodes = 1", "random_episodes = 0"),
+            "t",
+        )
+        .unwrap();
+        assert_eq!(
+            field_of(e.validate_standalone().unwrap_err()),
+            "protocol.random_episodes"
+        );
     }
 
     #[test]

@@ -20,15 +20,16 @@
 //! the same data and seeds give bit-identical policies.
 
 use crate::dataset::Dataset;
-use crate::experiment::{ControllerChoice, Experiment};
+use crate::experiment::{ControllerChoice, CostSpec, Experiment};
 use bus::ControllerParams;
 use faer::{Col, Mat};
 use pilco::controller::{Controller, ControllerError, LinearController, RbfController, Squashed};
-use pilco::cost::{CostError, SaturatingCost};
+use pilco::cost::{Cost, CostError, CostMoments, SaturatingCost, SaturatingSum};
 use pilco::gp::train::{train, TrainOptions};
 use pilco::gp::GpModel;
 use pilco::gp::{GaussianInput, GpError, MeanKind};
 use pilco::optim::{minimize, Objective, OptimOptions};
+use pilco::propagate::{AugmentedCost, PropagateError};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -55,6 +56,9 @@ pub enum ImproveError {
     /// The cost could not be built.
     #[error("building the cost: {0}")]
     Cost(#[from] CostError),
+    /// The angle-wrapped cost could not be built.
+    #[error("building the angle-wrapped cost: {0}")]
+    WrappedCost(#[from] PropagateError),
     /// Policy search could not start or evaluate.
     #[error("policy search: {0}")]
     Search(SearchFailure),
@@ -84,7 +88,7 @@ pub struct LearnConfig {
     /// Start state distribution.
     pub initial: GaussianInput,
     /// Immediate cost.
-    pub cost: SaturatingCost,
+    pub cost: LearnCost,
     /// Squashing bounds.
     pub u_max: Vec<f64>,
 }
@@ -96,11 +100,6 @@ impl LearnConfig {
         let mut cov = Mat::<f64>::zeros(d, d);
         for (i, s) in exp.task.start_std.iter().enumerate() {
             cov[(i, i)] = s * s;
-        }
-        let target = Col::from_fn(d, |i| exp.cost.target[i]);
-        let mut weight = Mat::<f64>::zeros(d, d);
-        for (i, w) in exp.cost.weights.iter().enumerate() {
-            weight[(i, i)] = *w;
         }
         let train = TrainOptions {
             restarts: exp.model.train_restarts,
@@ -124,9 +123,83 @@ impl LearnConfig {
             restarts: exp.policy.restarts,
             horizon: exp.protocol.horizon as usize,
             initial: GaussianInput::new(exp.task.start_mean.clone(), cov),
-            cost: SaturatingCost::new(target, weight)?,
+            cost: LearnCost::new(&exp.cost)?,
             u_max: exp.task.action_max.clone(),
         })
+    }
+}
+
+/// The immediate cost the policy is optimised for: the experiment's sum of
+/// saturating costs, seen through the angle augmentation when angles wrap
+/// (see [`CostSpec`]).
+#[derive(Debug, Clone)]
+pub enum LearnCost {
+    /// No wrapped angles.
+    Plain(SaturatingSum),
+    /// A sum on the angle-augmented state `[x, sin x_a, cos x_a, …]`.
+    Wrapped(AugmentedCost<SaturatingSum>),
+}
+
+impl LearnCost {
+    /// The cost of a (validated) `[cost]` section.
+    pub fn new(spec: &CostSpec) -> Result<Self, ImproveError> {
+        let d = spec.target.len();
+        let angles = &spec.wrap_angles;
+        let aug = d + 2 * angles.len();
+        // Augmented target: the state's, then (sin g_a, cos g_a) per angle.
+        let mut target = spec.target.clone();
+        for &a in angles {
+            target.push(spec.target[a].sin());
+            target.push(spec.target[a].cos());
+        }
+        let mut terms = Vec::new();
+        for w in spec.weights.terms() {
+            let mut diag = w.to_vec();
+            for &a in angles {
+                // The chord replaces the raw angle error in this term.
+                diag.push(w[a]);
+                diag.push(w[a]);
+                diag[a] = 0.0;
+            }
+            let weight = Mat::from_fn(aug, aug, |i, j| if i == j { diag[i] } else { 0.0 });
+            terms.push(SaturatingCost::new(
+                Col::from_fn(aug, |i| target[i]),
+                weight,
+            )?);
+        }
+        let sum = SaturatingSum::new(terms)?;
+        if angles.is_empty() {
+            Ok(LearnCost::Plain(sum))
+        } else {
+            Ok(LearnCost::Wrapped(AugmentedCost::new(
+                d,
+                angles.clone(),
+                sum,
+            )?))
+        }
+    }
+
+    fn inner(&self) -> &dyn Cost {
+        match self {
+            LearnCost::Plain(c) => c,
+            LearnCost::Wrapped(c) => c,
+        }
+    }
+}
+
+impl Cost for LearnCost {
+    fn dim(&self) -> usize {
+        self.inner().dim()
+    }
+    fn value(&self, x: faer::ColRef<'_, f64>) -> Result<f64, CostError> {
+        self.inner().value(x)
+    }
+    fn expected(
+        &self,
+        m: faer::ColRef<'_, f64>,
+        s: faer::MatRef<'_, f64>,
+    ) -> Result<CostMoments, CostError> {
+        self.inner().expected(m, s)
     }
 }
 
@@ -235,6 +308,26 @@ pub struct Improvement {
     pub status: String,
     /// Predicted state means `m_0 .. m_H` of the optimised policy.
     pub predicted_means: Vec<Vec<f64>>,
+}
+
+impl Improvement {
+    /// The record of an iteration that failed with `reason` and kept
+    /// `controller` (the previous policy): no prediction, no timings.
+    pub fn kept(controller: LearnedController, transitions: usize, reason: &ImproveError) -> Self {
+        Improvement {
+            controller,
+            predicted_j: f64::NAN,
+            initial_j: f64::NAN,
+            nlml: f64::NAN,
+            transitions,
+            train_secs: 0.0,
+            optimise_secs: 0.0,
+            evals: 0,
+            iterations: 0,
+            status: format!("failed, previous policy kept: {reason}"),
+            predicted_means: Vec::new(),
+        }
+    }
 }
 
 fn random_controller(
@@ -470,9 +563,9 @@ fn unreachable_empty<T>() -> Result<T, ImproveError> {
 
 mod search {
     //! pilco's policy search behind the small interface the optimiser loop uses.
+    use super::LearnCost;
     use super::{LearnConfig, SearchFailure};
     use pilco::controller::Controller;
-    use pilco::cost::SaturatingCost;
     use pilco::gp::GpModel;
     use pilco::policy_search::PolicySearch;
 
@@ -480,7 +573,7 @@ mod search {
         SearchFailure(e.to_string())
     }
 
-    pub(super) struct Search<'a, C>(PolicySearch<&'a GpModel, &'a SaturatingCost, C>);
+    pub(super) struct Search<'a, C>(PolicySearch<&'a GpModel, &'a LearnCost, C>);
 
     impl<'a, C: Controller> Search<'a, C> {
         pub(super) fn new(
@@ -519,5 +612,56 @@ mod search {
         pub(super) fn into_controller(self) -> C {
             self.0.into_controller()
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::experiment::CostWeights;
+    use faer::{ColRef, MatRef};
+
+    fn spec(wrap: Vec<usize>) -> CostSpec {
+        CostSpec {
+            target: vec![0.5, 0.3],
+            weights: CostWeights::Sum(vec![vec![1.0, 1.0], vec![25.0, 100.0]]),
+            wrap_angles: wrap,
+        }
+    }
+
+    #[test]
+    fn wrapped_cost_is_periodic_and_matches_the_plain_one_near_the_goal() {
+        let plain = LearnCost::new(&spec(vec![])).unwrap();
+        let wrapped = LearnCost::new(&spec(vec![1])).unwrap();
+        let tau = std::f64::consts::TAU;
+        let at = |c: &LearnCost, x: [f64; 2]| c.value(ColRef::from_slice(&x)).unwrap();
+        // 2π-periodic in the wrapped angle, not in the other dimension.
+        let x = [0.7, 0.3 + 1.0];
+        assert!((at(&wrapped, x) - at(&wrapped, [x[0], x[1] - tau])).abs() < 1e-12);
+        assert!((at(&plain, x) - at(&plain, [x[0], x[1] - tau])).abs() > 0.1);
+        // The squared chord 4 sin²(e/2) = e² (1 - e²/12 + …): at e = 0.01 the
+        // angle's share of each exponent shrinks by e²/12 = 8.3e-6, so the
+        // costs agree to that relative order (measured 4.1e-6), not better.
+        let near = [0.52, 0.31];
+        let (p, w) = (at(&plain, near), at(&wrapped, near));
+        assert!((p - w).abs() < 1e-5 * p, "{p} vs {w}");
+        assert!(
+            (p - w).abs() > 1e-7 * p,
+            "the chord is not the raw error: {p} vs {w}"
+        );
+        // A sum of terms: zero at the goal, the number of terms far away.
+        assert!(at(&wrapped, [0.5, 0.3]).abs() < 1e-15);
+        assert!((at(&plain, [50.0, 30.0]) - 2.0).abs() < 1e-12);
+        // The expected cost at a narrow Gaussian is the cost at its mean.
+        let s = faer::Mat::<f64>::from_fn(2, 2, |i, j| if i == j { 1e-12 } else { 0.0 });
+        let e = wrapped
+            .expected(ColRef::from_slice(&x), MatRef::from(s.as_ref()))
+            .unwrap();
+        assert!(
+            (e.mean - at(&wrapped, x)).abs() < 1e-9,
+            "{} vs {}",
+            e.mean,
+            at(&wrapped, x)
+        );
     }
 }

@@ -7,14 +7,17 @@
 //!   (GP training, policy search), seeded and deterministic.
 //! * [`node`]: the protocol on the bus (episode requests, rollouts, policy
 //!   publication and queryable, status).
+//! * [`offline`]: a recorded run read back from its MCAP log, re-learned
+//!   without a plant, or preloaded to resume it or start from it.
 //!
-//! Depends on `pilco` (maths) and `bus` (wire contract); the maths modules
-//! use neither Zenoh nor tokio.
+//! Depends on `pilco` (maths), `bus` (wire contract) and `recorder` (reading
+//! logs, in [`offline`]); the maths modules use neither Zenoh nor tokio.
 
 pub mod dataset;
 pub mod experiment;
 pub mod improve;
 pub mod node;
+pub mod offline;
 
 pub use dataset::Dataset;
 pub use experiment::{derive_seed, Experiment, ExperimentError, MeanChoice, SeedUse};

@@ -1,6 +1,6 @@
 //! `learner`: runs an experiment's learning protocol over the bus.
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use bus::{NodeName, WireFormat, ZenohArgs};
 use clap::Parser;
 use learner::{Experiment, LearnerNode, MeanChoice, NodeConfig};
@@ -17,15 +17,57 @@ use std::time::Duration;
 /// Waits for the plant's and the runner's liveliness tokens first. Progress
 /// goes to `pilco/<run>/status/<node>`. Exits 0 once every episode is done.
 ///
+/// With --resume LOG it continues an interrupted run of that experiment:
+/// the completed episodes' rollouts in the log are the starting dataset, the
+/// last one's policy the warm start, and the protocol goes on from the next
+/// episode. With --from LOG it starts from another run's data: that log's
+/// rollouts are the starting dataset and its final policy the first warm
+/// start. With --from-mcap LOG it learns offline, without the bus: it
+/// rebuilds the dataset from the logged rollouts and re-learns every policy
+/// (lockstep runs reproduce the logged parameters bit for bit).
+///
 /// Example: learner --run valve-1 --mode client --connect tcp/127.0.0.1:7447 --experiment experiments/valve.toml
+///
+/// Example: learner --from-mcap runs/valve-20261213-155516/log.mcap --check
 #[derive(Debug, Parser)]
 #[command(name = "learner", version)]
 struct Cli {
     #[command(flatten)]
     zenoh: ZenohArgs,
-    /// Experiment file (TOML), e.g. experiments/valve.toml.
-    #[arg(long, value_name = "FILE")]
-    experiment: PathBuf,
+    /// Experiment file (TOML), e.g. experiments/valve.toml (with
+    /// --from-mcap: instead of the logged configuration).
+    #[arg(long, value_name = "FILE", required_unless_present = "from_mcap")]
+    experiment: Option<PathBuf>,
+    /// Continue the interrupted run recorded in this MCAP log (a run of
+    /// --experiment) from its next episode.
+    #[arg(long, value_name = "LOG", conflicts_with = "from_mcap")]
+    resume: Option<PathBuf>,
+    /// Start from another run's MCAP log: all its rollouts are the starting
+    /// dataset and the policy of its last episode the first warm start; the
+    /// protocol starts at episode 0 (random_episodes = 0 starts learning at
+    /// once). The dimensions must match --experiment's.
+    #[arg(long, value_name = "LOG", conflicts_with_all = ["resume", "from_mcap"])]
+    from: Option<PathBuf>,
+    /// With --resume: re-learn the warm start from the log (bit-identical to
+    /// an uninterrupted run, costs the learning time so far) instead of
+    /// rebuilding it from the logged policy parameters.
+    #[arg(long, requires = "resume")]
+    resume_exact: bool,
+    /// Learn offline from this MCAP log (no bus): rebuild the dataset from
+    /// the recorded rollouts, re-learn every policy, compare with the logged ones.
+    #[arg(long, value_name = "LOG")]
+    from_mcap: Option<PathBuf>,
+    /// With --from-mcap: fail unless every re-learned policy has the logged
+    /// parameters bit for bit.
+    #[arg(long, requires = "from_mcap")]
+    check: bool,
+    /// With --from-mcap: write the re-learned policies (JSON) to this file.
+    #[arg(long, value_name = "FILE", requires = "from_mcap")]
+    out: Option<PathBuf>,
+    /// Read an unfinished (cut) log up to the cut (--from-mcap, --from;
+    /// --resume always does).
+    #[arg(long)]
+    allow_truncated: bool,
     /// Override the experiment's master seed.
     #[arg(long)]
     seed: Option<u64>,
@@ -55,28 +97,28 @@ struct Cli {
     node: NodeName,
 }
 
-fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_writer(std::io::stderr)
-        .init();
-}
-
-async fn shutdown_signal() -> Result<()> {
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-        .context("installing the SIGTERM handler")?;
-    tokio::select! {
-        r = tokio::signal::ctrl_c() => r.context("waiting for Ctrl-C")?,
-        _ = term.recv() => {}
+/// `--from-mcap`: re-learn offline and report against the log.
+fn from_mcap(cli: &Cli, log: &std::path::Path) -> Result<()> {
+    let logged = learner::offline::read_run(log, cli.allow_truncated)?;
+    for (topic, why) in &logged.skipped {
+        eprintln!("warning: {topic}: {why}");
     }
-    Ok(())
-}
-
-async fn run(cli: Cli) -> Result<()> {
-    let mut exp = Experiment::load(&cli.experiment)?;
+    if logged.episodes.is_empty() {
+        let skipped: Vec<&str> = logged.skipped.iter().map(|(t, _)| t.as_str()).collect();
+        anyhow::bail!(
+            "{}: no episodes (episode requests answered by rollouts) in the log{}",
+            log.display(),
+            if skipped.is_empty() {
+                String::new()
+            } else {
+                format!("; skipped channels: {}", skipped.join(", "))
+            }
+        );
+    }
+    let mut exp = match &cli.experiment {
+        Some(path) => Experiment::load(path)?,
+        None => logged.experiment()?,
+    };
     if let Some(seed) = cli.seed {
         exp.seed = seed;
     }
@@ -84,6 +126,103 @@ async fn run(cli: Cli) -> Result<()> {
         exp.model.mean = mean;
     }
     exp.validate()?;
+    eprintln!(
+        "{}: {} episodes, {} policies logged (run {}); re-learning {} iterations",
+        log.display(),
+        logged.episodes.len(),
+        logged.policies.len(),
+        logged.run.as_deref().unwrap_or("?"),
+        learner::offline::relearnable_iterations(&exp, logged.episodes.len())
+    );
+    let relearned = learner::offline::relearn(&logged, &exp, None, &mut |_, _| {})?;
+    let mut differing = Vec::new();
+    for r in &relearned {
+        let verdict = match (r.identical(), r.max_abs_diff()) {
+            (Some(true), _) => "identical to the log".to_owned(),
+            (Some(false), d) => {
+                differing.push(r.policy.version);
+                format!(
+                    "DIFFERS from the log (max |Δ| = {:e})",
+                    d.unwrap_or(f64::NAN)
+                )
+            }
+            (None, _) => "not in the log".to_owned(),
+        };
+        println!(
+            "policy v{}: predicted J {:.6}, nlml {:.3}, {} transitions, {:.1} s: {verdict}",
+            r.policy.version,
+            r.improvement.predicted_j,
+            r.improvement.nlml,
+            r.improvement.transitions,
+            r.improvement.train_secs + r.improvement.optimise_secs
+        );
+    }
+    if let Some(out) = &cli.out {
+        let policies: Vec<&bus::PolicyMsg> = relearned.iter().map(|r| &r.policy).collect();
+        let text = serde_json::to_string_pretty(&policies)?;
+        std::fs::write(out, text + "\n")
+            .map_err(|e| anyhow::anyhow!("writing {}: {e}", out.display()))?;
+    }
+    if cli.check && !differing.is_empty() {
+        anyhow::bail!(
+            "re-learned policies {differing:?} differ from the logged ones (same experiment and build?)"
+        );
+    }
+    Ok(())
+}
+
+async fn run(cli: Cli) -> Result<()> {
+    if let Some(log) = &cli.from_mcap {
+        return from_mcap(&cli, log);
+    }
+    let Some(path) = &cli.experiment else {
+        anyhow::bail!("--experiment is required");
+    };
+    let mut exp = Experiment::load(path)?;
+    if let Some(seed) = cli.seed {
+        exp.seed = seed;
+    }
+    if let Some(mean) = cli.mean {
+        exp.model.mean = mean;
+    }
+    if cli.resume.is_none() && cli.from.is_none() {
+        // A fresh run trains its first model on its own random episodes.
+        exp.validate_standalone()?;
+    } else {
+        exp.validate()?;
+    }
+    let start = match &cli.resume {
+        Some(log) => {
+            let logged = learner::offline::read_run(log, true)?;
+            let preload = if cli.resume_exact {
+                learner::offline::Preload::resume_exact(&logged, &exp)?
+            } else {
+                learner::offline::Preload::resume(&logged, &exp)?
+            };
+            tracing::info!(
+                log = %log.display(),
+                episodes_done = preload.episode_offset,
+                warm_start = preload.warm_start.is_some(),
+                exact = cli.resume_exact,
+                "resuming"
+            );
+            preload.prepare(&exp)?
+        }
+        None => match &cli.from {
+            Some(log) => {
+                let logged = learner::offline::read_run(log, cli.allow_truncated)?;
+                let preload = learner::offline::Preload::from_run(&logged, &exp)?;
+                tracing::info!(
+                    log = %log.display(),
+                    rollouts = preload.rollouts.len(),
+                    warm_start = preload.warm_start.is_some(),
+                    "starting from another run"
+                );
+                preload.prepare(&exp)?
+            }
+            None => learner::offline::Prepared::fresh(&exp),
+        },
+    };
     let keys = cli.zenoh.keys()?;
     let mut config = NodeConfig::new(cli.node, cli.plant_node, cli.runner_node);
     config.wait_for = cli.wait_for;
@@ -93,8 +232,8 @@ async fn run(cli: Cli) -> Result<()> {
     let session = bus::open_session(&cli.zenoh).await?;
     let mut node = LearnerNode::start(session.clone(), keys, config, exp).await?;
     let end = tokio::select! {
-        r = node.run() => Some(r),
-        r = shutdown_signal() => {
+        r = node.run_prepared(start) => Some(r),
+        r = bus::cli::shutdown_signal() => {
             r?;
             None
         }
@@ -126,7 +265,7 @@ async fn run(cli: Cli) -> Result<()> {
 #[tokio::main]
 async fn main() {
     let cli = Cli::parse();
-    init_tracing();
+    bus::cli::init_tracing();
     let code = match run(cli).await {
         Ok(()) => 0,
         Err(err) => {

@@ -255,6 +255,17 @@ impl LearnerNode {
 
     /// Runs the whole protocol.
     pub async fn run(&mut self) -> Result<Outcome, LearnerError> {
+        let fresh = crate::offline::Prepared::fresh(&self.exp);
+        self.run_prepared(fresh).await
+    }
+
+    /// [`LearnerNode::run`] from earlier data ([`crate::offline::Preload`]):
+    /// the dataset starts with its transitions, the protocol at its episode
+    /// offset, and the first learning iteration warm-starts from its policy.
+    pub async fn run_prepared(
+        &mut self,
+        start: crate::offline::Prepared,
+    ) -> Result<Outcome, LearnerError> {
         let mut waiting = vec![
             self.config.plant_node.clone(),
             self.config.runner_node.clone(),
@@ -270,7 +281,12 @@ impl LearnerNode {
             policies: Vec::new(),
             improvements: Vec::new(),
         };
-        let mut data = Dataset::new(exp.state_dim(), exp.action_dim());
+        let crate::offline::Prepared {
+            dataset: mut data,
+            warm_start,
+            episode_offset,
+        } = start;
+        self.next_wire = self.next_wire.max(u64::from(episode_offset));
         let random = PolicyMsg {
             version: 0,
             controller: ControllerParams::Random {
@@ -281,17 +297,38 @@ impl LearnerNode {
         self.publish_policy(&random).await?;
         outcome.policies.push(random);
 
-        let mut index = 0u32;
-        for _ in 0..exp.protocol.random_episodes {
+        let mut index = episode_offset;
+        while index < exp.protocol.random_episodes {
             let record = self
                 .run_episode(index, EpisodeMode::Random, 0, &mut data)
                 .await?;
             outcome.episodes.push(record);
             index += 1;
         }
-        let mut previous: Option<LearnedController> = None;
-        for iteration in 0..exp.protocol.learn_episodes {
-            let improvement = self.learn(iteration, index, &data, previous.take()).await?;
+        let mut previous: Option<LearnedController> = warm_start;
+        for iteration in
+            index.saturating_sub(exp.protocol.random_episodes)..exp.protocol.learn_episodes
+        {
+            let improvement = match self.learn(iteration, index, &data, previous.clone()).await {
+                Ok(improvement) => improvement,
+                // A failed iteration (the GP does not train, the
+                // optimisation cannot evaluate) keeps the previous policy,
+                // as PILCO MATLAB does, so the run goes on with more data.
+                Err(LearnerError::Improve { iteration, source }) if previous.is_some() => {
+                    let kept = previous.clone().ok_or(LearnerError::Closed)?;
+                    tracing::error!(iteration, reason = %source,
+                        "learning iteration failed; the previous policy is kept");
+                    self.report(
+                        Phase::Optimising,
+                        Some(index),
+                        None,
+                        &format!("iteration {iteration} failed ({source}); previous policy kept"),
+                    )
+                    .await;
+                    Improvement::kept(kept, data.len(), &source)
+                }
+                Err(err) => return Err(err),
+            };
             let version = u64::from(iteration) + 1;
             let policy = PolicyMsg {
                 version,
@@ -432,7 +469,7 @@ impl LearnerNode {
         policy_version: u64,
         data: &mut Dataset,
     ) -> Result<EpisodeRecord, LearnerError> {
-        let horizon = self.exp.protocol.horizon;
+        let horizon = self.exp.protocol.horizon_of(mode);
         let mut request = EpisodeRequest {
             episode: 0,
             policy_version,

@@ -1,6 +1,6 @@
 //! `policy-runner`: answers every plant state with the current policy's action.
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use bus::{Dims, NodeName, WireFormat, ZenohArgs};
 use clap::Parser;
 use policy_runner::{Runner, RunnerConfig};
@@ -43,26 +43,6 @@ struct Cli {
     node: NodeName,
 }
 
-fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_writer(std::io::stderr)
-        .init();
-}
-
-async fn shutdown_signal() -> Result<()> {
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-        .context("installing the SIGTERM handler")?;
-    tokio::select! {
-        r = tokio::signal::ctrl_c() => r.context("waiting for Ctrl-C")?,
-        _ = term.recv() => {}
-    }
-    Ok(())
-}
-
 async fn run(cli: Cli) -> Result<()> {
     let keys = cli.zenoh.keys()?;
     let mut config = RunnerConfig::new(cli.node.clone());
@@ -81,7 +61,7 @@ async fn run(cli: Cli) -> Result<()> {
             runner.run().await?;
             Ok::<_, anyhow::Error>(())
         } => r,
-        r = shutdown_signal() => r,
+        r = bus::cli::shutdown_signal() => r.map_err(anyhow::Error::from),
     };
     session
         .close()
@@ -93,7 +73,7 @@ async fn run(cli: Cli) -> Result<()> {
 #[tokio::main]
 async fn main() -> ExitCode {
     let cli = Cli::parse();
-    init_tracing();
+    bus::cli::init_tracing();
     match run(cli).await {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {

@@ -8,8 +8,8 @@
 //! |---|---|
 //! | [`record`] | subscribe to `pilco/<run>/**` (or any key expression) and write every sample to MCAP, crash-safe |
 //! | [`read`] | open and check a log, its summary and metadata, stream its messages, typed reading for offline learning |
-//! | [`recover`] | rewrite every intact message of a truncated or damaged log into a finished file |
-//! | [`replay`] | republish a log with its original timing and encodings, optionally into another run |
+//! | [`mod@recover`] | rewrite every intact message of a truncated or damaged log into a finished file |
+//! | [`mod@replay`] | republish a log with its original timing and encodings, optionally into another run |
 //! | [`export`] | CSV per channel, and JSON-encoded MCAP for Foxglove |
 //! | [`channel`] | the mapping between Zenoh samples and MCAP channels |
 //! | [`types`] | the bus message types: schema names, JSON Schemas, decoding |
@@ -29,6 +29,17 @@
 //! expression, versions, start), `pilco.experiment` (the configuration, if
 //! given) and `pilco.recording.end` (counts, why it stopped). See
 //! [`channel`] for the full table.
+//!
+//! # In a run
+//!
+//! `lab run` starts `recorder record` before every other process (and waits
+//! for its liveliness token), writing `runs/<name>-<time>/log.mcap` with the
+//! resolved experiment as `pilco.experiment`, and stops it last so that the
+//! file is finished; `lab run --no-record` opts out. The learner reads such
+//! logs back (`learner::offline`: `learner --from-mcap`, `lab run
+//! --resume`). Not recorded: liveliness tokens and queries with their
+//! replies (see `recorder record --help` for why that loses nothing the
+//! offline tools need).
 //!
 //! # Example
 //!

@@ -50,6 +50,22 @@ enum Command {
 /// subscriber is in place: whoever waits for it knows that everything
 /// published from then on is recorded. Chunks are closed at least every
 /// --flush-ms, so a crash loses at most that much (see `recorder recover`).
+///
+/// What is recorded: every sample published (put or delete) on a key the
+/// key expression matches: episode requests, states, actions, rollouts,
+/// policies, statuses, and anything else under the run (kept as raw bytes
+/// with its Zenoh encoding). One channel per key; log_time is the receive
+/// time, publish_time the Zenoh timestamp.
+///
+/// What is not: liveliness tokens (pilco/<run>/alive/<node>: who was up
+/// when; a restart shows in the log as a re-issued episode request under
+/// the next wire number, and in the learner's statuses) and queries with
+/// their replies (the policy queryable answers with the latest policy, which
+/// was published, and so recorded, before it could be queried). Neither is
+/// needed to re-learn, resume or replay a run. Samples published before the
+/// token was declared, or that arrive while the writer queue is full
+/// (counted as dropped in the summary and in pilco.recording.end), are not
+/// in the file either.
 #[derive(Debug, Args)]
 #[command(after_help = "Example:
   recorder record --run valve-1 --connect tcp/127.0.0.1:7447 \\
@@ -88,8 +104,19 @@ struct RecordArgs {
     /// Overwrite the output file if it exists.
     #[arg(long)]
     force: bool,
+    /// An extra KEY=VALUE entry of the `pilco.recording` metadata
+    /// (repeatable), e.g. --meta experiment=valve.
+    #[arg(long = "meta", value_name = "KEY=VALUE", value_parser = parse_meta)]
+    meta: Vec<(String, String)>,
     #[command(flatten)]
     zenoh: bus::ZenohArgs,
+}
+
+fn parse_meta(text: &str) -> std::result::Result<(String, String), String> {
+    match text.split_once('=') {
+        Some((k, v)) if !k.trim().is_empty() => Ok((k.trim().to_owned(), v.to_owned())),
+        _ => Err(format!("`{text}` is not KEY=VALUE with a non-empty KEY")),
+    }
 }
 
 /// Rewrite every intact message of a truncated or damaged MCAP file into a
@@ -254,6 +281,7 @@ async fn record(args: RecordArgs) -> Result<()> {
         .as_deref()
         .map(ExperimentConfig::read)
         .transpose()?;
+    options.metadata.extend(args.meta.iter().cloned());
     options.metadata.insert(
         "command_line".into(),
         std::env::args().collect::<Vec<_>>().join(" "),

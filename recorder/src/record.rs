@@ -7,7 +7,7 @@
 //! MCAP writer. The writer closes the open chunk and flushes the file at
 //! least every [`RecordOptions::flush_interval`] (100 ms by default) on a
 //! timer, not only when a chunk is full, so a crash loses at most that much
-//! (see [`crate::recover`]).
+//! (see [`mod@crate::recover`]).
 //!
 //! The file starts with a `pilco.recording` metadata record (run, key
 //! expression, versions, Zenoh id, start time), then `pilco.experiment`

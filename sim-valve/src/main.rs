@@ -63,26 +63,6 @@ fn load_config(path: Option<&PathBuf>) -> Result<ValveConfig> {
     Ok(config)
 }
 
-fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_writer(std::io::stderr)
-        .init();
-}
-
-async fn shutdown_signal() -> Result<()> {
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-        .context("installing the SIGTERM handler")?;
-    tokio::select! {
-        r = tokio::signal::ctrl_c() => r.context("waiting for Ctrl-C")?,
-        _ = term.recv() => {}
-    }
-    Ok(())
-}
-
 async fn run(cli: Cli) -> Result<()> {
     let config = load_config(cli.config.as_ref())?;
     let plant = ValvePlant::new(config, cli.seed).context("building the valve")?;
@@ -106,7 +86,7 @@ async fn run(cli: Cli) -> Result<()> {
     tracing::info!(run = %keys.run(), node = %cli.node, ?timing, "valve ready");
     let result = tokio::select! {
         r = node.run() => r.map_err(anyhow::Error::from),
-        r = shutdown_signal() => r,
+        r = bus::cli::shutdown_signal() => r.map_err(anyhow::Error::from),
     };
     drop(node);
     session
@@ -119,7 +99,7 @@ async fn run(cli: Cli) -> Result<()> {
 #[tokio::main]
 async fn main() -> ExitCode {
     let cli = Cli::parse();
-    init_tracing();
+    bus::cli::init_tracing();
     match run(cli).await {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {

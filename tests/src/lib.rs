@@ -1,5 +1,5 @@
 //! Support for the end-to-end tests in `tests/tests/`, which spawn the real
-//! binaries (`lab`, `sim-valve`, `policy-runner`, `learner`).
+//! binaries (`lab`, `sim-valve`, `policy-runner`, `learner`, `recorder`).
 //!
 //! # Finding the binaries
 //!
@@ -7,7 +7,7 @@
 //! these live in other packages. So [`bin_dir`] takes the directory the test
 //! executable was built into (`<target>/<profile>/deps/..`, the directory
 //! cargo puts every binary of that profile in) and, once per test process,
-//! runs `cargo build -p lab -p sim-valve -p policy-runner -p learner` with
+//! runs `cargo build -p lab -p sim-valve -p policy-runner -p learner -p recorder` with
 //! the same cargo, profile and target directory, so the binaries are never
 //! stale. Set `E2E_NO_BUILD=1` to skip the build (binaries already built);
 //! `E2E_CARGO_ARGS` adds arguments to it (e.g. `--locked`).
@@ -74,6 +74,8 @@ fn build() -> Result<PathBuf, String> {
             "policy-runner",
             "-p",
             "learner",
+            "-p",
+            "recorder",
         ]);
     if let Ok(extra) = std::env::var("E2E_CARGO_ARGS") {
         cmd.args(extra.split_whitespace());

@@ -51,7 +51,8 @@ async fn a_crashed_plant_fails_the_run_with_its_status_and_log() {
         .await
         .expect("children alive");
     let children = children_of(lab_pid);
-    assert_eq!(children.len(), 3, "{children:?}");
+    // The plant, the runner, the learner and the recorder.
+    assert_eq!(children.len(), 4, "{children:?}");
     let plant = children
         .iter()
         .find(|(_, name)| name == "sim-valve")

@@ -1,0 +1,69 @@
+//! Process plumbing every node binary shares: logging and shutdown.
+//!
+//! ```no_run
+//! # async fn run() -> Result<(), bus::BusError> { Ok(()) }
+//! # #[tokio::main] async fn main() -> Result<(), bus::BusError> {
+//! bus::cli::init_tracing();
+//! tokio::select! {
+//!     r = run() => r?,
+//!     r = bus::cli::shutdown_signal() => r?,
+//! }
+//! # Ok(()) }
+//! ```
+
+use crate::error::BusError;
+use tracing_subscriber::EnvFilter;
+
+/// Filter used when `RUST_LOG` is unset or unparsable: quiet.
+pub const DEFAULT_LOG_FILTER: &str = "warn";
+
+/// Installs the global `tracing` subscriber: formatted logs on stderr
+/// (coloured only when stderr is a terminal), filtered by `RUST_LOG`
+/// (e.g. `RUST_LOG=info,bus=debug`), [`DEFAULT_LOG_FILTER`] otherwise.
+///
+/// An unparsable `RUST_LOG` is reported as a warning and the default is
+/// used. Calling it again (or after another subscriber was installed) does
+/// nothing.
+pub fn init_tracing() {
+    let (filter, bad_filter) = match std::env::var(EnvFilter::DEFAULT_ENV) {
+        Ok(spec) => match EnvFilter::try_new(&spec) {
+            Ok(filter) => (filter, None),
+            Err(err) => (EnvFilter::new(DEFAULT_LOG_FILTER), Some((spec, err))),
+        },
+        Err(_) => (EnvFilter::new(DEFAULT_LOG_FILTER), None),
+    };
+    let installed = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_writer(std::io::stderr)
+        .try_init()
+        .is_ok();
+    if let (true, Some((spec, err))) = (installed, bad_filter) {
+        tracing::warn!(
+            "ignoring {}={spec:?} ({err}); using {DEFAULT_LOG_FILTER:?}",
+            EnvFilter::DEFAULT_ENV
+        );
+    }
+}
+
+/// Resolves on the first SIGINT (Ctrl-C) or SIGTERM received after the
+/// call; fails only if a signal handler cannot be installed.
+///
+/// Both handlers are installed before the first await, so a signal that
+/// arrives while the caller's other `select!` branch runs is not lost.
+pub async fn shutdown_signal() -> Result<(), BusError> {
+    use tokio::signal::unix::{signal, SignalKind};
+    let install = |kind: SignalKind, name: &'static str| {
+        signal(kind).map_err(|source| BusError::Signal {
+            signal: name,
+            source,
+        })
+    };
+    let mut int = install(SignalKind::interrupt(), "SIGINT")?;
+    let mut term = install(SignalKind::terminate(), "SIGTERM")?;
+    tokio::select! {
+        _ = int.recv() => tracing::info!("SIGINT received, shutting down"),
+        _ = term.recv() => tracing::info!("SIGTERM received, shutting down"),
+    }
+    Ok(())
+}

@@ -1,0 +1,287 @@
+//! The run's recording and resuming a run from it.
+//!
+//! * **Recording** (the default; `--no-record` opts out): `lab` starts the
+//!   `recorder` first, writing `<run dir>/log.mcap` with the resolved
+//!   experiment (`config.toml`) and the run's metadata, and waits for its
+//!   liveliness token, which the recorder declares only once its subscriber
+//!   is in place, before it starts anything else: so every message of the
+//!   run is in the log. It is stopped last, after the learner, the runner
+//!   and the plant, with SIGTERM, on which it finishes the file (summary,
+//!   indexes). A recorder that dies mid-run is reported, and the run goes
+//!   on; `recorder recover` rescues the file.
+//! * **Resuming** (`lab run --resume <run dir>`): the run directory's
+//!   `log.mcap` (read up to its cut if the recorder was killed) gives the
+//!   completed episodes. It is renamed `log.<k>.mcap` (and `logs/` to
+//!   `logs.<k>/`), the new recording goes to `log.mcap` with metadata
+//!   `resumed_from = log.<k>.mcap`, so the chain reads as one run
+//!   ([`learner::offline::read_run`]). The learner gets `--resume
+//!   log.<k>.mcap` and goes on from the next episode; `lab`'s own progress
+//!   and summary are seeded with the logged episodes, so `summary.json`,
+//!   `rollouts.json` and `policies.json` cover the whole run.
+
+use super::{LabError, Monitor, LAB};
+use crate::children::{describe, ChildSpec, Children};
+use crate::resolve::Resolved;
+use bus::{BusError, NodeName, RunKeys};
+use learner::offline::{read_run, LoggedEvent, LoggedRun, RESUMED_AT_EPISODE, RESUMED_FROM};
+use std::ffi::OsString;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// The recorder's node name.
+pub const RECORDER: &str = "recorder";
+/// The log's file name in the run directory.
+pub const LOG_FILE: &str = "log.mcap";
+
+/// A run being resumed.
+#[derive(Debug)]
+pub struct Resume {
+    /// The previous log, renamed (what the learner resumes from).
+    pub previous_log: PathBuf,
+    /// What it holds.
+    pub logged: LoggedRun,
+}
+
+/// The experiment file of a run directory to resume (`config.toml`).
+pub fn resume_config(dir: &Path) -> Result<PathBuf, LabError> {
+    let config = dir.join("config.toml");
+    if !dir.is_dir() {
+        return Err(resume_err(dir, "is not a directory"));
+    }
+    if !config.is_file() {
+        return Err(resume_err(dir, "has no config.toml: not a run directory"));
+    }
+    Ok(config)
+}
+
+fn resume_err(dir: &Path, reason: impl std::fmt::Display) -> LabError {
+    LabError::Resume {
+        dir: dir.display().to_string(),
+        reason: reason.to_string(),
+    }
+}
+
+fn free_name(dir: &Path, stem: &str, ext: &str) -> PathBuf {
+    (1..)
+        .map(|k| dir.join(format!("{stem}.{k}{ext}")))
+        .find(|p| !p.exists())
+        .unwrap_or_else(|| dir.join(format!("{stem}.old{ext}")))
+}
+
+/// Reads the run directory's log, checks that episodes are left, and moves
+/// the log and the process logs aside for the resumed run.
+pub fn prepare_resume(dir: &Path, resolved: &Resolved) -> Result<Resume, LabError> {
+    let log = dir.join(LOG_FILE);
+    if !log.is_file() {
+        return Err(resume_err(
+            dir,
+            format!("has no {LOG_FILE} (recorded with --no-record?): nothing to resume from"),
+        ));
+    }
+    let logged = read_run(&log, true).map_err(|e| resume_err(dir, e))?;
+    for (file, why) in &logged.unfinished {
+        tracing::warn!(file = %file.display(), "{why}; resuming from its intact part");
+    }
+    let total = resolved.experiment.total_episodes() as usize;
+    if logged.episodes.len() >= total {
+        return Err(resume_err(
+            dir,
+            format!("its log already holds all {total} episodes: the run is complete"),
+        ));
+    }
+    // The learner checks the episodes against the experiment in detail; a
+    // clear message here for the common mistake.
+    learner::offline::Preload::resume(&logged, &resolved.experiment)
+        .map_err(|e| resume_err(dir, e))?;
+    let previous_log = free_name(dir, "log", ".mcap");
+    std::fs::rename(&log, &previous_log).map_err(|source| LabError::Io {
+        context: format!("renaming {} to {}", log.display(), previous_log.display()),
+        source,
+    })?;
+    let logs = dir.join("logs");
+    if logs.is_dir() {
+        let old = free_name(dir, "logs", "");
+        std::fs::rename(&logs, &old).map_err(|source| LabError::Io {
+            context: format!("renaming {} to {}", logs.display(), old.display()),
+            source,
+        })?;
+        std::fs::create_dir_all(&logs).map_err(|source| LabError::Io {
+            context: format!("creating {}", logs.display()),
+            source,
+        })?;
+    }
+    tracing::info!(
+        episodes_done = logged.episodes.len(),
+        previous = %previous_log.display(),
+        "resuming"
+    );
+    Ok(Resume {
+        previous_log,
+        logged,
+    })
+}
+
+/// The learner's extra arguments for a resumed run.
+pub fn learner_args(resume: Option<&Resume>, exact: bool) -> Vec<OsString> {
+    match resume {
+        Some(r) => {
+            let mut args: Vec<OsString> =
+                vec!["--resume".into(), r.previous_log.as_os_str().to_owned()];
+            if exact {
+                args.push("--resume-exact".into());
+            }
+            args
+        }
+        None => Vec::new(),
+    }
+}
+
+/// Starts the recorder on `dir/log.mcap` (unless `spawn` is false: one
+/// started elsewhere with the same `--run`, `--no-spawn recorder`) and waits
+/// until it records (its liveliness token), it fails, or `timeout` passes.
+#[allow(clippy::too_many_arguments)]
+pub async fn start_recorder(
+    children: &mut Children,
+    session: &bus::zenoh::Session,
+    keys: &RunKeys,
+    program: PathBuf,
+    mut args: Vec<OsString>,
+    env: Vec<(String, String)>,
+    dir: &Path,
+    config_path: &Path,
+    resume: Option<&Resume>,
+    timeout: Duration,
+    spawn: bool,
+) -> Result<(), LabError> {
+    let log = dir.join(LOG_FILE);
+    args.splice(
+        0..0,
+        ["record".into(), "--out".into(), log.as_os_str().to_owned()],
+    );
+    args.extend(["--config".into(), config_path.as_os_str().to_owned()]);
+    args.extend([
+        "--meta".into(),
+        format!("started_by={LAB} {}", env!("CARGO_PKG_VERSION")).into(),
+    ]);
+    if let Some(name) = dir.file_name() {
+        args.extend([
+            "--meta".into(),
+            format!("run_dir={}", name.to_string_lossy()).into(),
+        ]);
+    }
+    if let Some(r) = resume {
+        if let Some(name) = r.previous_log.file_name() {
+            args.extend([
+                "--meta".into(),
+                format!("{RESUMED_FROM}={}", name.to_string_lossy()).into(),
+                "--meta".into(),
+                format!("{RESUMED_AT_EPISODE}={}", r.logged.episodes.len()).into(),
+            ]);
+        }
+    }
+    if spawn {
+        children
+            .spawn(ChildSpec {
+                name: RECORDER.to_owned(),
+                program,
+                args,
+                env,
+                log: dir.join("logs").join(format!("{RECORDER}.log")),
+            })
+            .await?;
+    } else {
+        tracing::info!("waiting for an external recorder (--no-spawn recorder)");
+    }
+    let node = NodeName::new(RECORDER).map_err(BusError::from)?;
+    let nodes = [node];
+    tokio::select! {
+        r = bus::wait_for_alive(session, keys, &nodes, timeout) => r.map_err(|e| match e {
+            BusError::NotAlive { missing, waited } => LabError::NotAlive {
+                missing: missing.join(", "),
+                waited,
+                logs: dir.join("logs").display().to_string(),
+            },
+            other => other.into(),
+        }),
+        exit = async {
+            match children.next_exit().await {
+                Some(exit) => exit,
+                // Not spawned here: only the token can end the wait.
+                None => std::future::pending().await,
+            }
+        } => Err(LabError::ChildFailed {
+            name: exit.name.clone(),
+            status: describe(exit.status),
+            tail: children.tail(&exit.name).join("\n"),
+        }),
+    }
+}
+
+/// Reports a recorder that ended mid-run; the run goes on without it.
+pub fn recorder_died(children: &Children, status: Option<std::process::ExitStatus>, dir: &Path) {
+    tracing::warn!(
+        status = %describe(status),
+        last_lines = %children.tail(RECORDER).join("\n"),
+        "the recorder ended mid-run; the run goes on unrecorded (rescue the log with `recorder recover {} <out>`)",
+        dir.join(LOG_FILE).display()
+    );
+}
+
+/// Feeds the resumed run's logged episodes into `lab`'s monitor, so the
+/// progress and the summary start where the run stopped. Durations come
+/// from the log's receive times.
+pub fn seed_monitor(monitor: &mut Monitor, resume: &Resume, resolved: &Resolved) {
+    let mut requested_at: Option<u64> = None;
+    let mut last_rollout_at: Option<u64> = None;
+    let secs = |from: u64, to: u64| to.saturating_sub(from) as f64 * 1e-9;
+    for (at, event) in &resume.logged.events {
+        match event {
+            LoggedEvent::Request(r) => {
+                monitor.on_request(r.clone());
+                requested_at = Some(*at);
+                let index = monitor.next_index();
+                if let (Some(prev), Some(learn)) =
+                    (last_rollout_at, monitor.learn_wall.get_mut(&index))
+                {
+                    *learn = secs(prev, *at);
+                }
+            }
+            LoggedEvent::Rollout(r) => {
+                let before = monitor.episodes.len();
+                monitor.on_rollout(r.clone(), resolved);
+                if monitor.episodes.len() > before {
+                    if let (Some(e), Some(from)) = (monitor.episodes.last_mut(), requested_at) {
+                        e.rollout_secs = secs(from, *at);
+                    }
+                    last_rollout_at = Some(*at);
+                }
+            }
+            LoggedEvent::Policy(p)
+                if monitor
+                    .policies
+                    .last()
+                    .is_none_or(|l| p.version > l.version) =>
+            {
+                monitor.policies.push(p.clone());
+            }
+            LoggedEvent::Status(s) => {
+                let mut s = s.clone();
+                // The old learner's `Done` must not end the resumed run.
+                if s.phase == bus::Phase::Done {
+                    s.phase = bus::Phase::Rollout;
+                }
+                monitor.on_status(s);
+            }
+            _ => {}
+        }
+    }
+    // Policies published after the last completed episode are learned again.
+    let done = monitor.episodes.len() as u64;
+    let r = u64::from(resolved.experiment.protocol.random_episodes);
+    let last_version = done.saturating_sub(r);
+    monitor.policies.retain(|p| p.version <= last_version);
+    monitor.request = None;
+    monitor.pending.clear();
+    monitor.last_rollout_at = None;
+    monitor.learner_done = false;
+}
