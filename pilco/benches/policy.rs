@@ -24,86 +24,16 @@ use std::hint::black_box;
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use faer::{Col, Mat};
-use pilco::controller::{Controller, RbfController, Squashed};
-use pilco::cost::SaturatingCost;
-use pilco::gp::{GaussianInput, GpModel, MeanKind, OutputHyper};
+use faer::Mat;
+use pilco::controller::Controller;
 use pilco::optim::{Method, OptimOptions};
-use pilco::policy_search::PolicySearch;
-use pilco::propagate::{CostedStates, Dynamics, PlantStructure};
-use serde_json::Value;
+use pilco::propagate::Dynamics;
 
-fn fixture() -> Value {
-    let path = format!(
-        "{}/../../shared/reference/nrontsis-pilco/policy_2s1a_H15_rbf10_n75.json",
-        env!("CARGO_MANIFEST_DIR")
-    );
-    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
-}
-
-fn mat(v: &Value) -> Mat<f64> {
-    let rows = v.as_array().unwrap();
-    let c = rows[0].as_array().unwrap().len();
-    Mat::from_fn(rows.len(), c, |i, j| rows[i][j].as_f64().unwrap())
-}
-
-type Search = PolicySearch<GpModel, SaturatingCost, Squashed<RbfController>>;
-
-fn problem() -> (Search, Vec<f64>) {
-    let data = fixture();
-    let x = mat(&data["X"]);
-    let y = mat(&data["Y"]);
-    let hyp = &data["gp_hyp"];
-    let ls = mat(&hyp["lengthscales"]);
-    let sf2: Vec<f64> = hyp["sf2"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v.as_f64().unwrap())
-        .collect();
-    let sn2: Vec<f64> = hyp["sn2"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v.as_f64().unwrap())
-        .collect();
-    let hypers = (0..2)
-        .map(|o| OutputHyper {
-            log_lengthscales: (0..3).map(|c| ls[(o, c)].ln()).collect(),
-            log_signal_std: 0.5 * sf2[o].ln(),
-            log_noise_std: 0.5 * sn2[o].ln(),
-            mean_weights: vec![0.0; 3],
-            mean_bias: 0.0,
-        })
-        .collect();
-    let gp = GpModel::new(x, y, MeanKind::Zero, hypers).unwrap();
-    let ls = mat(&data["ctrl_lengthscales"]);
-    let rbf = RbfController::new(
-        mat(&data["ctrl_centers"]),
-        mat(&data["ctrl_targets"]),
-        Mat::from_fn(1, 2, |_, c| ls[(0, c)].ln()),
-    )
-    .unwrap();
-    let ctrl = Squashed::new(rbf, vec![data["max_action"].as_f64().unwrap()]).unwrap();
-    let theta = ctrl.params();
-    let m0 = mat(&data["m_init"]);
-    let initial = GaussianInput::new(vec![m0[(0, 0)], m0[(0, 1)]], mat(&data["S_init"]));
-    let cost = SaturatingCost::new(Col::zeros(2), mat(&data["W"])).unwrap();
-    let search = PolicySearch::with_plant(
-        PlantStructure::differences(2).unwrap(),
-        gp,
-        initial,
-        cost,
-        ctrl,
-        data["horizon"].as_f64().unwrap() as usize,
-    )
-    .unwrap()
-    .with_costed_states(CostedStates::BeforePropagation);
-    (search, theta)
-}
+#[path = "fixtures/mod.rs"]
+mod fixtures;
 
 fn bench(c: &mut Criterion) {
-    let (mut search, theta) = problem();
+    let (mut search, theta) = fixtures::valve();
     let mut group = c.benchmark_group("policy");
     group.bench_function("value_and_grad", |b| {
         b.iter(|| search.value_and_grad(black_box(&theta)).unwrap())

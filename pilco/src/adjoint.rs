@@ -37,7 +37,7 @@
 use faer::linalg::matmul::matmul;
 use faer::{Accum, ColRef, Mat, MatRef, Par};
 
-use crate::controller::{Controller, ControllerDerivatives};
+use crate::controller::{Controller, ControllerTape};
 use crate::cost::Cost;
 use crate::gp::{GaussianInput, MomentCache, MomentDerivatives};
 use crate::linalg::{symmetrise, vec_index};
@@ -58,18 +58,6 @@ struct BlockJacobians {
 }
 
 impl BlockJacobians {
-    fn from_controller(d: ControllerDerivatives) -> Self {
-        Self {
-            dm_dm: d.dm_dm,
-            dm_ds: d.dm_ds,
-            ds_dm: d.ds_dm,
-            ds_ds: d.ds_ds,
-            dc_dm: d.dc_dm,
-            dc_ds: d.dc_ds,
-            params: Some((d.dm_dp, d.ds_dp, d.dc_dp)),
-        }
-    }
-
     fn from_squash(s: SquashMoments) -> Self {
         Self {
             dm_dm: s.dmean_dm,
@@ -101,6 +89,8 @@ enum Adjoint {
     Jacobians(Box<BlockJacobians>),
     /// The adjoint of moment matching.
     Cache(MomentCache),
+    /// The controller's own reverse mode ([`Controller::vjp`]).
+    Controller(ControllerTape),
 }
 
 /// One block `y = g(z[inputs])` of a step, as the backward pass needs it.
@@ -292,7 +282,7 @@ where
         }
 
         let (pm, ps) = joint.gather(st.policy_inputs());
-        let cm = self.controller().moments(&pm, ps.as_ref(), true)?;
+        let (cm, ctape) = self.controller().moments_for_adjoint(&pm, ps.as_ref())?;
         let what = "controller";
         let offset = joint.append(
             what,
@@ -301,20 +291,19 @@ where
             cm.cov.as_ref(),
             cm.c.as_ref(),
         )?;
-        let derivs = cm.derivs.ok_or_else(|| {
-            PropagateError::Dimension(format!("{what}: derivatives were not returned"))
-        })?;
         blocks.push(BlockTape {
             what,
             inputs: st.policy_inputs().to_vec(),
             offset,
             c: cm.c,
-            adjoint: Adjoint::Jacobians(Box::new(BlockJacobians::from_controller(derivs))),
+            adjoint: Adjoint::Controller(ctape),
         });
 
         let gin: Vec<usize> = st.dynamics_inputs().iter().copied().chain(d1..d2).collect();
         let (gm, gs) = joint.gather(&gin);
-        let (mo, cache) = self.dynamics().moments_with_cache(&gm, gs.as_ref())?;
+        let (mo, cache) =
+            self.dynamics()
+                .moments_with_cache_threads(&gm, gs.as_ref(), self.threads())?;
         let what = "dynamics model";
         let offset = joint.append(what, &gin, &mo.mean, mo.cov.as_ref(), mo.v.as_ref())?;
         let adjoint = match cache {
@@ -434,6 +423,10 @@ where
             }
             let (mu_bar, sig_bar) = match &blk.adjoint {
                 Adjoint::Cache(cache) => cache.vjp(&mb, sb.as_ref(), cb.as_ref())?,
+                Adjoint::Controller(tape) => {
+                    self.controller()
+                        .vjp(tape, &mb, sb.as_ref(), cb.as_ref(), grad)?
+                }
                 Adjoint::Jacobians(jac) => jacobian_vjp(blk.what, jac, &mb, &sb, &cb, grad)?,
             };
             for (a, &ia) in inp.iter().enumerate() {

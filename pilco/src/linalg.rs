@@ -155,6 +155,126 @@ impl Cholesky {
     }
 }
 
+/// Up to this size [`spd_inverse_logdet_into`] factors by hand on the stack.
+const SMALL_SPD: usize = 24;
+
+/// The inverse (written to `inv`, resized if needed, symmetric) and the
+/// log-determinant of a symmetric positive definite `a`, as
+/// [`spd_inverse_logdet`] computes them, but for `n <= 24` by a hand
+/// Cholesky on the stack: no allocation and no solver dispatch, which at
+/// the `D x D` sizes of moment matching cost more than the arithmetic.
+/// `what` names the matrix in an error and is only evaluated on failure.
+pub fn spd_inverse_logdet_into(
+    a: MatRef<'_, f64>,
+    inv: &mut Mat<f64>,
+    what: impl FnOnce() -> String,
+) -> Result<f64, LinalgError> {
+    let n = a.nrows();
+    if n > SMALL_SPD || a.ncols() != n {
+        let (i, ld) = spd_inverse_logdet(a, &what())?;
+        *inv = i;
+        return Ok(ld);
+    }
+    if inv.nrows() != n || inv.ncols() != n {
+        *inv = Mat::zeros(n, n);
+    }
+    // Lower factor L (row-major in a stack buffer), then L⁻¹, then L⁻ᵀ L⁻¹.
+    let mut l = [0.0_f64; SMALL_SPD * SMALL_SPD];
+    let mut log_det = 0.0;
+    for j in 0..n {
+        for i in j..n {
+            let aij = a[(i, j)];
+            if !aij.is_finite() {
+                return Err(LinalgError::NonFinite {
+                    what: what(),
+                    row: i,
+                    col: j,
+                });
+            }
+            let mut s = aij;
+            for k in 0..j {
+                s -= l[i * SMALL_SPD + k] * l[j * SMALL_SPD + k];
+            }
+            if i == j {
+                if s.is_nan() || s <= 0.0 {
+                    return Err(LinalgError::NotPositiveDefinite {
+                        what: what(),
+                        n,
+                        pivot: j,
+                        tried: vec![0.0],
+                    });
+                }
+                let d = s.sqrt();
+                l[j * SMALL_SPD + j] = d;
+                log_det += 2.0 * d.ln();
+            } else {
+                l[i * SMALL_SPD + j] = s / l[j * SMALL_SPD + j];
+            }
+        }
+    }
+    // M = L⁻¹ (lower), column by column.
+    let mut m = [0.0_f64; SMALL_SPD * SMALL_SPD];
+    for j in 0..n {
+        m[j * SMALL_SPD + j] = 1.0 / l[j * SMALL_SPD + j];
+        for i in j + 1..n {
+            let mut s = 0.0;
+            for k in j..i {
+                s -= l[i * SMALL_SPD + k] * m[k * SMALL_SPD + j];
+            }
+            m[i * SMALL_SPD + j] = s / l[i * SMALL_SPD + i];
+        }
+    }
+    // inv = Mᵀ M: inv_ij = Σ_{k ≥ max(i, j)} M_ki M_kj.
+    for j in 0..n {
+        for i in j..n {
+            let mut s = 0.0;
+            for k in i..n {
+                s += m[k * SMALL_SPD + i] * m[k * SMALL_SPD + j];
+            }
+            inv[(i, j)] = s;
+            inv[(j, i)] = s;
+        }
+    }
+    Ok(log_det)
+}
+
+#[cfg(test)]
+mod small_spd_tests {
+    use super::{spd_inverse_logdet, spd_inverse_logdet_into, LinalgError};
+    use faer::Mat;
+
+    #[test]
+    fn small_spd_inverse_matches_faer() {
+        for n in [1, 2, 3, 7, 18, 24, 30] {
+            let b = Mat::from_fn(n, n, |i, j| ((i * 7 + j * 3) % 5) as f64 * 0.3 - 0.5);
+            let mut a = &b * b.transpose();
+            for i in 0..n {
+                a[(i, i)] += 0.5;
+            }
+            let (want, ld_want) = spd_inverse_logdet(a.as_ref(), "a").unwrap();
+            let mut got = Mat::zeros(0, 0);
+            let ld = spd_inverse_logdet_into(a.as_ref(), &mut got, || "a".into()).unwrap();
+            // Both are backward stable; cond(a) <= ~1e3 here.
+            assert!(
+                (&got - &want).norm_max() <= 1e-12 * want.norm_max(),
+                "n = {n}"
+            );
+            assert!(
+                (ld - ld_want).abs() <= 1e-12 * ld_want.abs().max(1.0),
+                "n = {n}"
+            );
+        }
+        let mut a = Mat::<f64>::identity(3, 3);
+        a[(2, 2)] = -1.0;
+        let mut inv = Mat::zeros(3, 3);
+        let err = spd_inverse_logdet_into(a.as_ref(), &mut inv, || "m".into()).unwrap_err();
+        assert!(matches!(
+            err,
+            LinalgError::NotPositiveDefinite { pivot: 2, .. }
+        ));
+    }
+}
+
 /// Inverse and log-determinant of a small SPD matrix (no jitter).
 pub fn spd_inverse_logdet(a: MatRef<'_, f64>, what: &str) -> Result<(Mat<f64>, f64), LinalgError> {
     let ch = Cholesky::new_exact(a, what)?;
@@ -300,6 +420,185 @@ mod tests {
     }
 }
 
+/// Products of at most this many multiply-adds go through the hand loops
+/// of [`matmul_small`]: below it, faer's dispatch and packing cost more
+/// than the product (the `n x D` by `D x n` products at `D = 3` and all
+/// `D x D` products of moment matching).
+pub const SMALL_PRODUCT: usize = 32 * 1024;
+
+/// `dst = alpha lhs rhs` (`accumulate == false`) or `dst += alpha lhs rhs`,
+/// by hand loops when the product is small ([`SMALL_PRODUCT`]) and the
+/// operands are laid out for them, else by faer (single-threaded). The hand
+/// loops allocate nothing: with column-major `lhs` and `dst`,
+/// `dst_j += lhs_p (alpha rhs_pj)` column by column (vectorised over rows);
+/// with a row-major `lhs` (a transposed view) and a column-major `rhs`, dot
+/// products of contiguous slices. (Plain `a * b + c`, not `mul_add`: this
+/// is also compiled outside `pulp` dispatch, where `mul_add` is a library
+/// call.) Inlined, so that inside a `pulp` dispatch the loops are compiled
+/// for the dispatched instruction set.
+#[inline(always)]
+pub fn matmul_small(
+    dst: faer::MatMut<'_, f64>,
+    accumulate: bool,
+    lhs: MatRef<'_, f64>,
+    rhs: MatRef<'_, f64>,
+    alpha: f64,
+) {
+    let (m, k, n) = (lhs.nrows(), lhs.ncols(), rhs.ncols());
+    if m * n * k <= SMALL_PRODUCT && m > 0 && n > 0 && k > 0 {
+        let lhs_cols = (0..k).all(|p| lhs.col(p).try_as_col_major().is_some());
+        let dst_cols = (0..n).all(|j| dst.as_ref().col(j).try_as_col_major().is_some());
+        if lhs_cols && dst_cols {
+            axpy_product(dst, accumulate, lhs, rhs, alpha);
+            return;
+        }
+        let lhs_rows = (0..m).all(|i| lhs.row(i).transpose().try_as_col_major().is_some());
+        let rhs_cols = (0..n).all(|j| rhs.col(j).try_as_col_major().is_some());
+        if lhs_rows && rhs_cols {
+            dot_product(dst, accumulate, lhs, rhs, alpha);
+            return;
+        }
+    }
+    faer::linalg::matmul::matmul(
+        dst,
+        if accumulate {
+            faer::Accum::Add
+        } else {
+            faer::Accum::Replace
+        },
+        lhs,
+        rhs,
+        alpha,
+        faer::Par::Seq,
+    );
+}
+
+/// The axpy form of [`matmul_small`]; the caller checked that every column
+/// of `lhs` and `dst` is contiguous.
+#[inline(always)]
+fn axpy_product(
+    mut dst: faer::MatMut<'_, f64>,
+    accumulate: bool,
+    lhs: MatRef<'_, f64>,
+    rhs: MatRef<'_, f64>,
+    alpha: f64,
+) {
+    for j in 0..rhs.ncols() {
+        let Some(dcol) = dst.as_mut().col_mut(j).try_as_col_major_mut() else {
+            continue;
+        };
+        let dcol = dcol.as_slice_mut();
+        if !accumulate {
+            dcol.fill(0.0);
+        }
+        for p in 0..lhs.ncols() {
+            let b = alpha * rhs[(p, j)];
+            let Some(lcol) = lhs.col(p).try_as_col_major() else {
+                continue;
+            };
+            for (x, l) in dcol.iter_mut().zip(lcol.as_slice()) {
+                *x += l * b;
+            }
+        }
+    }
+}
+
+/// The dot form of [`matmul_small`]; the caller checked that every row of
+/// `lhs` and every column of `rhs` is contiguous.
+#[inline(always)]
+fn dot_product(
+    mut dst: faer::MatMut<'_, f64>,
+    accumulate: bool,
+    lhs: MatRef<'_, f64>,
+    rhs: MatRef<'_, f64>,
+    alpha: f64,
+) {
+    for j in 0..rhs.ncols() {
+        let Some(rcol) = rhs.col(j).try_as_col_major() else {
+            continue;
+        };
+        let rcol = rcol.as_slice();
+        for i in 0..lhs.nrows() {
+            let Some(lrow) = lhs.row(i).transpose().try_as_col_major() else {
+                continue;
+            };
+            let v = alpha * dot(lrow.as_slice(), rcol);
+            let d = &mut dst[(i, j)];
+            *d = if accumulate { *d + v } else { v };
+        }
+    }
+}
+
+/// `Σ a_i b_i` with four accumulators (so that the loop vectorises).
+#[inline(always)]
+pub fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let mut acc = [0.0_f64; 4];
+    let ca = a.chunks_exact(4);
+    let cb = b.chunks_exact(4);
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for l in 0..4 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    let mut s = (acc[0] + acc[2]) + (acc[1] + acc[3]);
+    for (x, y) in ra.iter().zip(rb) {
+        s += x * y;
+    }
+    s
+}
+
+#[cfg(test)]
+mod small_product_tests {
+    use super::matmul_small;
+    use faer::Mat;
+
+    #[test]
+    fn matmul_small_matches_faer_for_every_layout() {
+        let a = Mat::from_fn(7, 5, |i, j| (i as f64 + 1.0) * 0.3 - j as f64 * 0.7);
+        let b = Mat::from_fn(5, 6, |i, j| (i * j) as f64 * 0.1 - 0.4);
+        let c0 = Mat::from_fn(7, 6, |i, j| (i + 2 * j) as f64);
+        for accumulate in [false, true] {
+            for (lhs, rhs) in [
+                (a.clone(), b.clone()),
+                (a.transpose().to_owned().transpose().to_owned(), b.clone()),
+            ] {
+                let mut want = c0.clone();
+                faer::linalg::matmul::matmul(
+                    want.as_mut(),
+                    if accumulate {
+                        faer::Accum::Add
+                    } else {
+                        faer::Accum::Replace
+                    },
+                    lhs.as_ref(),
+                    rhs.as_ref(),
+                    1.5,
+                    faer::Par::Seq,
+                );
+                let mut got = c0.clone();
+                matmul_small(got.as_mut(), accumulate, lhs.as_ref(), rhs.as_ref(), 1.5);
+                assert!((&got - &want).norm_max() <= 1e-13 * want.norm_max());
+                // Row-major lhs (a transposed view): the dot form.
+                let at = lhs.transpose().to_owned();
+                let mut got = c0.clone();
+                matmul_small(got.as_mut(), accumulate, at.transpose(), rhs.as_ref(), 1.5);
+                assert!((&got - &want).norm_max() <= 1e-13 * want.norm_max());
+                // Transposed dst: faer.
+                let mut gt = c0.transpose().to_owned();
+                matmul_small(
+                    gt.as_mut().transpose_mut(),
+                    accumulate,
+                    lhs.as_ref(),
+                    rhs.as_ref(),
+                    1.5,
+                );
+                assert!((&gt.transpose().to_owned() - &want).norm_max() <= 1e-13 * want.norm_max());
+            }
+        }
+    }
+}
+
 /// Below this, `exp` is under the smallest normal double; [`exp_slice`]
 /// returns 0 there (the subnormal range holds no value that changes a GP sum).
 const EXP_MIN_ARG: f64 = -708.39;
@@ -355,6 +654,51 @@ pub fn exp_fast(x: f64) -> f64 {
     }
 }
 
+/// [`exp_fast`] with the polynomial and the reduction in fused multiply-adds
+/// (`f64::mul_add`): for loops compiled with FMA enabled (inside a
+/// `pulp::Arch::dispatch`), where it halves the latency of the Horner chain
+/// and vectorises as `exp_fast` does. Without hardware FMA, `mul_add` is a
+/// (correct, slow) library call. Same accuracy (within two ulp; the FMA
+/// rounds less).
+#[inline(always)]
+pub fn exp_fma(x: f64) -> f64 {
+    const LOG2E: f64 = std::f64::consts::LOG2_E;
+    const LN2_HI: f64 = 6.931_471_803_691_238e-1;
+    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+    const SHIFT: f64 = 6_755_399_441_055_744.0;
+    let xc = x.clamp(EXP_MIN_ARG, EXP_MAX_ARG);
+    let t = xc.mul_add(LOG2E, SHIFT);
+    let n = t - SHIFT;
+    let r = (-n).mul_add(LN2_LO, (-n).mul_add(LN2_HI, xc));
+    let mut p: f64 = 1.0 / 479_001_600.0;
+    p = p.mul_add(r, 1.0 / 39_916_800.0);
+    p = p.mul_add(r, 1.0 / 3_628_800.0);
+    p = p.mul_add(r, 1.0 / 362_880.0);
+    p = p.mul_add(r, 1.0 / 40_320.0);
+    p = p.mul_add(r, 1.0 / 5_040.0);
+    p = p.mul_add(r, 1.0 / 720.0);
+    p = p.mul_add(r, 1.0 / 120.0);
+    p = p.mul_add(r, 1.0 / 24.0);
+    p = p.mul_add(r, 1.0 / 6.0);
+    p = p.mul_add(r, 0.5);
+    p = p.mul_add(r, 1.0);
+    p = p.mul_add(r, 1.0);
+    let ni = (t.to_bits() as i64).wrapping_sub(SHIFT.to_bits() as i64);
+    let scale = f64::from_bits(((ni + 1023) as u64) << 52);
+    let v = if ni > 1023 {
+        f64::from_bits(2046_u64 << 52) * (2.0 * p)
+    } else {
+        p * scale
+    };
+    let v = if x < EXP_MIN_ARG { 0.0 } else { v };
+    let v = if x > EXP_MAX_ARG { f64::INFINITY } else { v };
+    if x.is_nan() {
+        x
+    } else {
+        v
+    }
+}
+
 /// Replace every entry of `xs` by its exponential ([`exp_fast`]).
 #[inline]
 pub fn exp_slice(xs: &mut [f64]) {
@@ -384,6 +728,24 @@ mod exp_tests {
         for v in [-1e-300, 0.0, 1e-300, 1e-12, -1e-12, 1.0, -1.0] {
             assert!((exp_fast(v) - v.exp()).abs() <= 2.0 * f64::EPSILON * v.exp());
         }
+    }
+
+    #[test]
+    fn exp_fma_is_within_two_ulp_of_libm() {
+        let mut worst = 0.0_f64;
+        let mut x = -708.0;
+        while x < 709.0 {
+            for dx in [0.0, 1e-9, 0.123_456_789, 0.5, std::f64::consts::LN_2] {
+                let v = x + dx;
+                let (a, b) = (super::exp_fma(v), v.exp());
+                worst = worst.max((a - b).abs() / (f64::EPSILON * b));
+            }
+            x += 0.731;
+        }
+        assert!(worst <= 2.0, "worst error {worst} ulp");
+        assert_eq!(super::exp_fma(-800.0), 0.0);
+        assert_eq!(super::exp_fma(710.0), f64::INFINITY);
+        assert!(super::exp_fma(f64::NAN).is_nan());
     }
 
     #[test]

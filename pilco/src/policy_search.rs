@@ -110,6 +110,7 @@ pub struct PolicySearch<Dy, Co, Ct> {
     structure: PlantStructure,
     horizon: Horizon,
     gradient_mode: GradientMode,
+    threads: usize,
 }
 
 impl<Dy, Co, Ct> fmt::Debug for PolicySearch<Dy, Co, Ct> {
@@ -119,6 +120,7 @@ impl<Dy, Co, Ct> fmt::Debug for PolicySearch<Dy, Co, Ct> {
             .field("structure", &self.structure)
             .field("horizon", &self.horizon)
             .field("gradient_mode", &self.gradient_mode)
+            .field("threads", &self.threads)
             .finish_non_exhaustive()
     }
 }
@@ -160,6 +162,7 @@ where
             structure,
             horizon: Horizon::new(horizon),
             gradient_mode: GradientMode::default(),
+            threads: 1,
         };
         search.check()?;
         Ok(search)
@@ -210,6 +213,24 @@ where
         self.gradient_mode = mode;
     }
 
+    /// The thread count of [`Self::with_threads`].
+    pub fn threads(&self) -> usize {
+        self.threads
+    }
+
+    /// Spread each dynamics-model call of the reverse sweep over up to
+    /// `threads` threads (see [`Propagator::with_threads`]; 1, the default,
+    /// uses none). Same results for every thread count.
+    pub fn with_threads(mut self, threads: usize) -> Self {
+        self.threads = threads.max(1);
+        self
+    }
+
+    /// As [`Self::with_threads`], in place.
+    pub fn set_threads(&mut self, threads: usize) {
+        self.threads = threads.max(1);
+    }
+
     /// How `dJ/dθ` is computed.
     pub fn gradient_mode(&self) -> GradientMode {
         self.gradient_mode
@@ -257,7 +278,8 @@ where
             )));
         }
         self.controller.set_params(theta)?;
-        let prop = Propagator::new(&self.structure, &self.dynamics, &self.controller)?;
+        let prop = Propagator::new(&self.structure, &self.dynamics, &self.controller)?
+            .with_threads(self.threads);
         match (gradient, self.gradient_mode) {
             (true, GradientMode::Adjoint) => {
                 prop.value_adjoint(&self.initial, &self.horizon, &self.cost)

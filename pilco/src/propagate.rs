@@ -65,8 +65,8 @@ use faer::{Accum, Col, ColRef, Mat, MatRef, Par};
 use crate::controller::{Controller, ControllerError};
 use crate::cost::{Cost, CostError, CostMoments};
 use crate::gp::{
-    moment_match, moment_match_with_cache, GaussianInput, GpError, GpModel, MomentCache,
-    MomentOptions, Moments, VarianceKind,
+    moment_match, moment_match_with_cache, moment_match_with_cache_threads, GaussianInput, GpError,
+    GpModel, MomentCache, MomentOptions, Moments, VarianceKind,
 };
 use crate::linalg::vec_index;
 use crate::squash::{SquashError, SquashMoments, TrigAugment};
@@ -151,6 +151,19 @@ pub trait Dynamics {
     ) -> Result<(Moments, Option<MomentCache>), GpError> {
         Ok((self.moments(mean, cov, true)?, None))
     }
+
+    /// [`Self::moments_with_cache`] allowed to use up to `threads` threads
+    /// (the default ignores the hint). The result must not depend on
+    /// `threads`.
+    fn moments_with_cache_threads(
+        &self,
+        mean: &[f64],
+        cov: MatRef<'_, f64>,
+        threads: usize,
+    ) -> Result<(Moments, Option<MomentCache>), GpError> {
+        let _ = threads;
+        self.moments_with_cache(mean, cov)
+    }
 }
 
 /// A [`GpModel`] predicts with the full variance (PILCO's `gp0d`).
@@ -185,6 +198,21 @@ impl Dynamics for GpModel {
         let (m, cache) = moment_match_with_cache(&self.parts(), mean, cov, opts)?;
         Ok((m, Some(cache)))
     }
+    /// Over output pairs on `threads` scoped threads
+    /// ([`moment_match_with_cache_threads`]).
+    fn moments_with_cache_threads(
+        &self,
+        mean: &[f64],
+        cov: MatRef<'_, f64>,
+        threads: usize,
+    ) -> Result<(Moments, Option<MomentCache>), GpError> {
+        let opts = MomentOptions {
+            variance: VarianceKind::Full,
+            derivatives: false,
+        };
+        let (m, cache) = moment_match_with_cache_threads(&self.parts(), mean, cov, opts, threads)?;
+        Ok((m, Some(cache)))
+    }
 }
 
 impl<T: Dynamics + ?Sized> Dynamics for &T {
@@ -208,6 +236,14 @@ impl<T: Dynamics + ?Sized> Dynamics for &T {
         cov: MatRef<'_, f64>,
     ) -> Result<(Moments, Option<MomentCache>), GpError> {
         (**self).moments_with_cache(mean, cov)
+    }
+    fn moments_with_cache_threads(
+        &self,
+        mean: &[f64],
+        cov: MatRef<'_, f64>,
+        threads: usize,
+    ) -> Result<(Moments, Option<MomentCache>), GpError> {
+        (**self).moments_with_cache_threads(mean, cov, threads)
     }
 }
 
@@ -861,6 +897,7 @@ pub struct Propagator<'a, Dy: ?Sized, Ct: ?Sized> {
     controller: &'a Ct,
     action_dim: usize,
     num_params: usize,
+    threads: usize,
 }
 
 impl<Dy: ?Sized, Ct: ?Sized> std::fmt::Debug for Propagator<'_, Dy, Ct> {
@@ -869,6 +906,7 @@ impl<Dy: ?Sized, Ct: ?Sized> std::fmt::Debug for Propagator<'_, Dy, Ct> {
             .field("structure", self.structure)
             .field("action_dim", &self.action_dim)
             .field("num_params", &self.num_params)
+            .field("threads", &self.threads)
             .finish_non_exhaustive()
     }
 }
@@ -957,7 +995,23 @@ where
             controller,
             action_dim: f,
             num_params: controller.num_params(),
+            threads: 1,
         })
+    }
+
+    /// Let the reverse sweep ([`Propagator::value_adjoint`]) spread each
+    /// dynamics-model call over up to `threads` threads
+    /// ([`Dynamics::moments_with_cache_threads`]; 0 and 1 mean none, the
+    /// default). The result does not depend on the thread count. Forward
+    /// mode ignores it.
+    pub fn with_threads(mut self, threads: usize) -> Self {
+        self.threads = threads.max(1);
+        self
+    }
+
+    /// The thread count of [`Self::with_threads`].
+    pub fn threads(&self) -> usize {
+        self.threads
     }
 
     /// The plant structure.

@@ -231,7 +231,7 @@ fn random_problem(seed: u64) -> Problem {
 }
 
 /// Direct targets, controller and model see the state: the valve and
-/// Robotino wiring.
+/// Robotino wiring, with a linear-mean GP and an RBF policy.
 fn direct_problem(
     seed: u64,
     d: usize,
@@ -241,22 +241,65 @@ fn direct_problem(
     squash: bool,
     max_steps: usize,
 ) -> Problem {
+    shaped_problem(
+        seed,
+        d,
+        f,
+        n,
+        nc,
+        squash,
+        false,
+        MeanKind::Linear,
+        max_steps,
+    )
+}
+
+/// As [`direct_problem`] with any mean function and an RBF (`nc` centres)
+/// or linear policy, squashed or not.
+fn shaped_problem(
+    seed: u64,
+    d: usize,
+    f: usize,
+    n: usize,
+    nc: usize,
+    squash: bool,
+    linear: bool,
+    mean: MeanKind,
+    max_steps: usize,
+) -> Problem {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let structure = PlantStructure::direct(d).unwrap();
-    let gp = random_gp(&mut rng, n, d + f, d, MeanKind::Linear);
-    let rbf = random_rbf(&mut rng, nc, d, f);
-    let ctrl: Box<dyn Controller> = if squash {
-        let u_max = (0..f).map(|_| rng.gen_range(0.5..3.0)).collect();
-        Box::new(Squashed::new(rbf, u_max).unwrap())
-    } else {
-        Box::new(rbf)
+    let gp = random_gp(&mut rng, n, d + f, d, mean);
+    let u_max: Vec<f64> = (0..f).map(|_| rng.gen_range(0.5..3.0)).collect();
+    let ctrl: Box<dyn Controller> = match (linear, squash) {
+        (true, sq) => {
+            let w = Mat::from_fn(f, d, |_, _| 0.7 * normal(&mut rng) / (d as f64).sqrt());
+            let b = (0..f).map(|_| 0.5 * normal(&mut rng)).collect();
+            let lin = LinearController::new(w, b).unwrap();
+            if sq {
+                Box::new(Squashed::new(lin, u_max).unwrap())
+            } else {
+                Box::new(lin)
+            }
+        }
+        (false, true) => Box::new(Squashed::new(random_rbf(&mut rng, nc, d, f), u_max).unwrap()),
+        (false, false) => Box::new(random_rbf(&mut rng, nc, d, f)),
+    };
+    let ctrl_kind = match (linear, squash) {
+        (true, true) => "squashed linear",
+        (true, false) => "linear",
+        (false, true) => "squashed rbf",
+        (false, false) => "rbf",
     };
     let cost = Box::new(random_saturating(&mut rng, d));
     let m0: Vec<f64> = (0..d).map(|_| 0.5 * normal(&mut rng)).collect();
     let s0 = random_spd(&mut rng, d, 0.1, 0.01);
     let horizon = random_horizon(&mut rng, max_steps);
     Problem {
-        what: format!("seed {seed}: direct D={d} F={f} n={n} nc={nc} squash={squash} {horizon:?}"),
+        what: format!(
+            "seed {seed}: direct D={d} F={f} n={n} nc={nc} {ctrl_kind} controller, {mean:?} GP, \
+             {horizon:?}"
+        ),
         structure,
         gp,
         ctrl,
@@ -353,5 +396,44 @@ proptest! {
         nc in 5usize..20,
     ) {
         check(&direct_problem(seed, 9, 9, n, nc, false, 3))?;
+    }
+}
+
+const MEANS: [MeanKind; 3] = [MeanKind::Zero, MeanKind::Identity, MeanKind::Linear];
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 16, ..ProptestConfig::default() })]
+
+    /// Every controller kind (RBF or linear, squashed or not) with every
+    /// mean function at the valve shape (2 states, 1 action).
+    #[test]
+    fn adjoint_equals_forward_at_valve_shape_every_controller_and_mean(
+        seed in any::<u64>(),
+        n in 20usize..80,
+        nc in 2usize..12,
+        kind in 0usize..4,
+        mean in 0usize..3,
+    ) {
+        let p = shaped_problem(seed, 2, 1, n, nc, kind % 2 == 1, kind >= 2, MEANS[mean], 15);
+        check(&p)?;
+    }
+}
+
+proptest! {
+    // As the Robotino case above: the forward oracle is slow at this size.
+    #![proptest_config(ProptestConfig { cases: 6, ..ProptestConfig::default() })]
+
+    /// Every controller kind with every mean function at the Robotino shape
+    /// (9 states, 9 actions, D = 18 GP inputs).
+    #[test]
+    fn adjoint_equals_forward_at_robotino_shape_every_controller_and_mean(
+        seed in any::<u64>(),
+        n in 40usize..=120,
+        nc in 5usize..=20,
+        kind in 0usize..4,
+        mean in 0usize..3,
+    ) {
+        let p = shaped_problem(seed, 9, 9, n, nc, kind % 2 == 1, kind >= 2, MEANS[mean], 2);
+        check(&p)?;
     }
 }

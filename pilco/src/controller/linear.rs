@@ -7,7 +7,10 @@
 
 use faer::{Mat, MatRef};
 
-use super::{Controller, ControllerDerivatives, ControllerError, ControllerMoments};
+use super::{
+    wrong_tape, Controller, ControllerDerivatives, ControllerError, ControllerMoments,
+    ControllerTape, TapeKind,
+};
 use crate::linalg::{symmetrise, vec_index};
 
 /// `u = W x + b` with `W` F x D.
@@ -206,5 +209,64 @@ impl Controller for LinearController {
             c,
             derivs,
         })
+    }
+    fn moments_for_adjoint(
+        &self,
+        m: &[f64],
+        s: MatRef<'_, f64>,
+    ) -> Result<(ControllerMoments, ControllerTape), ControllerError> {
+        let mo = self.moments(m, s, false)?;
+        let tape = ControllerTape(TapeKind::Linear {
+            m: m.to_vec(),
+            s: s.to_owned(),
+        });
+        Ok((mo, tape))
+    }
+
+    /// `m̄ = Wᵀ M̄`, `s̄ = Wᵀ Ŝ W`, `b̄ = M̄`, `W̄ = M̄ mᵀ + 2 Ŝ W s + C̄ᵀ`
+    /// with `Ŝ = sym(S̄)`.
+    fn vjp(
+        &self,
+        tape: &ControllerTape,
+        m_bar: &[f64],
+        s_bar: MatRef<'_, f64>,
+        c_bar: MatRef<'_, f64>,
+        grad: &mut [f64],
+    ) -> Result<(Vec<f64>, Mat<f64>), ControllerError> {
+        let TapeKind::Linear { m, s } = &tape.0 else {
+            return Err(wrong_tape("a linear controller's"));
+        };
+        let (d, f) = (self.state_dim(), self.action_dim());
+        if m.len() != d
+            || m_bar.len() != f
+            || s_bar.nrows() != f
+            || s_bar.ncols() != f
+            || c_bar.nrows() != d
+            || c_bar.ncols() != f
+            || grad.len() != self.num_params()
+        {
+            return Err(ControllerError::Dimension(
+                "adjoints of the wrong shape for the linear controller".into(),
+            ));
+        }
+        let w = &self.weights;
+        let sh = Mat::from_fn(f, f, |a, b| 0.5 * (s_bar[(a, b)] + s_bar[(b, a)]));
+        let shw = &sh * w; // F x D
+        let mu: Vec<f64> = (0..d)
+            .map(|k| (0..f).map(|a| w[(a, k)] * m_bar[a]).sum())
+            .collect();
+        let mut sig = w.transpose() * &shw;
+        symmetrise(&mut sig);
+        let shws = &shw * s; // F x D
+        for a in 0..f {
+            grad[a] += m_bar[a];
+        }
+        for k in 0..d {
+            for a in 0..f {
+                grad[f + vec_index(a, k, f)] +=
+                    m_bar[a] * m[k] + 2.0 * shws[(a, k)] + c_bar[(k, a)];
+            }
+        }
+        Ok((mu, sig))
     }
 }

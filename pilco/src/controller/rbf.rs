@@ -30,8 +30,11 @@
 use faer::{Mat, MatRef};
 
 use super::linear::{check_params, check_state};
-use super::{Controller, ControllerDerivatives, ControllerError, ControllerMoments};
-use crate::gp::param_derivs::MeanOnlyGp;
+use super::{
+    wrong_tape, Controller, ControllerDerivatives, ControllerError, ControllerMoments,
+    ControllerTape, TapeKind,
+};
+use crate::gp::param_derivs::{MeanOnlyGp, MeanOnlyGradient};
 use crate::gp::GpError;
 
 /// Added to the diagonal of the action covariance, as PILCO's gp2 does.
@@ -289,5 +292,73 @@ impl Controller for RbfController {
             c: mom.v,
             derivs,
         })
+    }
+    fn moments_for_adjoint(
+        &self,
+        m: &[f64],
+        s: MatRef<'_, f64>,
+    ) -> Result<(ControllerMoments, ControllerTape), ControllerError> {
+        check_state(self.state_dim(), m, s)?;
+        let (mom, cache) = self.gp.moments_with_cache(m, s).map_err(gp_error)?;
+        let mut cov = mom.cov;
+        for a in 0..self.action_dim() {
+            cov[(a, a)] += S_REGULARISER;
+        }
+        Ok((
+            ControllerMoments {
+                mean: mom.mean,
+                cov,
+                c: mom.v,
+                derivs: None,
+            },
+            ControllerTape(TapeKind::Rbf(Box::new(cache))),
+        ))
+    }
+
+    /// Through [`MeanOnlyGp::vjp`]; the fixed `log σ_f`, `log σ_n` slots
+    /// get zero.
+    fn vjp(
+        &self,
+        tape: &ControllerTape,
+        m_bar: &[f64],
+        s_bar: MatRef<'_, f64>,
+        c_bar: MatRef<'_, f64>,
+        grad: &mut [f64],
+    ) -> Result<(Vec<f64>, Mat<f64>), ControllerError> {
+        let TapeKind::Rbf(cache) = &tape.0 else {
+            return Err(wrong_tape("an RBF network's"));
+        };
+        if grad.len() != self.num_params() {
+            return Err(ControllerError::Dimension(format!(
+                "gradient of length {}, expected P = {}",
+                grad.len(),
+                self.num_params()
+            )));
+        }
+        let mut g = MeanOnlyGradient::zeros(&self.gp);
+        let out = self
+            .gp
+            .vjp(cache, m_bar, s_bar, c_bar, &mut g)
+            .map_err(gp_error)?;
+        let (d, f, nc) = (self.state_dim(), self.action_dim(), self.num_centres());
+        let hp = d + 2;
+        for a in 0..f {
+            for c in 0..d {
+                grad[c + hp * a] += g.hyp[(c, a)];
+            }
+        }
+        let off_in = hp * f;
+        for c in 0..d {
+            for i in 0..nc {
+                grad[off_in + i + nc * c] += g.inputs[(i, c)];
+            }
+        }
+        let off_t = off_in + nc * d;
+        for a in 0..f {
+            for i in 0..nc {
+                grad[off_t + i + nc * a] += g.targets[(i, a)];
+            }
+        }
+        Ok(out)
     }
 }

@@ -18,9 +18,12 @@
 
 use faer::{Col, Mat, MatRef};
 
-use super::{Controller, ControllerDerivatives, ControllerError, ControllerMoments};
+use super::{
+    jacobians_vjp, wrong_tape, Controller, ControllerDerivatives, ControllerError,
+    ControllerMoments, ControllerTape, JacobianRefs, SquashedTape, TapeKind,
+};
 use crate::linalg::{symmetrise, vec_index};
-use crate::squash::{SineSquash, SquashError};
+use crate::squash::{SineSquash, SquashError, SquashMoments};
 
 fn squash_error(err: SquashError) -> ControllerError {
     match err {
@@ -140,6 +143,52 @@ fn joint_jacobians(
     (dmj, dsj)
 }
 
+impl<C: Controller> Squashed<C> {
+    /// The squash at the joint of `x ~ N(m, s)` and the inner controller's
+    /// output: the squash moments and `C = [I Cv] R`.
+    fn outer(
+        &self,
+        m: &[f64],
+        s: MatRef<'_, f64>,
+        inner: &ControllerMoments,
+    ) -> Result<(SquashMoments, Mat<f64>), ControllerError> {
+        let (d, f) = (self.state_dim(), self.action_dim());
+        let j = d + f;
+        if inner.mean.len() != f
+            || inner.cov.nrows() != f
+            || inner.cov.ncols() != f
+            || inner.c.nrows() != d
+            || inner.c.ncols() != f
+            || s.nrows() != d
+            || s.ncols() != d
+            || m.len() != d
+        {
+            return Err(ControllerError::Dimension(
+                "inner controller returned moments of the wrong shape".into(),
+            ));
+        }
+        let cv = &inner.c;
+        let sc = s * cv; // Cov[x, v]
+        let mj = Col::from_fn(j, |i| if i < d { m[i] } else { inner.mean[i - d] });
+        let mut sj = Mat::from_fn(j, j, |r, c| match (r < d, c < d) {
+            (true, true) => s[(r, c)],
+            (true, false) => sc[(r, c - d)],
+            (false, true) => sc[(c, r - d)],
+            (false, false) => inner.cov[(r - d, c - d)],
+        });
+        symmetrise(&mut sj);
+        let sq = self
+            .squash
+            .moments(mj.as_ref(), sj.as_ref())
+            .map_err(squash_error)?;
+        let rj = &sq.v; // J x F
+        let c = Mat::from_fn(d, f, |r, a| {
+            rj[(r, a)] + (0..f).map(|t| cv[(r, t)] * rj[(d + t, a)]).sum::<f64>()
+        });
+        Ok((sq, c))
+    }
+}
+
 impl<C: Controller> Controller for Squashed<C> {
     fn state_dim(&self) -> usize {
         self.inner.state_dim()
@@ -183,34 +232,9 @@ impl<C: Controller> Controller for Squashed<C> {
         let (d, f) = (self.state_dim(), self.action_dim());
         let j = d + f;
         let inner = self.inner.moments(m, s, derivatives)?;
-        if inner.mean.len() != f
-            || inner.cov.nrows() != f
-            || inner.cov.ncols() != f
-            || inner.c.nrows() != d
-            || inner.c.ncols() != f
-        {
-            return Err(ControllerError::Dimension(
-                "inner controller returned moments of the wrong shape".into(),
-            ));
-        }
+        let (sq, c) = self.outer(m, s, &inner)?;
         let cv = &inner.c;
-        let sc = s * cv; // Cov[x, v]
-        let mj = Col::from_fn(j, |i| if i < d { m[i] } else { inner.mean[i - d] });
-        let mut sj = Mat::from_fn(j, j, |r, c| match (r < d, c < d) {
-            (true, true) => s[(r, c)],
-            (true, false) => sc[(r, c - d)],
-            (false, true) => sc[(c, r - d)],
-            (false, false) => inner.cov[(r - d, c - d)],
-        });
-        symmetrise(&mut sj);
-        let sq = self
-            .squash
-            .moments(mj.as_ref(), sj.as_ref())
-            .map_err(squash_error)?;
         let rj = &sq.v; // J x F
-        let c = Mat::from_fn(d, f, |r, a| {
-            rj[(r, a)] + (0..f).map(|t| cv[(r, t)] * rj[(d + t, a)]).sum::<f64>()
-        });
 
         let derivs = match &inner.derivs {
             None if derivatives => {
@@ -260,5 +284,92 @@ impl<C: Controller> Controller for Squashed<C> {
             c,
             derivs,
         })
+    }
+    fn moments_for_adjoint(
+        &self,
+        m: &[f64],
+        s: MatRef<'_, f64>,
+    ) -> Result<(ControllerMoments, ControllerTape), ControllerError> {
+        let (inner, inner_tape) = self.inner.moments_for_adjoint(m, s)?;
+        let (sq, c) = self.outer(m, s, &inner)?;
+        let mo = ControllerMoments {
+            mean: sq.mean.iter().copied().collect(),
+            cov: sq.cov.clone(),
+            c,
+            derivs: None,
+        };
+        let tape = SquashedTape {
+            inner: inner_tape,
+            squash: sq,
+            cv: inner.c,
+            s: s.to_owned(),
+        };
+        Ok((mo, ControllerTape(TapeKind::Squashed(Box::new(tape)))))
+    }
+
+    /// `C = R_x + Cv R_v` gives `R̄ = [C̄; Cvᵀ C̄]` and `C̄v = C̄ R_vᵀ`; the
+    /// squash's transposed Jacobians give `(m̄_J, S̄_J)` of the joint
+    /// `N([m; Mv], [[s, s Cv], [Cvᵀ s, Sv]])`, whose blocks give
+    /// `m̄ = m̄_J,x`, `M̄v = m̄_J,v`, `S̄v = S̄_J,vv`, `X̄ = S̄_J,xv + S̄_J,vxᵀ`,
+    /// `s̄ = S̄_J,xx + X̄ Cvᵀ`, `C̄v += s X̄`; the inner controller's reverse
+    /// mode does the rest.
+    fn vjp(
+        &self,
+        tape: &ControllerTape,
+        m_bar: &[f64],
+        s_bar: MatRef<'_, f64>,
+        c_bar: MatRef<'_, f64>,
+        grad: &mut [f64],
+    ) -> Result<(Vec<f64>, Mat<f64>), ControllerError> {
+        let TapeKind::Squashed(t) = &tape.0 else {
+            return Err(wrong_tape("a squashed controller's"));
+        };
+        let (d, f) = (self.state_dim(), self.action_dim());
+        let j = d + f;
+        if c_bar.nrows() != d || c_bar.ncols() != f || t.cv.nrows() != d || t.cv.ncols() != f {
+            return Err(ControllerError::Dimension(
+                "adjoints of the wrong shape for the squashed controller".into(),
+            ));
+        }
+        let cv = &t.cv;
+        let rj = &t.squash.v;
+        let mut rbar = Mat::<f64>::zeros(j, f);
+        for a in 0..f {
+            for r in 0..d {
+                rbar[(r, a)] = c_bar[(r, a)];
+            }
+            for u in 0..f {
+                rbar[(d + u, a)] = (0..d).map(|r| cv[(r, u)] * c_bar[(r, a)]).sum();
+            }
+        }
+        let mut cv_bar = Mat::from_fn(d, f, |r, u| {
+            (0..f).map(|a| c_bar[(r, a)] * rj[(d + u, a)]).sum::<f64>()
+        });
+        let sq = &t.squash;
+        let (mj_bar, sj_bar) = jacobians_vjp(
+            JacobianRefs {
+                dm_dm: sq.dmean_dm.as_ref(),
+                dm_ds: sq.dmean_ds.as_ref(),
+                ds_dm: sq.dcov_dm.as_ref(),
+                ds_ds: sq.dcov_ds.as_ref(),
+                dc_dm: sq.dv_dm.as_ref(),
+                dc_ds: sq.dv_ds.as_ref(),
+            },
+            m_bar,
+            s_bar,
+            rbar.as_ref(),
+        )?;
+        let mv_bar = &mj_bar[d..];
+        let sv_bar = Mat::from_fn(f, f, |a, b| sj_bar[(d + a, d + b)]);
+        let xbar = Mat::from_fn(d, f, |r, a| sj_bar[(r, d + a)] + sj_bar[(d + a, r)]);
+        cv_bar += &t.s * &xbar;
+        let (mi, si) = self
+            .inner
+            .vjp(&t.inner, mv_bar, sv_bar.as_ref(), cv_bar.as_ref(), grad)?;
+        let xc = &xbar * cv.transpose();
+        let mu: Vec<f64> = (0..d).map(|k| mj_bar[k] + mi[k]).collect();
+        let mut sig = Mat::from_fn(d, d, |k, l| sj_bar[(k, l)] + xc[(k, l)] + si[(k, l)]);
+        symmetrise(&mut sig);
+        Ok((mu, sig))
     }
 }

@@ -25,8 +25,9 @@ use serde::{Deserialize, Serialize};
 use crate::linalg::{Cholesky, LinalgError};
 
 pub use moments::{
-    moment_match, moment_match_with_cache, GaussianInput, GpParts, MomentCache, MomentDerivatives,
-    MomentOptions, Moments, OutputParts, VarianceKind,
+    moment_match, moment_match_with_cache, moment_match_with_cache_threads,
+    moment_match_with_param_cache, GaussianInput, GpParts, MomentCache, MomentDerivatives,
+    MomentOptions, Moments, OutputParts, ParamAdjoint, VarianceKind,
 };
 
 /// The prior mean family of a GP dynamics model.

@@ -31,11 +31,12 @@
 //! (ẑ_ij - mu)ᵀ` is a sum of four matrix products of the `n x D` scaled
 //! inputs, so no `n² x D` or `E² x D²`-per-point tensors are formed.
 
-use faer::linalg::matmul::matmul;
-use faer::{Accum, Mat, MatRef, Par};
+use faer::{Mat, MatRef};
 
 use super::{GpError, GpModel};
-use crate::linalg::{exp_fast, symmetrise_cov_columns, vec_index, Cholesky};
+use crate::linalg::{
+    exp_fast, exp_fma, matmul_small, spd_inverse_logdet_into, symmetrise_cov_columns, vec_index,
+};
 
 /// A Gaussian input `N(mean, cov)`.
 #[derive(Debug, Clone)]
@@ -268,15 +269,22 @@ fn sum_lanes(xs: &[f64]) -> f64 {
     s
 }
 
-#[inline]
+/// `dst = lhs rhs`: hand loops for small products, faer otherwise
+/// ([`matmul_small`]).
+#[inline(always)]
 fn mm(dst: &mut Mat<f64>, lhs: MatRef<'_, f64>, rhs: MatRef<'_, f64>) {
-    matmul(dst.as_mut(), Accum::Replace, lhs, rhs, 1.0, Par::Seq);
+    matmul_small(dst.as_mut(), false, lhs, rhs, 1.0);
 }
 
-#[inline]
+/// `dst += alpha lhs rhs` ([`matmul_small`]).
+#[inline(always)]
 fn mm_acc(dst: &mut Mat<f64>, lhs: MatRef<'_, f64>, rhs: MatRef<'_, f64>, alpha: f64) {
-    matmul(dst.as_mut(), Accum::Add, lhs, rhs, alpha, Par::Seq);
+    matmul_small(dst.as_mut(), true, lhs, rhs, alpha);
 }
+
+/// Up to this input dimension the pair loop sums `Zk ζᵀ` inside its
+/// exponential loop instead of forming it by a matrix product.
+const FUSED_D: usize = 8;
 
 /// Per-output quantities of the mean pass.
 struct OutputMean {
@@ -310,6 +318,8 @@ pub fn moment_match(
             sigma,
             opts,
             cache: false,
+            params: false,
+            threads: 1,
         })
         .map(|(m, _)| m)
 }
@@ -325,12 +335,55 @@ pub fn moment_match_with_cache(
     sigma: MatRef<'_, f64>,
     opts: MomentOptions,
 ) -> Result<(Moments, MomentCache), GpError> {
+    moment_match_with_cache_threads(parts, mu, sigma, opts, 1)
+}
+
+/// [`moment_match_with_cache`] with the output pairs (the `E (E + 1) / 2`
+/// `n x n` passes that dominate at large `n`) spread over `threads` scoped
+/// threads (1: none). The result does not depend on `threads`: every pair
+/// is computed the same way and gathered in order. Spawning costs some
+/// 10-50 µs per call, so this pays only when a call takes milliseconds
+/// (Robotino scale), not at valve scale.
+pub fn moment_match_with_cache_threads(
+    parts: &GpParts<'_>,
+    mu: &[f64],
+    sigma: MatRef<'_, f64>,
+    opts: MomentOptions,
+    threads: usize,
+) -> Result<(Moments, MomentCache), GpError> {
     let (m, cache) = pulp::Arch::new().dispatch(MomentMatch {
         parts,
         mu,
         sigma,
         opts,
         cache: true,
+        params: false,
+        threads,
+    })?;
+    match cache {
+        Some(c) => Ok((m, c)),
+        None => Err(GpError::Dimension("moment cache was not built".into())),
+    }
+}
+
+/// [`moment_match_with_cache`] for a mean-only GP (an RBF network) whose
+/// cache also serves [`MomentCache::param_vjp`]: the forward pass keeps,
+/// per output pair, the explicit derivatives of `T_ab` with respect to the
+/// training inputs and length scales (`O(n² D)` per pair, two matrix
+/// products), so the backward pass only scales and adds them.
+pub fn moment_match_with_param_cache(
+    parts: &GpParts<'_>,
+    mu: &[f64],
+    sigma: MatRef<'_, f64>,
+) -> Result<(Moments, MomentCache), GpError> {
+    let (m, cache) = pulp::Arch::new().dispatch(MomentMatch {
+        parts,
+        mu,
+        sigma,
+        opts: MomentOptions::MEAN_ONLY,
+        cache: true,
+        params: true,
+        threads: 1,
     })?;
     match cache {
         Some(c) => Ok((m, c)),
@@ -349,6 +402,28 @@ struct CachedOutput {
     h: Mat<f64>,
     /// `w_i = β_i q_i`.
     w: Vec<f64>,
+    /// `q_i` (parameter adjoint only, else empty).
+    q: Vec<f64>,
+    /// `ℓ_c²` (parameter adjoint only, else empty).
+    lsq: Vec<f64>,
+}
+
+/// The explicit derivatives of one pair's `T_ab = β_aᵀ Q^{ab} β_b` with
+/// respect to the GP's own parameters (β held fixed), kept for the
+/// parameter adjoint of a mean-only GP: `T̄` times each of these is the
+/// pair's contribution.
+#[derive(Debug, Clone)]
+struct PairParams {
+    /// `∂T/∂ζ` (n x D): with respect to the training inputs `x_i = ζ_i + mu`.
+    g: Mat<f64>,
+    /// `∂T/∂log ℓ_a` (D).
+    dla: Vec<f64>,
+    /// `∂T/∂log ℓ_b` (D).
+    dlb: Vec<f64>,
+    /// `∂T/∂β_a = Q β_b` (n).
+    qb: Vec<f64>,
+    /// `∂T/∂β_b = Qᵀ β_a` (n).
+    qta: Vec<f64>,
 }
 
 /// Per-pair quantities kept for the adjoint: `dT/dmu = pm1`,
@@ -361,6 +436,7 @@ struct CachedPair {
     t: f64,
     pm1: Vec<f64>,
     y: Mat<f64>,
+    params: Option<Box<PairParams>>,
 }
 
 /// What the adjoint of one moment-matching call needs (see
@@ -386,22 +462,12 @@ impl MomentCache {
         v_bar: MatRef<'_, f64>,
     ) -> Result<(Vec<f64>, Mat<f64>), GpError> {
         let (e, d) = (self.amat.nrows(), self.amat.ncols());
-        if m_bar.len() != e
-            || s_bar.nrows() != e
-            || s_bar.ncols() != e
-            || v_bar.nrows() != d
-            || v_bar.ncols() != e
-        {
-            return Err(GpError::Dimension(format!(
-                "adjoints of sizes {}, {}x{}, {}x{} for E = {e}, D = {d}",
-                m_bar.len(),
-                s_bar.nrows(),
-                s_bar.ncols(),
-                v_bar.nrows(),
-                v_bar.ncols()
-            )));
-        }
-        let sh = Mat::from_fn(e, e, |a, b| 0.5 * (s_bar[(a, b)] + s_bar[(b, a)]));
+        let OutputAdjoints {
+            sh,
+            ash,
+            vt_bar,
+            mg_bar,
+        } = self.output_adjoints(m_bar, s_bar, v_bar)?;
         let a = &self.amat;
         let vt = Mat::from_fn(d, e, |c, o| self.outs[o].vt[c]);
         // Affine part: M = Mg + A mu + b, S = Sg + AΣAᵀ + A Cg + Cgᵀ Aᵀ, Cg = Σ Ṽ, V = Ṽ + Aᵀ.
@@ -409,17 +475,9 @@ impl MomentCache {
             .map(|c| (0..e).map(|o| a[(o, c)] * m_bar[o]).sum())
             .collect();
         let mut sig_bar = Mat::<f64>::zeros(d, d);
-        let mut ash = Mat::<f64>::zeros(d, e); // Aᵀ Ŝ
-        mm(&mut ash, a.transpose(), sh.as_ref());
         mm_acc(&mut sig_bar, ash.as_ref(), a.as_ref(), 1.0);
-        // C̄g = 2 Aᵀ Ŝ; Σ̄ += C̄g Ṽᵀ; V̄t = Σ C̄g + V̄.
+        // C̄g = 2 Aᵀ Ŝ; Σ̄ += C̄g Ṽᵀ.
         mm_acc(&mut sig_bar, ash.as_ref(), vt.transpose(), 2.0);
-        let mut vt_bar = v_bar.to_owned();
-        mm_acc(&mut vt_bar, self.sigma.as_ref(), ash.as_ref(), 2.0);
-        // M̄g = M̄ - 2 Ŝ Mg (from Sg = T - Mg Mgᵀ).
-        let mg_bar: Vec<f64> = (0..e)
-            .map(|o| m_bar[o] - 2.0 * (0..e).map(|b| sh[(o, b)] * self.outs[b].m).sum::<f64>())
-            .collect();
         let n = self.outs.first().map_or(0, |o| o.h.nrows());
         let mut hu = vec![0.0; n];
         let mut wh = Mat::<f64>::zeros(n, d);
@@ -471,6 +529,253 @@ impl MomentCache {
     }
 }
 
+/// The adjoints of the zero-mean part's outputs, shared by [`MomentCache::vjp`]
+/// and [`MomentCache::param_vjp`].
+struct OutputAdjoints {
+    /// `Ŝ = sym(S̄)` (E x E).
+    sh: Mat<f64>,
+    /// `Aᵀ Ŝ` (D x E).
+    ash: Mat<f64>,
+    /// `V̄t = V̄ + 2 Σ Aᵀ Ŝ` (D x E).
+    vt_bar: Mat<f64>,
+    /// `M̄g = M̄ - 2 Ŝ Mg` (E).
+    mg_bar: Vec<f64>,
+}
+
+/// The explicit adjoints of a mean-only GP's own parameters (the `β` held
+/// fixed), from [`MomentCache::param_vjp`].
+#[derive(Debug, Clone)]
+pub struct ParamAdjoint {
+    /// `∂L/∂X` (n x D) through `ζ_i = x_i - mu`.
+    pub inputs: Mat<f64>,
+    /// `∂L/∂log ℓ` (D x E, column per output).
+    pub log_lengthscales: Mat<f64>,
+    /// `∂L/∂log σ_f` (E).
+    pub log_signal_std: Vec<f64>,
+    /// `∂L/∂β` (n x E).
+    pub beta: Mat<f64>,
+}
+
+impl MomentCache {
+    fn output_adjoints(
+        &self,
+        m_bar: &[f64],
+        s_bar: MatRef<'_, f64>,
+        v_bar: MatRef<'_, f64>,
+    ) -> Result<OutputAdjoints, GpError> {
+        let (e, d) = (self.amat.nrows(), self.amat.ncols());
+        if m_bar.len() != e
+            || s_bar.nrows() != e
+            || s_bar.ncols() != e
+            || v_bar.nrows() != d
+            || v_bar.ncols() != e
+        {
+            return Err(GpError::Dimension(format!(
+                "adjoints of sizes {}, {}x{}, {}x{} for E = {e}, D = {d}",
+                m_bar.len(),
+                s_bar.nrows(),
+                s_bar.ncols(),
+                v_bar.nrows(),
+                v_bar.ncols()
+            )));
+        }
+        let sh = Mat::from_fn(e, e, |a, b| 0.5 * (s_bar[(a, b)] + s_bar[(b, a)]));
+        let mut ash = Mat::<f64>::zeros(d, e);
+        mm(&mut ash, self.amat.transpose(), sh.as_ref());
+        let mut vt_bar = v_bar.to_owned();
+        mm_acc(&mut vt_bar, self.sigma.as_ref(), ash.as_ref(), 2.0);
+        let mg_bar = (0..e)
+            .map(|o| m_bar[o] - 2.0 * (0..e).map(|b| sh[(o, b)] * self.outs[b].m).sum::<f64>())
+            .collect();
+        Ok(OutputAdjoints {
+            sh,
+            ash,
+            vt_bar,
+            mg_bar,
+        })
+    }
+
+    /// The adjoints of the GP's own parameters (training inputs, length
+    /// scales, signal variances and `β`, the latter held fixed in the
+    /// others) from the adjoints of `(M, S, V)` as in [`Self::vjp`]. Only a
+    /// cache built by [`moment_match_with_param_cache`] holds what this
+    /// needs. The `μ` adjoint of [`Self::vjp`] is `-Σ_i ∂L/∂x_i` (μ enters
+    /// only through `ζ_i = x_i - μ`), which the tests check.
+    ///
+    /// Per output `a`, with `ū = V̄t_a`, `c_i = M̄g_a + ū·η_i`:
+    /// `∂L/∂ζ_i = w_i (P ū - c_i η_i)`, `∂L/∂β_i = q_i c_i`, and
+    /// `∂L/∂log ℓ_k = (1 - ℓ_k² P_kk)(M̄g M + ū·Ṽ) + ℓ_k² Σ_i w_i c_i η_ik²
+    /// - 2 ℓ_k² (P ū)_k Ṽ_k`; each output pair adds `T̄_ab` times the
+    /// explicit derivatives of `T_ab` kept by the forward pass.
+    pub fn param_vjp(
+        &self,
+        m_bar: &[f64],
+        s_bar: MatRef<'_, f64>,
+        v_bar: MatRef<'_, f64>,
+    ) -> Result<ParamAdjoint, GpError> {
+        let (e, d) = (self.amat.nrows(), self.amat.ncols());
+        let OutputAdjoints {
+            sh, vt_bar, mg_bar, ..
+        } = self.output_adjoints(m_bar, s_bar, v_bar)?;
+        let n = self.outs.first().map_or(0, |o| o.h.nrows());
+        let mut zb = Mat::<f64>::zeros(n, d);
+        let mut lb = Mat::<f64>::zeros(d, e);
+        let mut bb = Mat::<f64>::zeros(n, e);
+        let mut sfb = vec![0.0; e];
+        let mut pu = vec![0.0; d];
+        let mut coef = vec![0.0; n];
+        for (o, c) in self.outs.iter().enumerate() {
+            if c.q.len() != n || c.lsq.len() != d {
+                return Err(GpError::Dimension(
+                    "the moment cache holds no parameter adjoint".into(),
+                ));
+            }
+            let ub = vt_bar.col(o);
+            for k in 0..d {
+                pu[k] = (0..d).map(|r| c.p[(k, r)] * ub[r]).sum();
+            }
+            for i in 0..n {
+                let hu: f64 = (0..d).map(|r| c.h[(i, r)] * ub[r]).sum();
+                coef[i] = mg_bar[o] + hu;
+                bb[(i, o)] += c.q[i] * coef[i];
+            }
+            for k in 0..d {
+                let hk = c.h.col_as_slice(k);
+                let zk = zb.col_as_slice_mut(k);
+                let mut s = 0.0;
+                for i in 0..n {
+                    let wc = c.w[i] * coef[i];
+                    zk[i] += c.w[i] * pu[k] - wc * hk[i];
+                    s += wc * hk[i] * hk[i];
+                }
+                let base = mg_bar[o] * c.m + (0..d).map(|r| ub[r] * c.vt[r]).sum::<f64>();
+                let l2 = c.lsq[k];
+                lb[(k, o)] += (1.0 - l2 * c.p[(k, k)]) * base + l2 * s - 2.0 * l2 * pu[k] * c.vt[k];
+                if k == 0 {
+                    sfb[o] += 2.0 * base;
+                }
+            }
+        }
+        for pr in &self.pairs {
+            let pp = pr.params.as_ref().ok_or_else(|| {
+                GpError::Dimension("the moment cache holds no parameter adjoint".into())
+            })?;
+            let tau = if pr.a == pr.b {
+                sh[(pr.a, pr.a)]
+            } else {
+                2.0 * sh[(pr.a, pr.b)]
+            };
+            if tau == 0.0 {
+                continue;
+            }
+            for k in 0..d {
+                let zk = zb.col_as_slice_mut(k);
+                for (z, g) in zk.iter_mut().zip(pp.g.col_as_slice(k)) {
+                    *z += tau * g;
+                }
+                lb[(k, pr.a)] += tau * pp.dla[k];
+                lb[(k, pr.b)] += tau * pp.dlb[k];
+            }
+            for i in 0..n {
+                bb[(i, pr.a)] += tau * pp.qb[i];
+                bb[(i, pr.b)] += tau * pp.qta[i];
+            }
+            sfb[pr.a] += 2.0 * tau * pr.t;
+            sfb[pr.b] += 2.0 * tau * pr.t;
+        }
+        Ok(ParamAdjoint {
+            inputs: zb,
+            log_lengthscales: lb,
+            log_signal_std: sfb,
+            beta: bb,
+        })
+    }
+}
+
+/// What [`pair_params`] needs from the pair loop.
+struct PairInputs<'a> {
+    omega: MatRef<'a, f64>,
+    zeta: MatRef<'a, f64>,
+    u: MatRef<'a, f64>,
+    v: MatRef<'a, f64>,
+    sigma: MatRef<'a, f64>,
+    pab: MatRef<'a, f64>,
+    r: &'a [f64],
+    cs: &'a [f64],
+    lab: &'a [f64],
+    ca: &'a [f64],
+    cb: &'a [f64],
+    inv_sum: &'a [f64],
+    lsq_a: &'a [f64],
+    lsq_b: &'a [f64],
+    t: f64,
+    qb: &'a [f64],
+    qta: &'a [f64],
+}
+
+/// The explicit derivatives of `T_ab = Σ_ij Ω_ij` (β fixed) with respect to
+/// the training inputs and the log length scales (the closed forms of
+/// `param_derivs`), with `Ω ζ`, `Ωᵀ ζ` and the length-scale products in two
+/// `n x n` by `n x 2D` matrix products.
+fn pair_params(p: PairInputs<'_>) -> PairParams {
+    let (n, d) = (p.zeta.nrows(), p.zeta.ncols());
+    let mut sp = Mat::<f64>::zeros(d, d); // Σ P; P Σ = spᵀ
+    mm(&mut sp, p.sigma, p.pab);
+    // [ζ | V P Σ] and [ζ | U P Σ].
+    let mut zh = Mat::<f64>::zeros(n, 2 * d);
+    let mut zg = Mat::<f64>::zeros(n, 2 * d);
+    zh.as_mut().subcols_mut(0, d).copy_from(p.zeta);
+    zg.as_mut().subcols_mut(0, d).copy_from(p.zeta);
+    let mut hm = Mat::<f64>::zeros(n, d);
+    mm(&mut hm, p.v, sp.transpose());
+    let mut gm = Mat::<f64>::zeros(n, d);
+    mm(&mut gm, p.u, sp.transpose());
+    zh.as_mut().subcols_mut(d, d).copy_from(hm.as_ref());
+    zg.as_mut().subcols_mut(d, d).copy_from(gm.as_ref());
+    let mut ozh = Mat::<f64>::zeros(n, 2 * d); // [Ω ζ | Ω hm]
+    let mut otzg = Mat::<f64>::zeros(n, 2 * d); // [Ωᵀ ζ | Ωᵀ gm]
+    mm(&mut ozh, p.omega, zh.as_ref());
+    mm(&mut otzg, p.omega.transpose(), zg.as_ref());
+    // ∂T/∂ζ = (Ωζ - diag(r)ζ + Ωᵀζ - diag(c)ζ) N
+    //         - (diag(r)U + Ωζ Cb) P Ca - (Ωᵀζ Ca + diag(c)V) P Cb.
+    let y1 = Mat::from_fn(n, d, |i, c| p.r[i] * p.u[(i, c)] + ozh[(i, c)] * p.cb[c]);
+    let y2 = Mat::from_fn(n, d, |i, c| otzg[(i, c)] * p.ca[c] + p.cs[i] * p.v[(i, c)]);
+    let mut y1p = Mat::<f64>::zeros(n, d);
+    let mut y2p = Mat::<f64>::zeros(n, d);
+    mm(&mut y1p, y1.as_ref(), p.pab);
+    mm(&mut y2p, y2.as_ref(), p.pab);
+    let g = Mat::from_fn(n, d, |k, c| {
+        let z = p.zeta[(k, c)];
+        (ozh[(k, c)] - p.r[k] * z + otzg[(k, c)] - p.cs[k] * z) * p.inv_sum[c]
+            - y1p[(k, c)] * p.ca[c]
+            - y2p[(k, c)] * p.cb[c]
+    });
+    let mut dla = vec![0.0; d];
+    let mut dlb = vec![0.0; d];
+    for c in 0..d {
+        let xi_cc = p.lab[c] * sp[(c, c)];
+        let mut sa = 0.0;
+        let mut sb = 0.0;
+        for i in 0..n {
+            let z = p.zeta[(i, c)];
+            let (gi, hi) = (gm[(i, c)], hm[(i, c)]);
+            let ai = z - gi;
+            let bi = z - hi;
+            sa += p.r[i] * ai * ai + p.cs[i] * hi * hi - 2.0 * ai * ozh[(i, d + c)];
+            sb += p.cs[i] * bi * bi + p.r[i] * gi * gi - 2.0 * bi * otzg[(i, d + c)];
+        }
+        dla[c] = (xi_cc * p.t + sa) / p.lsq_a[c];
+        dlb[c] = (xi_cc * p.t + sb) / p.lsq_b[c];
+    }
+    PairParams {
+        g,
+        dla,
+        dlb,
+        qb: p.qb.to_vec(),
+        qta: p.qta.to_vec(),
+    }
+}
+
 /// The moment-matching call as a `pulp` operation, so its body is inlined
 /// into code compiled with the CPU's vector extensions.
 struct MomentMatch<'p, 'a> {
@@ -479,6 +784,9 @@ struct MomentMatch<'p, 'a> {
     sigma: MatRef<'p, f64>,
     opts: MomentOptions,
     cache: bool,
+    params: bool,
+    /// Threads for the pair pass (1: the calling thread only).
+    threads: usize,
 }
 
 impl pulp::WithSimd for MomentMatch<'_, '_> {
@@ -486,8 +794,373 @@ impl pulp::WithSimd for MomentMatch<'_, '_> {
 
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _simd: S) -> Self::Output {
-        moment_match_impl(self.parts, self.mu, self.sigma, self.opts, self.cache)
+        moment_match_impl(
+            self.parts,
+            self.mu,
+            self.sigma,
+            self.opts,
+            self.cache,
+            self.params,
+            self.threads,
+        )
     }
+}
+
+/// Scratch buffers of the pair pass (one set per thread).
+struct PairScratch {
+    u: Mat<f64>,
+    vm: Mat<f64>,
+    zk: Mat<f64>,
+    q: Mat<f64>,
+    up: Mat<f64>,
+    vp: Mat<f64>,
+    fi: Vec<f64>,
+    gj: Vec<f64>,
+    qb_buf: Vec<f64>,
+    qta_buf: Vec<f64>,
+    r_buf: Vec<f64>,
+    cs_buf: Vec<f64>,
+}
+
+impl PairScratch {
+    fn new(n: usize, d: usize, need: bool, want_params: bool) -> Self {
+        let np = if want_params { n } else { 0 };
+        let nr = if need { n } else { 0 };
+        Self {
+            u: Mat::zeros(n, d),
+            vm: Mat::zeros(n, d),
+            zk: Mat::zeros(n, d),
+            q: Mat::zeros(n, n),
+            up: Mat::zeros(n, d),
+            vp: Mat::zeros(n, d),
+            fi: vec![0.0; n],
+            gj: vec![0.0; n],
+            qb_buf: vec![0.0; np],
+            qta_buf: vec![0.0; np],
+            r_buf: vec![0.0; nr],
+            cs_buf: vec![0.0; nr],
+        }
+    }
+}
+
+/// What every output pair reads.
+struct PairCtx<'c, 'a> {
+    parts: &'c GpParts<'a>,
+    zeta: MatRef<'c, f64>,
+    sigma: MatRef<'c, f64>,
+    outs: &'c [OutputMean],
+    need: bool,
+    derivs: bool,
+    want_cache: bool,
+    want_params: bool,
+    full: bool,
+}
+
+/// One output pair's results.
+struct PairOut {
+    a: usize,
+    b: usize,
+    s_ab: f64,
+    /// `dS_ab/dmu` (D), derivatives only.
+    ds_mu: Vec<f64>,
+    /// `dS_ab/dSigma` (D², column-major), derivatives only.
+    ds_sigma: Vec<f64>,
+    cached: Option<CachedPair>,
+}
+
+/// The pair `(a, bidx)`, `bidx <= a`: `S_ab` and, as requested, its
+/// derivatives and its cache entry.
+#[inline(always)]
+fn pair_pass(
+    ctx: &PairCtx<'_, '_>,
+    a: usize,
+    bidx: usize,
+    scr: &mut PairScratch,
+) -> Result<PairOut, GpError> {
+    let (n, d) = (ctx.zeta.nrows(), ctx.zeta.ncols());
+    let e = ctx.parts.outputs.len();
+    let oa = &ctx.parts.outputs[a];
+    let ob = &ctx.parts.outputs[bidx];
+    let zeta = ctx.zeta;
+    let sigma = ctx.sigma;
+    let outs = ctx.outs;
+    let (need, derivs, want_cache, want_params, full) = (
+        ctx.need,
+        ctx.derivs,
+        ctx.want_cache,
+        ctx.want_params,
+        ctx.full,
+    );
+    let PairScratch {
+        u,
+        vm,
+        zk,
+        q,
+        up,
+        vp,
+        fi,
+        gj,
+        qb_buf,
+        qta_buf,
+        r_buf,
+        cs_buf,
+    } = scr;
+    let mut lab = vec![0.0; d];
+    let mut ca = vec![0.0; d];
+    let mut cb = vec![0.0; d];
+    let mut inv_sum = vec![0.0; d];
+    for c in 0..d {
+        let ila = 1.0 / oa.lengthscales_sq[c];
+        let ilb = 1.0 / ob.lengthscales_sq[c];
+        lab[c] = 1.0 / (ila + ilb);
+        ca[c] = lab[c] * ila;
+        cb[c] = lab[c] * ilb;
+        inv_sum[c] = 1.0 / (oa.lengthscales_sq[c] + ob.lengthscales_sq[c]);
+    }
+    let mut bm = sigma.to_owned();
+    for c in 0..d {
+        bm[(c, c)] += lab[c];
+    }
+    let mut pab = Mat::<f64>::zeros(d, d);
+    let log_det_bm = spd_inverse_logdet_into(bm.as_ref(), &mut pab, || {
+        format!("Sigma + Lambda_ab of outputs ({a}, {bidx})")
+    })?;
+    let log_lab: f64 = lab.iter().map(|l| l.ln()).sum();
+    let log_c = oa.signal_var.ln() + ob.signal_var.ln() + 0.5 * log_lab - 0.5 * log_det_bm;
+    for c in 0..d {
+        for i in 0..n {
+            u[(i, c)] = ca[c] * zeta[(i, c)];
+            vm[(i, c)] = cb[c] * zeta[(i, c)];
+        }
+    }
+    mm(up, u.as_ref(), pab.as_ref());
+    mm(vp, vm.as_ref(), pab.as_ref());
+    for i in 0..n {
+        let mut sq = 0.0;
+        let mut fu = 0.0;
+        let mut gv = 0.0;
+        for c in 0..d {
+            let z = zeta[(i, c)];
+            sq += z * z * inv_sum[c];
+            fu += up[(i, c)] * u[(i, c)];
+            gv += vp[(i, c)] * vm[(i, c)];
+        }
+        fi[i] = log_c - 0.5 * sq - 0.5 * fu;
+        gj[i] = -0.5 * sq - 0.5 * gv;
+    }
+    // cross_ij = ζ_iᵀ (diag(inv_sum) - diag(ca) P diag(cb)) ζ_j
+    let kmat = Mat::from_fn(d, d, |r, c| {
+        let diag = if r == c { inv_sum[r] } else { 0.0 };
+        diag - ca[r] * pab[(r, c)] * cb[c]
+    });
+    mm(zk, zeta, kmat.as_ref());
+    // At small D the product Zk ζᵀ is summed column by column in the
+    // exponential loop below (no n x n product, one pass less).
+    let fused = d <= FUSED_D;
+    if !fused {
+        mm(q, zk.as_ref(), zeta.transpose());
+    }
+    let diag = a == bidx && full;
+    let ik = if diag { oa.inv_k } else { None };
+    let mut t = 0.0;
+    if want_params {
+        qb_buf.fill(0.0);
+    }
+    if need {
+        r_buf.fill(0.0);
+    }
+    for j in 0..n {
+        let col = q.col_as_slice_mut(j);
+        let gjj = gj[j];
+        if fused {
+            for (c, f) in col.iter_mut().zip(fi.iter()) {
+                *c = f + gjj;
+            }
+            for k in 0..d {
+                let z = zeta[(j, k)];
+                for (c, zkv) in col.iter_mut().zip(zk.col_as_slice(k)) {
+                    *c = zkv.mul_add(z, *c);
+                }
+            }
+            for c in col.iter_mut() {
+                *c = exp_fma(*c);
+            }
+        } else {
+            for (c, f) in col.iter_mut().zip(fi.iter()) {
+                *c = exp_fma(*c + f + gjj);
+            }
+        }
+        // Ω = W ∘ Q stored in place of Q.
+        let bbj = ob.beta[j];
+        if want_params {
+            let mut s = 0.0;
+            for ((qbi, c), ba) in qb_buf.iter_mut().zip(col.iter()).zip(oa.beta) {
+                *qbi += c * bbj;
+                s += c * ba;
+            }
+            qta_buf[j] = s;
+        }
+        match ik {
+            Some(ik) => {
+                let ikc = ik.col(j);
+                match ikc.try_as_col_major() {
+                    Some(ikc) => {
+                        for ((c, ba), k) in col.iter_mut().zip(oa.beta).zip(ikc.as_slice()) {
+                            *c *= ba * bbj - k;
+                        }
+                    }
+                    None => {
+                        for ((c, ba), k) in col.iter_mut().zip(oa.beta).zip(ikc.iter()) {
+                            *c *= ba * bbj - k;
+                        }
+                    }
+                }
+            }
+            None => {
+                for (c, ba) in col.iter_mut().zip(oa.beta) {
+                    *c *= ba * bbj;
+                }
+            }
+        }
+        let cj = sum_lanes(col);
+        t += cj;
+        if need {
+            cs_buf[j] = cj;
+            for (ri, c) in r_buf.iter_mut().zip(col.iter()) {
+                *ri += c;
+            }
+        }
+    }
+    let (ma, mb) = (outs[a].m, outs[bidx].m);
+    let mut s_ab = t - ma * mb;
+    if diag {
+        s_ab += oa.signal_var;
+    }
+
+    let mut cached = None;
+    let mut ds_mu = Vec::new();
+    let mut ds_sigma = Vec::new();
+    let mut m1 = Vec::new();
+    let mut y = Mat::<f64>::zeros(0, 0);
+    if need {
+        let omega = &*q;
+        // Row and column sums of Ω, accumulated in the loop above.
+        let r = &r_buf[..];
+        let cs = &cs_buf[..];
+        m1 = vec![0.0; d];
+        for c in 0..d {
+            let mut s = 0.0;
+            for i in 0..n {
+                s += u[(i, c)] * r[i] + vm[(i, c)] * cs[i];
+            }
+            m1[c] = s;
+        }
+        // Z2 = Uᵀ diag(r) U + Vᵀ diag(c) V + Uᵀ Ω V + (Uᵀ Ω V)ᵀ
+        let ur = Mat::from_fn(n, d, |i, c| r[i] * u[(i, c)]);
+        let vc = Mat::from_fn(n, d, |i, c| cs[i] * vm[(i, c)]);
+        let mut ov = Mat::<f64>::zeros(n, d);
+        mm(&mut ov, omega.as_ref(), vm.as_ref());
+        let mut z2 = Mat::<f64>::zeros(d, d);
+        mm(&mut z2, u.transpose(), ur.as_ref());
+        mm_acc(&mut z2, vm.transpose(), vc.as_ref(), 1.0);
+        mm_acc(&mut z2, u.transpose(), ov.as_ref(), 1.0);
+        mm_acc(&mut z2, ov.transpose(), u.as_ref(), 1.0);
+        let mut pz = Mat::<f64>::zeros(d, d);
+        mm(&mut pz, pab.as_ref(), z2.as_ref());
+        y = Mat::<f64>::zeros(d, d);
+        mm(&mut y, pz.as_ref(), pab.as_ref());
+        if want_cache {
+            cached = Some(CachedPair {
+                a,
+                b: bidx,
+                p: pab.clone(),
+                t,
+                pm1: (0..d)
+                    .map(|l| (0..d).map(|c| pab[(l, c)] * m1[c]).sum())
+                    .collect(),
+                y: y.clone(),
+                params: want_params.then(|| {
+                    Box::new(pair_params(PairInputs {
+                        omega: omega.as_ref(),
+                        zeta,
+                        u: u.as_ref(),
+                        v: vm.as_ref(),
+                        sigma,
+                        pab: pab.as_ref(),
+                        r,
+                        cs,
+                        lab: &lab,
+                        ca: &ca,
+                        cb: &cb,
+                        inv_sum: &inv_sum,
+                        lsq_a: oa.lengthscales_sq,
+                        lsq_b: ob.lengthscales_sq,
+                        t,
+                        qb: qb_buf,
+                        qta: qta_buf,
+                    }))
+                }),
+            });
+        }
+    }
+    if derivs {
+        ds_mu = vec![0.0; d];
+        ds_sigma = vec![0.0; d * d];
+        let (oa_m, ob_m) = (&outs[a], &outs[bidx]);
+        for l in 0..d {
+            let dt: f64 = (0..d).map(|c| pab[(l, c)] * m1[c]).sum();
+            let v = dt - ma * ob_m.vt[l] - mb * oa_m.vt[l];
+            ds_mu[l] = v;
+        }
+        for l in 0..d {
+            for k in 0..d {
+                let dt = -0.5 * t * pab[(k, l)] + 0.5 * y[(k, l)];
+                let dmb = -0.5 * mb * ob_m.p[(k, l)] + 0.5 * ob_m.z[(k, l)];
+                let dma = -0.5 * ma * oa_m.p[(k, l)] + 0.5 * oa_m.z[(k, l)];
+                let v = dt - ma * dmb - mb * dma;
+                let col = vec_index(k, l, d);
+                ds_sigma[col] = v;
+            }
+        }
+    }
+    let _ = (e, want_cache);
+    Ok(PairOut {
+        a,
+        b: bidx,
+        s_ab,
+        ds_mu,
+        ds_sigma,
+        cached,
+    })
+}
+
+/// A chunk of output pairs on one thread, under its own `pulp` dispatch.
+struct PairChunk<'c, 'a> {
+    ctx: &'c PairCtx<'c, 'a>,
+    pairs: &'c [(usize, usize)],
+}
+
+impl pulp::WithSimd for PairChunk<'_, '_> {
+    type Output = Result<Vec<PairOut>, GpError>;
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) -> Self::Output {
+        run_pairs(self.ctx, self.pairs)
+    }
+}
+
+/// The pairs in order, on the calling thread. A plain loop, no closure:
+/// [`pair_pass`] must be inlined into the dispatched (FMA-enabled) caller,
+/// or its `mul_add`s become library calls.
+#[inline(always)]
+fn run_pairs(ctx: &PairCtx<'_, '_>, pairs: &[(usize, usize)]) -> Result<Vec<PairOut>, GpError> {
+    let (n, d) = (ctx.zeta.nrows(), ctx.zeta.ncols());
+    let mut scr = PairScratch::new(n, d, ctx.need, ctx.want_params);
+    let mut out = Vec::with_capacity(pairs.len());
+    for &(a, b) in pairs {
+        out.push(pair_pass(ctx, a, b, &mut scr)?);
+    }
+    Ok(out)
 }
 
 #[inline(always)]
@@ -497,7 +1170,16 @@ fn moment_match_impl(
     sigma: MatRef<'_, f64>,
     opts: MomentOptions,
     want_cache: bool,
+    want_params: bool,
+    threads: usize,
 ) -> Result<(Moments, Option<MomentCache>), GpError> {
+    // The parameter adjoint is built on top of the cache.
+    let want_cache = want_cache || want_params;
+    if want_params && opts.variance != VarianceKind::MeanOnly {
+        return Err(GpError::Dimension(
+            "the parameter adjoint is for mean-only moment matching".into(),
+        ));
+    }
     let x = parts.inputs;
     let (n, d) = (x.nrows(), x.ncols());
     let e = parts.outputs.len();
@@ -536,15 +1218,18 @@ fn moment_match_impl(
     let mut outs: Vec<OutputMean> = Vec::with_capacity(e);
     let mut h = Mat::<f64>::zeros(n, d);
     let mut w = vec![0.0; n];
+    let mut qv = vec![0.0; if want_params { n } else { 0 }];
     for (a, o) in parts.outputs.iter().enumerate() {
         let mut b = sigma.to_owned();
         for c in 0..d {
             b[(c, c)] += o.lengthscales_sq[c];
         }
-        let ch = Cholesky::new_exact(b.as_ref(), &format!("Sigma + Lambda of output {a}"))?;
-        let p = ch.inverse();
+        let mut p = Mat::<f64>::zeros(d, d);
+        let log_det_b = spd_inverse_logdet_into(b.as_ref(), &mut p, || {
+            format!("Sigma + Lambda of output {a}")
+        })?;
         let log_lambda: f64 = o.lengthscales_sq.iter().map(|l| l.ln()).sum();
-        let log_c = o.signal_var.ln() + 0.5 * log_lambda - 0.5 * ch.log_det();
+        let log_c = o.signal_var.ln() + 0.5 * log_lambda - 0.5 * log_det_b;
         mm(&mut h, zeta.as_ref(), p.as_ref());
         let mut m = 0.0;
         let mut vt = vec![0.0; d];
@@ -553,7 +1238,11 @@ fn moment_match_impl(
             for c in 0..d {
                 quad += zeta[(i, c)] * h[(i, c)];
             }
-            let wi = o.beta[i] * exp_fast(log_c - 0.5 * quad);
+            let qi = exp_fast(log_c - 0.5 * quad);
+            if want_params {
+                qv[i] = qi;
+            }
+            let wi = o.beta[i] * qi;
             w[i] = wi;
             m += wi;
         }
@@ -590,6 +1279,12 @@ fn moment_match_impl(
                 z: z.clone(),
                 h: h.clone(),
                 w: w.clone(),
+                q: qv.clone(),
+                lsq: if want_params {
+                    o.lengthscales_sq.to_vec()
+                } else {
+                    Vec::new()
+                },
             });
         }
         outs.push(OutputMean { p, m, vt, z, t3 });
@@ -608,184 +1303,73 @@ fn moment_match_impl(
     } else {
         Mat::zeros(0, 0)
     };
-    let mut u = Mat::<f64>::zeros(n, d);
-    let mut vm = Mat::<f64>::zeros(n, d);
-    let mut zk = Mat::<f64>::zeros(n, d);
-    let mut q = Mat::<f64>::zeros(n, n);
-    let mut up = Mat::<f64>::zeros(n, d);
-    let mut vp = Mat::<f64>::zeros(n, d);
-    let mut fi = vec![0.0; n];
-    let mut gj = vec![0.0; n];
-    for a in 0..e {
-        let oa = &parts.outputs[a];
-        for bidx in 0..=a {
-            let ob = &parts.outputs[bidx];
-            let mut lab = vec![0.0; d];
-            let mut ca = vec![0.0; d];
-            let mut cb = vec![0.0; d];
-            let mut inv_sum = vec![0.0; d];
-            for c in 0..d {
-                let ila = 1.0 / oa.lengthscales_sq[c];
-                let ilb = 1.0 / ob.lengthscales_sq[c];
-                lab[c] = 1.0 / (ila + ilb);
-                ca[c] = lab[c] * ila;
-                cb[c] = lab[c] * ilb;
-                inv_sum[c] = 1.0 / (oa.lengthscales_sq[c] + ob.lengthscales_sq[c]);
-            }
-            let mut bm = sigma.to_owned();
-            for c in 0..d {
-                bm[(c, c)] += lab[c];
-            }
-            let ch = Cholesky::new_exact(
-                bm.as_ref(),
-                &format!("Sigma + Lambda_ab of outputs ({a}, {bidx})"),
-            )?;
-            let pab = ch.inverse();
-            let log_lab: f64 = lab.iter().map(|l| l.ln()).sum();
-            let log_c =
-                oa.signal_var.ln() + ob.signal_var.ln() + 0.5 * log_lab - 0.5 * ch.log_det();
-            for c in 0..d {
-                for i in 0..n {
-                    u[(i, c)] = ca[c] * zeta[(i, c)];
-                    vm[(i, c)] = cb[c] * zeta[(i, c)];
-                }
-            }
-            mm(&mut up, u.as_ref(), pab.as_ref());
-            mm(&mut vp, vm.as_ref(), pab.as_ref());
-            for i in 0..n {
-                let mut sq = 0.0;
-                let mut fu = 0.0;
-                let mut gv = 0.0;
-                for c in 0..d {
-                    let z = zeta[(i, c)];
-                    sq += z * z * inv_sum[c];
-                    fu += up[(i, c)] * u[(i, c)];
-                    gv += vp[(i, c)] * vm[(i, c)];
-                }
-                fi[i] = log_c - 0.5 * sq - 0.5 * fu;
-                gj[i] = -0.5 * sq - 0.5 * gv;
-            }
-            // cross_ij = ζ_iᵀ (diag(inv_sum) - diag(ca) P diag(cb)) ζ_j
-            let kmat = Mat::from_fn(d, d, |r, c| {
-                let diag = if r == c { inv_sum[r] } else { 0.0 };
-                diag - ca[r] * pab[(r, c)] * cb[c]
+    let ctx = PairCtx {
+        parts,
+        zeta: zeta.as_ref(),
+        sigma,
+        outs: &outs,
+        need,
+        derivs,
+        want_cache,
+        want_params,
+        full,
+    };
+    let pairs: Vec<(usize, usize)> = (0..e).flat_map(|a| (0..=a).map(move |b| (a, b))).collect();
+    let threads = threads.clamp(1, pairs.len().max(1));
+    let results: Vec<PairOut> = if threads == 1 {
+        run_pairs(&ctx, &pairs)?
+    } else {
+        // Contiguous chunks of (nearly) equal numbers of pairs, each pair
+        // costing the same; the results are gathered in pair order, so the
+        // outcome does not depend on the thread count.
+        let per = pairs.len().div_ceil(threads);
+        let chunks: Vec<Result<Vec<PairOut>, GpError>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = pairs
+                .chunks(per)
+                .skip(1)
+                .map(|chunk| {
+                    let ctx = &ctx;
+                    scope.spawn(move || pulp::Arch::new().dispatch(PairChunk { ctx, pairs: chunk }))
+                })
+                .collect();
+            // Dispatched again: this closure is not compiled for the
+            // caller's instruction set.
+            let first = pulp::Arch::new().dispatch(PairChunk {
+                ctx: &ctx,
+                pairs: &pairs[..per.min(pairs.len())],
             });
-            mm(&mut zk, zeta.as_ref(), kmat.as_ref());
-            mm(&mut q, zk.as_ref(), zeta.transpose());
-            let diag = a == bidx && full;
-            let ik = if diag { oa.inv_k } else { None };
-            let mut t = 0.0;
-            for j in 0..n {
-                let col = q.col_as_slice_mut(j);
-                let gjj = gj[j];
-                for (c, f) in col.iter_mut().zip(&fi) {
-                    *c = exp_fast(*c + f + gjj);
-                }
-                // Ω = W ∘ Q stored in place of Q.
-                let bbj = ob.beta[j];
-                match ik {
-                    Some(ik) => {
-                        let ikc = ik.col(j);
-                        match ikc.try_as_col_major() {
-                            Some(ikc) => {
-                                for ((c, ba), k) in col.iter_mut().zip(oa.beta).zip(ikc.as_slice())
-                                {
-                                    *c *= ba * bbj - k;
-                                }
-                            }
-                            None => {
-                                for ((c, ba), k) in col.iter_mut().zip(oa.beta).zip(ikc.iter()) {
-                                    *c *= ba * bbj - k;
-                                }
-                            }
-                        }
-                    }
-                    None => {
-                        for (c, ba) in col.iter_mut().zip(oa.beta) {
-                            *c *= ba * bbj;
-                        }
-                    }
-                }
-                t += sum_lanes(col);
+            std::iter::once(first)
+                .chain(handles.into_iter().map(|h| {
+                    h.join().unwrap_or_else(|_| {
+                        Err(GpError::Dimension(
+                            "a moment-matching thread panicked".into(),
+                        ))
+                    })
+                }))
+                .collect()
+        });
+        let mut all = Vec::with_capacity(pairs.len());
+        for c in chunks {
+            all.extend(c?);
+        }
+        all
+    };
+    for po in results {
+        let (a, b) = (po.a, po.b);
+        sg[(a, b)] = po.s_ab;
+        sg[(b, a)] = po.s_ab;
+        if derivs {
+            for l in 0..d {
+                ds_dmu[(vec_index(a, b, e), l)] = po.ds_mu[l];
+                ds_dmu[(vec_index(b, a, e), l)] = po.ds_mu[l];
             }
-            let (ma, mb) = (outs[a].m, outs[bidx].m);
-            let mut s_ab = t - ma * mb;
-            if diag {
-                s_ab += oa.signal_var;
+            for col in 0..d * d {
+                ds_dsigma[(vec_index(a, b, e), col)] = po.ds_sigma[col];
+                ds_dsigma[(vec_index(b, a, e), col)] = po.ds_sigma[col];
             }
-            sg[(a, bidx)] = s_ab;
-            sg[(bidx, a)] = s_ab;
-
-            let mut m1 = Vec::new();
-            let mut y = Mat::<f64>::zeros(0, 0);
-            if need {
-                let omega = &q;
-                let mut r = vec![0.0; n];
-                let mut cs = vec![0.0; n];
-                for j in 0..n {
-                    let col = omega.col_as_slice(j);
-                    let mut s = 0.0;
-                    for i in 0..n {
-                        r[i] += col[i];
-                        s += col[i];
-                    }
-                    cs[j] = s;
-                }
-                m1 = vec![0.0; d];
-                for c in 0..d {
-                    let mut s = 0.0;
-                    for i in 0..n {
-                        s += u[(i, c)] * r[i] + vm[(i, c)] * cs[i];
-                    }
-                    m1[c] = s;
-                }
-                // Z2 = Uᵀ diag(r) U + Vᵀ diag(c) V + Uᵀ Ω V + (Uᵀ Ω V)ᵀ
-                let ur = Mat::from_fn(n, d, |i, c| r[i] * u[(i, c)]);
-                let vc = Mat::from_fn(n, d, |i, c| cs[i] * vm[(i, c)]);
-                let mut ov = Mat::<f64>::zeros(n, d);
-                mm(&mut ov, omega.as_ref(), vm.as_ref());
-                let mut z2 = Mat::<f64>::zeros(d, d);
-                mm(&mut z2, u.transpose(), ur.as_ref());
-                mm_acc(&mut z2, vm.transpose(), vc.as_ref(), 1.0);
-                mm_acc(&mut z2, u.transpose(), ov.as_ref(), 1.0);
-                mm_acc(&mut z2, ov.transpose(), u.as_ref(), 1.0);
-                let mut pz = Mat::<f64>::zeros(d, d);
-                mm(&mut pz, pab.as_ref(), z2.as_ref());
-                y = Mat::<f64>::zeros(d, d);
-                mm(&mut y, pz.as_ref(), pab.as_ref());
-                if want_cache {
-                    cached_pairs.push(CachedPair {
-                        a,
-                        b: bidx,
-                        p: pab.clone(),
-                        t,
-                        pm1: (0..d)
-                            .map(|l| (0..d).map(|c| pab[(l, c)] * m1[c]).sum())
-                            .collect(),
-                        y: y.clone(),
-                    });
-                }
-            }
-            if derivs {
-                let (oa_m, ob_m) = (&outs[a], &outs[bidx]);
-                for l in 0..d {
-                    let dt: f64 = (0..d).map(|c| pab[(l, c)] * m1[c]).sum();
-                    let v = dt - ma * ob_m.vt[l] - mb * oa_m.vt[l];
-                    ds_dmu[(vec_index(a, bidx, e), l)] = v;
-                    ds_dmu[(vec_index(bidx, a, e), l)] = v;
-                }
-                for l in 0..d {
-                    for k in 0..d {
-                        let dt = -0.5 * t * pab[(k, l)] + 0.5 * y[(k, l)];
-                        let dmb = -0.5 * mb * ob_m.p[(k, l)] + 0.5 * ob_m.z[(k, l)];
-                        let dma = -0.5 * ma * oa_m.p[(k, l)] + 0.5 * oa_m.z[(k, l)];
-                        let v = dt - ma * dmb - mb * dma;
-                        let col = vec_index(k, l, d);
-                        ds_dsigma[(vec_index(a, bidx, e), col)] = v;
-                        ds_dsigma[(vec_index(bidx, a, e), col)] = v;
-                    }
-                }
-            }
+        }
+        if let Some(c) = po.cached {
+            cached_pairs.push(c);
         }
     }
 

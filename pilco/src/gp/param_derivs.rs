@@ -43,7 +43,10 @@
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par};
 
-use super::moments::{moment_match, GpParts, MomentOptions, Moments, OutputParts};
+use super::moments::{
+    moment_match, moment_match_with_param_cache, GpParts, MomentCache, MomentOptions, Moments,
+    OutputParts,
+};
 use super::{validate_data, GpError};
 use crate::linalg::{check_finite, exp_fast, Cholesky};
 
@@ -80,6 +83,30 @@ pub struct MeanOnlyMoments {
     pub moments: Moments,
     /// Derivatives with respect to the parameters.
     pub params: Option<ParamDerivatives>,
+}
+
+/// The gradient of a scalar with respect to a [`MeanOnlyGp`]'s parameters,
+/// accumulated by [`MeanOnlyGp::vjp`].
+#[derive(Debug, Clone)]
+pub struct MeanOnlyGradient {
+    /// With respect to the training inputs `X` (n x D).
+    pub inputs: Mat<f64>,
+    /// With respect to the targets `Y` (n x E).
+    pub targets: Mat<f64>,
+    /// With respect to `hyp` ((D+2) x E).
+    pub hyp: Mat<f64>,
+}
+
+impl MeanOnlyGradient {
+    /// Zeros for `gp`'s shapes.
+    pub fn zeros(gp: &MeanOnlyGp) -> Self {
+        let (n, d, e) = (gp.n(), gp.input_dim(), gp.output_dim());
+        Self {
+            inputs: Mat::zeros(n, d),
+            targets: Mat::zeros(n, e),
+            hyp: Mat::zeros(d + 2, e),
+        }
+    }
 }
 
 /// Per-output cached quantities.
@@ -289,6 +316,108 @@ impl MeanOnlyGp {
             None
         };
         Ok(MeanOnlyMoments { moments, params })
+    }
+
+    /// Mean-only moments at `x ~ N(mu, sigma)` with the cache that
+    /// [`Self::vjp`] needs (no forward Jacobians).
+    pub fn moments_with_cache(
+        &self,
+        mu: &[f64],
+        sigma: MatRef<'_, f64>,
+    ) -> Result<(Moments, MomentCache), GpError> {
+        moment_match_with_param_cache(&self.parts(), mu, sigma)
+    }
+
+    /// Reverse mode: from the adjoints `m_bar` (E), `s_bar` (E x E) and
+    /// `v_bar` (D x E) of the moments returned with `cache`, the adjoints of
+    /// `(mu, sigma)` (the latter symmetrised, as [`MomentCache::vjp`]), and
+    /// the parameter adjoint added to `grad`, without forming any parameter
+    /// Jacobian.
+    ///
+    /// The explicit part comes from [`MomentCache::param_vjp`]; the part
+    /// through `β_a = (K_a + σ_n² I)^-1 y_a` from one solve per output,
+    /// `α_a = (K_a + σ_n² I)^-1 β̄_a`: `ȳ_a = α_a`, and with
+    /// `G = (α βᵀ) ∘ K`, `G⁺ = G + Gᵀ`,
+    /// `x̄_kc += ℓ_c^-2 (x_kc (G⁺ 1)_k - (G⁺ X)_kc)`,
+    /// `log ℓ̄_c -= ℓ_c^-2 Σ_ij G_ij (x_ic - x_jc)²`,
+    /// `log σ̄_f -= 2 αᵀ K β`, `log σ̄_n -= 2 σ_n² αᵀ β`.
+    pub fn vjp(
+        &self,
+        cache: &MomentCache,
+        m_bar: &[f64],
+        s_bar: MatRef<'_, f64>,
+        v_bar: MatRef<'_, f64>,
+        grad: &mut MeanOnlyGradient,
+    ) -> Result<(Vec<f64>, Mat<f64>), GpError> {
+        let x = self.inputs.as_ref();
+        let (n, d) = (x.nrows(), x.ncols());
+        let e = self.outs.len();
+        if grad.inputs.nrows() != n
+            || grad.inputs.ncols() != d
+            || grad.targets.nrows() != n
+            || grad.targets.ncols() != e
+            || grad.hyp.nrows() != d + 2
+            || grad.hyp.ncols() != e
+        {
+            return Err(GpError::Dimension(
+                "gradient accumulator of the wrong shape".into(),
+            ));
+        }
+        let state = cache.vjp(m_bar, s_bar, v_bar)?;
+        let pa = cache.param_vjp(m_bar, s_bar, v_bar)?;
+        if pa.inputs.nrows() != n || pa.beta.ncols() != e {
+            return Err(GpError::Dimension(
+                "the moment cache belongs to another model".into(),
+            ));
+        }
+        for c in 0..d {
+            for i in 0..n {
+                grad.inputs[(i, c)] += pa.inputs[(i, c)];
+            }
+        }
+        let mut gsum = Mat::<f64>::zeros(n, n);
+        let mut gx = Mat::<f64>::zeros(n, d);
+        for (a, o) in self.outs.iter().enumerate() {
+            for c in 0..d {
+                grad.hyp[(c, a)] += pa.log_lengthscales[(c, a)];
+            }
+            grad.hyp[(d, a)] += pa.log_signal_std[a];
+            let bbar: Vec<f64> = (0..n).map(|i| pa.beta[(i, a)]).collect();
+            if bbar.iter().all(|v| *v == 0.0) {
+                continue;
+            }
+            let alpha = o.chol.solve_vec(&bbar);
+            for i in 0..n {
+                grad.targets[(i, a)] += alpha[i];
+            }
+            // G⁺ = (α βᵀ + β αᵀ) ∘ K; αᵀ K β = ½ Σ G⁺.
+            let mut akb = 0.0;
+            let mut ab = 0.0;
+            for j in 0..n {
+                for i in 0..n {
+                    gsum[(i, j)] = (alpha[i] * o.beta[j] + o.beta[i] * alpha[j]) * o.kern[(i, j)];
+                    akb += alpha[i] * o.kern[(i, j)] * o.beta[j];
+                }
+                ab += alpha[j] * o.beta[j];
+            }
+            matmul(gx.as_mut(), Accum::Replace, gsum.as_ref(), x, 1.0, Par::Seq);
+            for c in 0..d {
+                let lam = 1.0 / o.lsq[c];
+                let mut acc = 0.0;
+                for k in 0..n {
+                    let rowsum: f64 = (0..n).map(|j| gsum[(k, j)]).sum();
+                    grad.inputs[(k, c)] += lam * (x[(k, c)] * rowsum - gx[(k, c)]);
+                    for j in 0..k {
+                        let r = x[(k, c)] - x[(j, c)];
+                        acc += gsum[(k, j)] * r * r;
+                    }
+                }
+                grad.hyp[(c, a)] -= lam * acc;
+            }
+            grad.hyp[(d, a)] -= 2.0 * akb;
+            grad.hyp[(d + 1, a)] -= 2.0 * o.noise_var * ab;
+        }
+        Ok(state)
     }
 
     fn param_derivatives(
