@@ -1,6 +1,7 @@
 //! The Robotino experiment files agree with the simulator: their plant table
 //! is a valid `RobotinoConfig`, and the task and cost sections are the
-//! simulator's bounds, start state, tracking noise, goal and wide cost.
+//! simulator's bounds, start state, tracking noise, goal, wide and peaked
+//! cost, wrapped angles and the random phase's horizon.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test code: panics are the assertions
 
@@ -54,13 +55,37 @@ fn check(file: &str, target: TargetId) {
 
     let cost = TaskCost::new(&config);
     assert_eq!(floats(&exp, "cost", "target"), cost.goal_state().to_vec());
-    let weights = floats(&exp, "cost", "weights");
-    for (k, (a, b)) in weights.iter().zip(cost.wide_weights()).enumerate() {
-        assert!(
-            (a - b).abs() < 1e-12,
-            "{file}: cost.weights[{k}] {a} vs {b}"
-        );
+    // One row of weights per term: the wide one, then the peaked one.
+    let rows = exp["cost"]["weights"]
+        .as_array()
+        .expect("cost.weights rows");
+    assert_eq!(rows.len(), 2, "{file}: a wide and a peaked term");
+    for (term, (row, expected)) in rows
+        .iter()
+        .zip([cost.wide_weights(), cost.peak_weights()])
+        .enumerate()
+    {
+        let row: Vec<f64> = row
+            .as_array()
+            .expect("a row of weights")
+            .iter()
+            .map(|v| v.as_float().unwrap())
+            .collect();
+        for (k, (a, b)) in row.iter().zip(expected).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-12 * b.abs().max(1.0),
+                "{file}: cost.weights[{term}][{k}] {a} vs {b}"
+            );
+        }
     }
+    let wrapped: Vec<i64> = exp["cost"]["wrap_angles"]
+        .as_array()
+        .expect("cost.wrap_angles")
+        .iter()
+        .map(|v| v.as_integer().unwrap())
+        .collect();
+    assert_eq!(wrapped, [6, 7, 8], "{file}: roll, pitch and yaw wrap");
+    assert_eq!(exp["protocol"]["random_horizon"].as_integer(), Some(30));
     assert_eq!(exp["protocol"]["horizon"].as_integer(), Some(20));
 }
 
