@@ -636,8 +636,16 @@ pub fn exp_fast(x: f64) -> f64 {
     p = p * r + 0.5;
     p = p * r + 1.0;
     p = p * r + 1.0;
+    exp_scale(x, t, SHIFT, p)
+}
+
+/// The common end of [`exp_fast`] and [`exp_fma`]: `p · 2^n` with `n` read
+/// from the low bits of `t = x log2(e) + shift`, and the out-of-range and
+/// NaN cases of `x`.
+#[inline(always)]
+fn exp_scale(x: f64, t: f64, shift: f64, p: f64) -> f64 {
     // 2^n from the integer in t's low bits; n is in [-1022, 1024].
-    let ni = (t.to_bits() as i64).wrapping_sub(SHIFT.to_bits() as i64);
+    let ni = (t.to_bits() as i64).wrapping_sub(shift.to_bits() as i64);
     let scale = f64::from_bits(((ni + 1023) as u64) << 52);
     let v = if ni > 1023 {
         // n = 1024 only near the overflow threshold: 2^1023 * 2p.
@@ -683,20 +691,7 @@ pub fn exp_fma(x: f64) -> f64 {
     p = p.mul_add(r, 0.5);
     p = p.mul_add(r, 1.0);
     p = p.mul_add(r, 1.0);
-    let ni = (t.to_bits() as i64).wrapping_sub(SHIFT.to_bits() as i64);
-    let scale = f64::from_bits(((ni + 1023) as u64) << 52);
-    let v = if ni > 1023 {
-        f64::from_bits(2046_u64 << 52) * (2.0 * p)
-    } else {
-        p * scale
-    };
-    let v = if x < EXP_MIN_ARG { 0.0 } else { v };
-    let v = if x > EXP_MAX_ARG { f64::INFINITY } else { v };
-    if x.is_nan() {
-        x
-    } else {
-        v
-    }
+    exp_scale(x, t, SHIFT, p)
 }
 
 /// Replace every entry of `xs` by its exponential ([`exp_fast`]).
