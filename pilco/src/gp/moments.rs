@@ -31,6 +31,8 @@
 //! (ẑ_ij - mu)ᵀ` is a sum of four matrix products of the `n x D` scaled
 //! inputs, so no `n² x D` or `E² x D²`-per-point tensors are formed.
 
+use std::cell::RefCell;
+
 use faer::{Mat, MatRef};
 
 use super::{GpError, GpModel};
@@ -820,6 +822,20 @@ struct PairScratch {
     qta_buf: Vec<f64>,
     r_buf: Vec<f64>,
     cs_buf: Vec<f64>,
+    /// `diag(r) U`, `diag(c) V`, `Ω V` (n x D, cache or derivatives only).
+    ur: Mat<f64>,
+    vc: Mat<f64>,
+    ov: Mat<f64>,
+    /// `Λ_ab`, `Λ_ab Λ_a⁻¹`, `Λ_ab Λ_b⁻¹`, `(Λ_a + Λ_b)⁻¹` (diagonals, D).
+    lab: Vec<f64>,
+    ca: Vec<f64>,
+    cb: Vec<f64>,
+    inv_sum: Vec<f64>,
+    /// `Σ + Λ_ab`, the cross-term matrix, `Z2`, `P Z2` (D x D).
+    bm: Mat<f64>,
+    kmat: Mat<f64>,
+    z2: Mat<f64>,
+    pz: Mat<f64>,
 }
 
 impl PairScratch {
@@ -839,7 +855,87 @@ impl PairScratch {
             qta_buf: vec![0.0; np],
             r_buf: vec![0.0; nr],
             cs_buf: vec![0.0; nr],
+            ur: Mat::zeros(nr, d),
+            vc: Mat::zeros(nr, d),
+            ov: Mat::zeros(nr, d),
+            lab: vec![0.0; d],
+            ca: vec![0.0; d],
+            cb: vec![0.0; d],
+            inv_sum: vec![0.0; d],
+            bm: Mat::zeros(d, d),
+            kmat: Mat::zeros(d, d),
+            z2: Mat::zeros(d, d),
+            pz: Mat::zeros(d, d),
         }
+    }
+}
+
+/// The reusable buffers of one moment-matching call: `ζ`, the mean pass's
+/// `H` and `w ∘ H`, and the pair pass's [`PairScratch`]. Every entry is
+/// overwritten before it is read, so reusing a workspace leaves results
+/// bit for bit the same; it only saves the allocations (and the zeroing
+/// of the `n x n` buffer), which are a quarter of the time at small `n`.
+struct Workspace {
+    key: WorkspaceKey,
+    zeta: Mat<f64>,
+    h: Mat<f64>,
+    wh: Mat<f64>,
+    pair: PairScratch,
+}
+
+/// `(n, D, need, want_params)`: what the buffer sizes depend on.
+type WorkspaceKey = (usize, usize, bool, bool);
+
+/// Workspaces kept per thread (a propagation step alternates between the
+/// controller's and the dynamics model's sizes).
+const KEPT_WORKSPACES: usize = 4;
+
+/// Workspaces with `n` above this are not kept (their `n x n` buffer
+/// would stay allocated, and at that size allocating is cheap by comparison).
+const KEPT_WORKSPACE_MAX_N: usize = 512;
+
+thread_local! {
+    static WORKSPACES: RefCell<Vec<Workspace>> = const { RefCell::new(Vec::new()) };
+}
+
+impl Workspace {
+    fn new(key: WorkspaceKey) -> Self {
+        let (n, d, need, want_params) = key;
+        Self {
+            key,
+            zeta: Mat::zeros(n, d),
+            h: Mat::zeros(n, d),
+            wh: Mat::zeros(if need { n } else { 0 }, d),
+            pair: PairScratch::new(n, d, need, want_params),
+        }
+    }
+
+    /// A kept workspace of these sizes, or a new one.
+    fn take(key: WorkspaceKey) -> Self {
+        WORKSPACES
+            .try_with(|w| {
+                let mut w = w.try_borrow_mut().ok()?;
+                let pos = w.iter().position(|x| x.key == key)?;
+                Some(w.swap_remove(pos))
+            })
+            .ok()
+            .flatten()
+            .unwrap_or_else(|| Self::new(key))
+    }
+
+    /// Keep `self` for the next call on this thread.
+    fn give_back(self) {
+        if self.key.0 > KEPT_WORKSPACE_MAX_N {
+            return;
+        }
+        let _ = WORKSPACES.try_with(|w| {
+            if let Ok(mut w) = w.try_borrow_mut() {
+                if w.len() >= KEPT_WORKSPACES {
+                    w.remove(0);
+                }
+                w.push(self);
+            }
+        });
     }
 }
 
@@ -904,11 +1000,18 @@ fn pair_pass(
         qta_buf,
         r_buf,
         cs_buf,
+        ur,
+        vc,
+        ov,
+        lab,
+        ca,
+        cb,
+        inv_sum,
+        bm,
+        kmat,
+        z2,
+        pz,
     } = scr;
-    let mut lab = vec![0.0; d];
-    let mut ca = vec![0.0; d];
-    let mut cb = vec![0.0; d];
-    let mut inv_sum = vec![0.0; d];
     for c in 0..d {
         let ila = 1.0 / oa.lengthscales_sq[c];
         let ilb = 1.0 / ob.lengthscales_sq[c];
@@ -917,7 +1020,7 @@ fn pair_pass(
         cb[c] = lab[c] * ilb;
         inv_sum[c] = 1.0 / (oa.lengthscales_sq[c] + ob.lengthscales_sq[c]);
     }
-    let mut bm = sigma.to_owned();
+    bm.copy_from(sigma);
     for c in 0..d {
         bm[(c, c)] += lab[c];
     }
@@ -949,10 +1052,12 @@ fn pair_pass(
         gj[i] = -0.5 * sq - 0.5 * gv;
     }
     // cross_ij = ζ_iᵀ (diag(inv_sum) - diag(ca) P diag(cb)) ζ_j
-    let kmat = Mat::from_fn(d, d, |r, c| {
-        let diag = if r == c { inv_sum[r] } else { 0.0 };
-        diag - ca[r] * pab[(r, c)] * cb[c]
-    });
+    for c in 0..d {
+        for r in 0..d {
+            let diag = if r == c { inv_sum[r] } else { 0.0 };
+            kmat[(r, c)] = diag - ca[r] * pab[(r, c)] * cb[c];
+        }
+    }
     mm(zk, zeta, kmat.as_ref());
     // At small D the product Zk ζᵀ is summed column by column in the
     // exponential loop below (no n x n product, one pass less).
@@ -1056,17 +1161,18 @@ fn pair_pass(
             m1[c] = s;
         }
         // Z2 = Uᵀ diag(r) U + Vᵀ diag(c) V + Uᵀ Ω V + (Uᵀ Ω V)ᵀ
-        let ur = Mat::from_fn(n, d, |i, c| r[i] * u[(i, c)]);
-        let vc = Mat::from_fn(n, d, |i, c| cs[i] * vm[(i, c)]);
-        let mut ov = Mat::<f64>::zeros(n, d);
-        mm(&mut ov, omega.as_ref(), vm.as_ref());
-        let mut z2 = Mat::<f64>::zeros(d, d);
-        mm(&mut z2, u.transpose(), ur.as_ref());
-        mm_acc(&mut z2, vm.transpose(), vc.as_ref(), 1.0);
-        mm_acc(&mut z2, u.transpose(), ov.as_ref(), 1.0);
-        mm_acc(&mut z2, ov.transpose(), u.as_ref(), 1.0);
-        let mut pz = Mat::<f64>::zeros(d, d);
-        mm(&mut pz, pab.as_ref(), z2.as_ref());
+        for c in 0..d {
+            for i in 0..n {
+                ur[(i, c)] = r[i] * u[(i, c)];
+                vc[(i, c)] = cs[i] * vm[(i, c)];
+            }
+        }
+        mm(ov, omega.as_ref(), vm.as_ref());
+        mm(z2, u.transpose(), ur.as_ref());
+        mm_acc(z2, vm.transpose(), vc.as_ref(), 1.0);
+        mm_acc(z2, u.transpose(), ov.as_ref(), 1.0);
+        mm_acc(z2, ov.transpose(), u.as_ref(), 1.0);
+        mm(pz, pab.as_ref(), z2.as_ref());
         y = Mat::<f64>::zeros(d, d);
         mm(&mut y, pz.as_ref(), pab.as_ref());
         if want_cache {
@@ -1089,10 +1195,10 @@ fn pair_pass(
                         pab: pab.as_ref(),
                         r,
                         cs,
-                        lab: &lab,
-                        ca: &ca,
-                        cb: &cb,
-                        inv_sum: &inv_sum,
+                        lab,
+                        ca,
+                        cb,
+                        inv_sum,
                         lsq_a: oa.lengthscales_sq,
                         lsq_b: ob.lengthscales_sq,
                         t,
@@ -1138,6 +1244,8 @@ fn pair_pass(
 struct PairChunk<'c, 'a> {
     ctx: &'c PairCtx<'c, 'a>,
     pairs: &'c [(usize, usize)],
+    /// The calling thread's buffers; `None`: a new set.
+    scratch: Option<&'c mut PairScratch>,
 }
 
 impl pulp::WithSimd for PairChunk<'_, '_> {
@@ -1145,7 +1253,14 @@ impl pulp::WithSimd for PairChunk<'_, '_> {
 
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _simd: S) -> Self::Output {
-        run_pairs(self.ctx, self.pairs)
+        match self.scratch {
+            Some(scr) => run_pairs(self.ctx, self.pairs, scr),
+            None => {
+                let (n, d) = (self.ctx.zeta.nrows(), self.ctx.zeta.ncols());
+                let mut scr = PairScratch::new(n, d, self.ctx.need, self.ctx.want_params);
+                run_pairs(self.ctx, self.pairs, &mut scr)
+            }
+        }
     }
 }
 
@@ -1153,12 +1268,14 @@ impl pulp::WithSimd for PairChunk<'_, '_> {
 /// [`pair_pass`] must be inlined into the dispatched (FMA-enabled) caller,
 /// or its `mul_add`s become library calls.
 #[inline(always)]
-fn run_pairs(ctx: &PairCtx<'_, '_>, pairs: &[(usize, usize)]) -> Result<Vec<PairOut>, GpError> {
-    let (n, d) = (ctx.zeta.nrows(), ctx.zeta.ncols());
-    let mut scr = PairScratch::new(n, d, ctx.need, ctx.want_params);
+fn run_pairs(
+    ctx: &PairCtx<'_, '_>,
+    pairs: &[(usize, usize)],
+    scr: &mut PairScratch,
+) -> Result<Vec<PairOut>, GpError> {
     let mut out = Vec::with_capacity(pairs.len());
     for &(a, b) in pairs {
-        out.push(pair_pass(ctx, a, b, &mut scr)?);
+        out.push(pair_pass(ctx, a, b, scr)?);
     }
     Ok(out)
 }
@@ -1182,7 +1299,6 @@ fn moment_match_impl(
     }
     let x = parts.inputs;
     let (n, d) = (x.nrows(), x.ncols());
-    let e = parts.outputs.len();
     check_input(d, mu, sigma)?;
     for (a, o) in parts.outputs.iter().enumerate() {
         if o.lengthscales_sq.len() != d || o.mean_weights.len() != d || o.beta.len() != n {
@@ -1204,19 +1320,62 @@ fn moment_match_impl(
             }
         }
     }
-    let derivs = opts.derivatives;
     // The D x D ingredients of the derivatives: needed for the Jacobians and the cache.
+    let need = opts.derivatives || want_cache;
+    let mut ws = Workspace::take((n, d, need, want_params));
+    let result = moment_match_body(
+        parts,
+        mu,
+        sigma,
+        opts,
+        want_cache,
+        want_params,
+        threads,
+        &mut ws,
+    );
+    ws.give_back();
+    result
+}
+
+/// [`moment_match_impl`] after the checks, with its buffers.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn moment_match_body(
+    parts: &GpParts<'_>,
+    mu: &[f64],
+    sigma: MatRef<'_, f64>,
+    opts: MomentOptions,
+    want_cache: bool,
+    want_params: bool,
+    threads: usize,
+    ws: &mut Workspace,
+) -> Result<(Moments, Option<MomentCache>), GpError> {
+    let x = parts.inputs;
+    let (n, d) = (x.nrows(), x.ncols());
+    let e = parts.outputs.len();
+    let derivs = opts.derivatives;
     let need = derivs || want_cache;
     let full = opts.variance == VarianceKind::Full;
     let mut cached_outs: Vec<CachedOutput> = Vec::new();
     let mut cached_pairs: Vec<CachedPair> = Vec::new();
+    let Workspace {
+        zeta,
+        h,
+        wh,
+        pair: pair_scr,
+        ..
+    } = ws;
 
     // ζ = X - mu.
-    let zeta = Mat::from_fn(n, d, |i, c| x[(i, c)] - mu[c]);
+    for c in 0..d {
+        for i in 0..n {
+            zeta[(i, c)] = x[(i, c)] - mu[c];
+        }
+    }
+    let zeta = &*zeta;
 
     // ---- Mean pass -------------------------------------------------------
     let mut outs: Vec<OutputMean> = Vec::with_capacity(e);
-    let mut h = Mat::<f64>::zeros(n, d);
     let mut w = vec![0.0; n];
     let mut qv = vec![0.0; if want_params { n } else { 0 }];
     for (a, o) in parts.outputs.iter().enumerate() {
@@ -1230,7 +1389,7 @@ fn moment_match_impl(
         })?;
         let log_lambda: f64 = o.lengthscales_sq.iter().map(|l| l.ln()).sum();
         let log_c = o.signal_var.ln() + 0.5 * log_lambda - 0.5 * log_det_b;
-        mm(&mut h, zeta.as_ref(), p.as_ref());
+        mm(h, zeta.as_ref(), p.as_ref());
         let mut m = 0.0;
         let mut vt = vec![0.0; d];
         for i in 0..n {
@@ -1251,7 +1410,11 @@ fn moment_match_impl(
             vt[c] = col.iter().zip(&w).map(|(hv, wv)| hv * wv).sum();
         }
         let (z, t3) = if need {
-            let wh = Mat::from_fn(n, d, |i, c| w[i] * h[(i, c)]);
+            for c in 0..d {
+                for i in 0..n {
+                    wh[(i, c)] = w[i] * h[(i, c)];
+                }
+            }
             let mut z = Mat::<f64>::zeros(d, d);
             mm(&mut z, h.transpose(), wh.as_ref());
             crate::linalg::symmetrise(&mut z);
@@ -1317,7 +1480,7 @@ fn moment_match_impl(
     let pairs: Vec<(usize, usize)> = (0..e).flat_map(|a| (0..=a).map(move |b| (a, b))).collect();
     let threads = threads.clamp(1, pairs.len().max(1));
     let results: Vec<PairOut> = if threads == 1 {
-        run_pairs(&ctx, &pairs)?
+        run_pairs(&ctx, &pairs, pair_scr)?
     } else {
         // Contiguous chunks of (nearly) equal numbers of pairs, each pair
         // costing the same; the results are gathered in pair order, so the
@@ -1329,7 +1492,13 @@ fn moment_match_impl(
                 .skip(1)
                 .map(|chunk| {
                     let ctx = &ctx;
-                    scope.spawn(move || pulp::Arch::new().dispatch(PairChunk { ctx, pairs: chunk }))
+                    scope.spawn(move || {
+                        pulp::Arch::new().dispatch(PairChunk {
+                            ctx,
+                            pairs: chunk,
+                            scratch: None,
+                        })
+                    })
                 })
                 .collect();
             // Dispatched again: this closure is not compiled for the
@@ -1337,6 +1506,7 @@ fn moment_match_impl(
             let first = pulp::Arch::new().dispatch(PairChunk {
                 ctx: &ctx,
                 pairs: &pairs[..per.min(pairs.len())],
+                scratch: Some(&mut *pair_scr),
             });
             std::iter::once(first)
                 .chain(handles.into_iter().map(|h| {
