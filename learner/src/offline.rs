@@ -167,7 +167,9 @@ pub struct LoggedEpisode {
     pub rollout: RolloutMsg,
     /// Receive time of the request, ns since the UNIX epoch.
     pub requested_at_ns: u64,
-    /// Receive time of the rollout, ns since the UNIX epoch.
+    /// Receive time of the rollout, ns since the UNIX epoch (it can be
+    /// earlier than the request's: receive order is not causal across
+    /// publishers; episodes are paired in publish order).
     pub rolled_out_at_ns: u64,
 }
 
@@ -338,8 +340,7 @@ impl RunReader {
         let prefix = run.as_ref().map(|r| format!("pilco/{r}/"));
         // Per channel: whether its messages are read.
         let mut wanted: BTreeMap<u16, bool> = BTreeMap::new();
-        // The latest request and whether it has been answered.
-        let mut latest: Option<(EpisodeRequest, u64, bool)> = None;
+        let mut decoded_all = Vec::new();
         for message in log.messages()? {
             let message = match message {
                 Ok(m) => m,
@@ -381,35 +382,53 @@ impl RunReader {
             if !read {
                 continue;
             }
-            let decoded = match LogFile::decode(&message) {
-                Some(Ok(m)) => m,
-                Some(Err(e)) => {
-                    bus::log_rejected(&e);
-                    continue;
-                }
-                None => continue,
-            };
-            let at = message.log_time;
+            match LogFile::decode(&message) {
+                Some(Ok(m)) => decoded_all.push((message.publish_time, message.log_time, m)),
+                Some(Err(e)) => bus::log_rejected(&e),
+                None => {}
+            }
+        }
+        // Receive order is not causal across publishers: the recorder can
+        // get a plant's rollout before the learner's request that caused it
+        // (they reach it by different routes). The Zenoh timestamps are
+        // (hybrid logical clocks, updated on receipt), so the protocol is
+        // read in publish order; the sort is stable, ties keep file order.
+        decoded_all.sort_by_key(|(publish, _, _)| *publish);
+        // The latest request and whether it has been answered.
+        let mut latest: Option<(EpisodeRequest, u64, bool)> = None;
+        // Rollouts that fit no request yet (a sample without a Zenoh
+        // timestamp carries its receive time and may still come early).
+        let mut early: Vec<(RolloutMsg, u64)> = Vec::new();
+        let fits = |r: &RolloutMsg, request: &EpisodeRequest| {
+            r.episode == request.episode
+                && r.policy_version == request.policy_version
+                && r.states.len() == request.horizon as usize + 1
+        };
+        for (_, at, decoded) in decoded_all {
             match decoded {
                 AnyMessage::EpisodeRequest(r) => {
-                    latest = Some((r.clone(), at, false));
-                    self.events.push((at, LoggedEvent::Request(r)));
+                    let answer = early.iter().position(|(e, _)| fits(e, &r));
+                    let answered = answer.is_some();
+                    self.events.push((at, LoggedEvent::Request(r.clone())));
+                    if let Some(k) = answer {
+                        let (rollout, rolled_out_at) = early.swap_remove(k);
+                        self.push_episode(&r, at, rollout, rolled_out_at);
+                    }
+                    // Only the newest request can still be answered.
+                    early.retain(|(e, _)| e.episode > r.episode);
+                    latest = Some((r, at, answered));
                 }
                 AnyMessage::RolloutMsg(r) => {
-                    if let Some((request, requested_at, answered)) = &mut latest {
-                        let fits = r.episode == request.episode
-                            && r.policy_version == request.policy_version
-                            && r.states.len() == request.horizon as usize + 1;
-                        if fits && !*answered {
-                            *answered = true;
-                            self.episodes.push(LoggedEpisode {
-                                index: u32::try_from(self.episodes.len()).unwrap_or(u32::MAX),
-                                request: request.clone(),
-                                rollout: r.clone(),
-                                requested_at_ns: *requested_at,
-                                rolled_out_at_ns: at,
-                            });
+                    match &mut latest {
+                        Some((request, requested_at, answered)) if fits(&r, request) => {
+                            if !*answered {
+                                *answered = true;
+                                let (request, requested_at) = (request.clone(), *requested_at);
+                                self.push_episode(&request, requested_at, r.clone(), at);
+                            }
                         }
+                        Some((request, _, _)) if r.episode <= request.episode => {}
+                        _ => early.push((r.clone(), at)),
                     }
                     self.events.push((at, LoggedEvent::Rollout(r)));
                 }
@@ -422,6 +441,22 @@ impl RunReader {
             }
         }
         Ok(())
+    }
+
+    fn push_episode(
+        &mut self,
+        request: &EpisodeRequest,
+        requested_at_ns: u64,
+        rollout: RolloutMsg,
+        rolled_out_at_ns: u64,
+    ) {
+        self.episodes.push(LoggedEpisode {
+            index: u32::try_from(self.episodes.len()).unwrap_or(u32::MAX),
+            request: request.clone(),
+            rollout,
+            requested_at_ns,
+            rolled_out_at_ns,
+        });
     }
 
     fn finish(self) -> LoggedRun {
