@@ -41,6 +41,7 @@ use crate::controller::{Controller, ControllerTape};
 use crate::cost::Cost;
 use crate::gp::{GaussianInput, MomentCache, MomentDerivatives};
 use crate::linalg::{symmetrise, vec_index};
+use crate::pool;
 use crate::propagate::{check_state, Dynamics, Horizon, Prediction, PropagateError, Propagator};
 use crate::squash::SquashMoments;
 
@@ -109,6 +110,35 @@ struct StepTape {
     blocks: Vec<BlockTape>,
 }
 
+impl StepTape {
+    /// Give the buffers back to the per-thread pool ([`crate::pool`]).
+    fn recycle(self) {
+        pool::put(self.cov);
+        for blk in self.blocks {
+            pool::put(blk.c);
+            match blk.adjoint {
+                Adjoint::Cache(c) => c.recycle(),
+                Adjoint::Controller(t) => t.recycle(),
+                Adjoint::Jacobians(j) => {
+                    let BlockJacobians {
+                        dm_dm,
+                        dm_ds,
+                        ds_dm,
+                        ds_ds,
+                        dc_dm,
+                        dc_ds,
+                        params,
+                    } = *j;
+                    for m in [dm_dm, dm_ds, ds_dm, ds_ds, dc_dm, dc_ds] {
+                        pool::put(m);
+                    }
+                    drop(params);
+                }
+            }
+        }
+    }
+}
+
 /// Adjoint of a cost term: `γ^t ∂E[c]/∂m`, `γ^t ∂E[c]/∂S`.
 struct CostTape {
     dm: Vec<f64>,
@@ -156,16 +186,16 @@ struct Joint {
 impl Joint {
     fn new(cap: usize, m: &[f64], s: MatRef<'_, f64>) -> Self {
         let d = m.len();
-        let mut mean = vec![0.0; cap];
+        let mut mean = pool::vec_zeros(cap);
         mean[..d].copy_from_slice(m);
-        let mut cov = Mat::<f64>::zeros(cap, cap);
+        let mut cov = pool::zeros(cap, cap);
         cov.as_mut().submatrix_mut(0, 0, d, d).copy_from(s);
         Self { len: d, mean, cov }
     }
 
     fn gather(&self, idx: &[usize]) -> (Vec<f64>, Mat<f64>) {
         let mean = idx.iter().map(|&i| self.mean[i]).collect();
-        let cov = Mat::from_fn(idx.len(), idx.len(), |a, b| self.cov[(idx[a], idx[b])]);
+        let cov = pool::from_fn(idx.len(), idx.len(), |a, b| self.cov[(idx[a], idx[b])]);
         (mean, cov)
     }
 
@@ -271,7 +301,7 @@ where
             let mean: Vec<f64> = (0..sm.mean.nrows()).map(|i| sm.mean[i]).collect();
             let what = "angle augmentation";
             let offset = joint.append(what, &inputs, &mean, sm.cov.as_ref(), sm.v.as_ref())?;
-            let c = sm.v.clone();
+            let c = pool::copy(sm.v.as_ref());
             blocks.push(BlockTape {
                 what,
                 inputs,
@@ -283,6 +313,7 @@ where
 
         let (pm, ps) = joint.gather(st.policy_inputs());
         let (cm, ctape) = self.controller().moments_for_adjoint(&pm, ps.as_ref())?;
+        pool::put(ps);
         let what = "controller";
         let offset = joint.append(
             what,
@@ -291,6 +322,7 @@ where
             cm.cov.as_ref(),
             cm.c.as_ref(),
         )?;
+        pool::put(cm.cov);
         blocks.push(BlockTape {
             what,
             inputs: st.policy_inputs().to_vec(),
@@ -304,8 +336,11 @@ where
         let (mo, cache) =
             self.dynamics()
                 .moments_with_cache_threads(&gm, gs.as_ref(), self.threads())?;
+        pool::put(gs);
         let what = "dynamics model";
         let offset = joint.append(what, &gin, &mo.mean, mo.cov.as_ref(), mo.v.as_ref())?;
+        pool::put(mo.cov);
+        pool::put(mo.io_cov);
         let adjoint = match cache {
             Some(c) => Adjoint::Cache(c),
             None => {
@@ -329,7 +364,7 @@ where
                 ix[..n].iter().map(|&i| joint.mean[i]).sum()
             })
             .collect();
-        let mut cov = Mat::<f64>::zeros(d0, d0);
+        let mut cov = pool::zeros(d0, d0);
         for b in 0..d0 {
             let (ib, nb) = sources(st.is_difference(b), b, d2);
             for a in 0..d0 {
@@ -367,8 +402,8 @@ where
         let d0 = st.state_dim();
         let d2 = st.augmented_dim() + self.action_dim();
         let cap = tape.cov.nrows();
-        let mut zm = vec![0.0; cap];
-        let mut zs = Mat::<f64>::zeros(cap, cap);
+        let mut zm = pool::vec_zeros(cap);
+        let mut zs = pool::zeros(cap, cap);
         for a in 0..d0 {
             let (ia, na) = sources(st.is_difference(a), a, d2);
             for &i in &ia[..na] {
@@ -390,14 +425,14 @@ where
             let nk = blk.c.ncols();
             let inp = &blk.inputs;
             let mb: Vec<f64> = zm[off..off + nk].to_vec();
-            let sb = Mat::from_fn(nk, nk, |a, b| {
+            let sb = pool::from_fn(nk, nk, |a, b| {
                 0.5 * (zs[(off + a, off + b)] + zs[(off + b, off + a)])
             });
             // Cross-covariance Σ[<o, y] = Σ[<o, I] C, written to both triangles.
-            let xb = Mat::from_fn(off, nk, |j, b| zs[(j, off + b)] + zs[(off + b, j)]);
-            let g = Mat::from_fn(off, ni, |j, a| tape.cov[(j, inp[a])]);
-            let mut cb = Mat::<f64>::zeros(ni, nk);
-            let mut xc = Mat::<f64>::zeros(off, ni);
+            let xb = pool::from_fn(off, nk, |j, b| zs[(j, off + b)] + zs[(off + b, j)]);
+            let g = pool::from_fn(off, ni, |j, a| tape.cov[(j, inp[a])]);
+            let mut cb = pool::zeros(ni, nk);
+            let mut xc = pool::zeros(off, ni);
             if off > 0 {
                 matmul(
                     cb.as_mut(),
@@ -435,9 +470,15 @@ where
                     zs[(ia, ib)] += sig_bar[(a, b)];
                 }
             }
+            for m in [sb, xb, g, cb, xc, sig_bar] {
+                pool::put(m);
+            }
+            pool::put_vec(mu_bar);
         }
-        let m_prev = zm[..d0].to_vec();
-        let s_prev = Mat::from_fn(d0, d0, |a, b| 0.5 * (zs[(a, b)] + zs[(b, a)]));
+        let m_prev = pool::vec_copy(&zm[..d0]);
+        let s_prev = pool::from_fn(d0, d0, |a, b| 0.5 * (zs[(a, b)] + zs[(b, a)]));
+        pool::put(zs);
+        pool::put_vec(zm);
         Ok((m_prev, s_prev))
     }
 
@@ -485,7 +526,7 @@ where
                 value += weight * cm.mean;
                 cost_tapes.push(Some(CostTape {
                     dm: (0..d).map(|a| weight * cm.dmean_dm[a]).collect(),
-                    ds: Mat::from_fn(d, d, |a, b| weight * cm.dmean_ds[(a, b)]),
+                    ds: pool::from_fn(d, d, |a, b| weight * cm.dmean_ds[(a, b)]),
                 }));
                 expected_costs.push(Some(cm.mean));
             } else {
@@ -514,8 +555,8 @@ where
                 let (mb, sb) = self
                     .backward_step(&tapes[t], &m_bar, &s_bar, &mut grad)
                     .map_err(|e| PropagateError::at(t, e))?;
-                m_bar = mb;
-                s_bar = sb;
+                pool::put_vec(std::mem::replace(&mut m_bar, mb));
+                pool::put(std::mem::replace(&mut s_bar, sb));
             }
             if let Some(ct) = &cost_tapes[t] {
                 for a in 0..d {
@@ -527,6 +568,14 @@ where
                     }
                 }
             }
+        }
+        pool::put_vec(m_bar);
+        pool::put(s_bar);
+        for ct in cost_tapes.into_iter().flatten() {
+            pool::put(ct.ds);
+        }
+        for tape in tapes {
+            tape.recycle();
         }
         if let Some(q) = grad.iter().position(|g| !g.is_finite()) {
             return Err(PropagateError::NonFinite(format!(

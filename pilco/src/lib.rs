@@ -29,5 +29,6 @@ pub mod gp;
 pub mod linalg;
 pub mod optim;
 pub mod policy_search;
+mod pool;
 pub mod propagate;
 pub mod squash;

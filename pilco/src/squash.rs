@@ -115,6 +115,24 @@ pub struct SquashMoments {
     pub dv_ds: Mat<f64>,
 }
 
+impl SquashMoments {
+    /// Give the matrices back to the per-thread pool ([`crate::pool`]).
+    pub(crate) fn recycle(self) {
+        for m in [
+            self.cov,
+            self.v,
+            self.dmean_dm,
+            self.dmean_ds,
+            self.dcov_dm,
+            self.dcov_ds,
+            self.dv_dm,
+            self.dv_ds,
+        ] {
+            crate::pool::put(m);
+        }
+    }
+}
+
 /// PILCO's `gSat`: `u_k = u_max_k (9 sin(x_{i_k}) + sin(3 x_{i_k})) / 8`.
 ///
 /// Constructed once with [`SineSquash::new`], which checks the indices and
@@ -480,14 +498,14 @@ impl Sinusoids {
         let n = self.outputs.len();
         let mut out = SquashMoments {
             mean: Col::zeros(n),
-            cov: Mat::zeros(n, n),
-            v: Mat::zeros(d, n),
-            dmean_dm: Mat::zeros(n, d),
-            dmean_ds: Mat::zeros(n, d * d),
-            dcov_dm: Mat::zeros(n * n, d),
-            dcov_ds: Mat::zeros(n * n, d * d),
-            dv_dm: Mat::zeros(d * n, d),
-            dv_ds: Mat::zeros(d * n, d * d),
+            cov: crate::pool::zeros(n, n),
+            v: crate::pool::zeros(d, n),
+            dmean_dm: crate::pool::zeros(n, d),
+            dmean_ds: crate::pool::zeros(n, d * d),
+            dcov_dm: crate::pool::zeros(n * n, d),
+            dcov_ds: crate::pool::zeros(n * n, d * d),
+            dv_dm: crate::pool::zeros(d * n, d),
+            dv_ds: crate::pool::zeros(d * n, d * d),
         };
 
         // First moments. With G(q) = E[sin(w^T x + q pi/2)]:

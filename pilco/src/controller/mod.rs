@@ -173,6 +173,31 @@ pub(crate) struct SquashedTape {
 }
 
 impl ControllerTape {
+    /// Give the tape's buffers back to the per-thread pool
+    /// ([`crate::pool`]) for the next evaluation.
+    pub(crate) fn recycle(self) {
+        match self.0 {
+            TapeKind::Rbf(c) => c.recycle(),
+            TapeKind::Squashed(t) => {
+                let SquashedTape {
+                    inner,
+                    squash,
+                    cv,
+                    s,
+                } = *t;
+                inner.recycle();
+                squash.recycle();
+                crate::pool::put(cv);
+                crate::pool::put(s);
+            }
+            TapeKind::Linear { m, s } => {
+                crate::pool::put_vec(m);
+                crate::pool::put(s);
+            }
+            TapeKind::Jacobians(_) => {}
+        }
+    }
+
     /// A tape holding a controller's forward Jacobians (what the default
     /// [`Controller::vjp`] applies).
     pub fn from_jacobians(derivs: ControllerDerivatives) -> Self {
@@ -304,12 +329,13 @@ pub(crate) fn jacobians_vjp(
     let mu: Vec<f64> = (0..ni)
         .map(|k| contract(j.dm_dm, j.ds_dm, j.dc_dm, k))
         .collect();
-    let mut raw = Mat::<f64>::zeros(ni, ni);
+    let mut raw = crate::pool::zeros(ni, ni);
     for l in 0..ni {
         for k in 0..ni {
             raw[(k, l)] = contract(j.dm_ds, j.ds_ds, j.dc_ds, vec_index(k, l, ni));
         }
     }
-    let sig = Mat::from_fn(ni, ni, |k, l| 0.5 * (raw[(k, l)] + raw[(l, k)]));
+    let sig = crate::pool::from_fn(ni, ni, |k, l| 0.5 * (raw[(k, l)] + raw[(l, k)]));
+    crate::pool::put(raw);
     Ok((mu, sig))
 }

@@ -335,7 +335,12 @@ impl Controller for RbfController {
                 self.num_params()
             )));
         }
-        let mut g = MeanOnlyGradient::zeros(&self.gp);
+        let (n, di, e) = (self.gp.n(), self.gp.input_dim(), self.gp.output_dim());
+        let mut g = MeanOnlyGradient {
+            inputs: crate::pool::zeros(n, di),
+            targets: crate::pool::zeros(n, e),
+            hyp: crate::pool::zeros(di + 2, e),
+        };
         let out = self
             .gp
             .vjp(cache, m_bar, s_bar, c_bar, &mut g)
@@ -359,6 +364,9 @@ impl Controller for RbfController {
                 grad[off_t + i + nc * a] += g.targets[(i, a)];
             }
         }
+        crate::pool::put(g.inputs);
+        crate::pool::put(g.targets);
+        crate::pool::put(g.hyp);
         Ok(out)
     }
 }

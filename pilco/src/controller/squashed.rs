@@ -170,7 +170,7 @@ impl<C: Controller> Squashed<C> {
         let cv = &inner.c;
         let sc = s * cv; // Cov[x, v]
         let mj = Col::from_fn(j, |i| if i < d { m[i] } else { inner.mean[i - d] });
-        let mut sj = Mat::from_fn(j, j, |r, c| match (r < d, c < d) {
+        let mut sj = crate::pool::from_fn(j, j, |r, c| match (r < d, c < d) {
             (true, true) => s[(r, c)],
             (true, false) => sc[(r, c - d)],
             (false, true) => sc[(c, r - d)],
@@ -182,9 +182,10 @@ impl<C: Controller> Squashed<C> {
             .moments(mj.as_ref(), sj.as_ref())
             .map_err(squash_error)?;
         let rj = &sq.v; // J x F
-        let c = Mat::from_fn(d, f, |r, a| {
+        let c = crate::pool::from_fn(d, f, |r, a| {
             rj[(r, a)] + (0..f).map(|t| cv[(r, t)] * rj[(d + t, a)]).sum::<f64>()
         });
+        crate::pool::put(sj);
         Ok((sq, c))
     }
 }
@@ -294,7 +295,7 @@ impl<C: Controller> Controller for Squashed<C> {
         let (sq, c) = self.outer(m, s, &inner)?;
         let mo = ControllerMoments {
             mean: sq.mean.iter().copied().collect(),
-            cov: sq.cov.clone(),
+            cov: crate::pool::copy(sq.cov.as_ref()),
             c,
             derivs: None,
         };
@@ -302,7 +303,7 @@ impl<C: Controller> Controller for Squashed<C> {
             inner: inner_tape,
             squash: sq,
             cv: inner.c,
-            s: s.to_owned(),
+            s: crate::pool::copy(s),
         };
         Ok((mo, ControllerTape(TapeKind::Squashed(Box::new(tape)))))
     }
@@ -333,7 +334,7 @@ impl<C: Controller> Controller for Squashed<C> {
         }
         let cv = &t.cv;
         let rj = &t.squash.v;
-        let mut rbar = Mat::<f64>::zeros(j, f);
+        let mut rbar = crate::pool::zeros(j, f);
         for a in 0..f {
             for r in 0..d {
                 rbar[(r, a)] = c_bar[(r, a)];
@@ -342,7 +343,7 @@ impl<C: Controller> Controller for Squashed<C> {
                 rbar[(d + u, a)] = (0..d).map(|r| cv[(r, u)] * c_bar[(r, a)]).sum();
             }
         }
-        let mut cv_bar = Mat::from_fn(d, f, |r, u| {
+        let mut cv_bar = crate::pool::from_fn(d, f, |r, u| {
             (0..f).map(|a| c_bar[(r, a)] * rj[(d + u, a)]).sum::<f64>()
         });
         let sq = &t.squash;
@@ -360,16 +361,19 @@ impl<C: Controller> Controller for Squashed<C> {
             rbar.as_ref(),
         )?;
         let mv_bar = &mj_bar[d..];
-        let sv_bar = Mat::from_fn(f, f, |a, b| sj_bar[(d + a, d + b)]);
-        let xbar = Mat::from_fn(d, f, |r, a| sj_bar[(r, d + a)] + sj_bar[(d + a, r)]);
+        let sv_bar = crate::pool::from_fn(f, f, |a, b| sj_bar[(d + a, d + b)]);
+        let xbar = crate::pool::from_fn(d, f, |r, a| sj_bar[(r, d + a)] + sj_bar[(d + a, r)]);
         cv_bar += &t.s * &xbar;
         let (mi, si) = self
             .inner
             .vjp(&t.inner, mv_bar, sv_bar.as_ref(), cv_bar.as_ref(), grad)?;
         let xc = &xbar * cv.transpose();
         let mu: Vec<f64> = (0..d).map(|k| mj_bar[k] + mi[k]).collect();
-        let mut sig = Mat::from_fn(d, d, |k, l| sj_bar[(k, l)] + xc[(k, l)] + si[(k, l)]);
+        let mut sig = crate::pool::from_fn(d, d, |k, l| sj_bar[(k, l)] + xc[(k, l)] + si[(k, l)]);
         symmetrise(&mut sig);
+        for m in [rbar, cv_bar, sv_bar, xbar, sj_bar, si] {
+            crate::pool::put(m);
+        }
         Ok((mu, sig))
     }
 }

@@ -35,6 +35,8 @@ use std::cell::RefCell;
 
 use faer::{Mat, MatRef};
 
+use crate::pool;
+
 use super::{GpError, GpModel};
 use crate::linalg::{
     exp_fast, exp_fma, matmul_small, spd_inverse_logdet_into, symmetrise_cov_columns, vec_index,
@@ -471,18 +473,18 @@ impl MomentCache {
             mg_bar,
         } = self.output_adjoints(m_bar, s_bar, v_bar)?;
         let a = &self.amat;
-        let vt = Mat::from_fn(d, e, |c, o| self.outs[o].vt[c]);
+        let vt = pool::from_fn(d, e, |c, o| self.outs[o].vt[c]);
         // Affine part: M = Mg + A mu + b, S = Sg + AΣAᵀ + A Cg + Cgᵀ Aᵀ, Cg = Σ Ṽ, V = Ṽ + Aᵀ.
         let mut mu_bar: Vec<f64> = (0..d)
             .map(|c| (0..e).map(|o| a[(o, c)] * m_bar[o]).sum())
             .collect();
-        let mut sig_bar = Mat::<f64>::zeros(d, d);
+        let mut sig_bar = pool::zeros(d, d);
         mm_acc(&mut sig_bar, ash.as_ref(), a.as_ref(), 1.0);
         // C̄g = 2 Aᵀ Ŝ; Σ̄ += C̄g Ṽᵀ.
         mm_acc(&mut sig_bar, ash.as_ref(), vt.transpose(), 2.0);
         let n = self.outs.first().map_or(0, |o| o.h.nrows());
-        let mut hu = vec![0.0; n];
-        let mut wh = Mat::<f64>::zeros(n, d);
+        let mut hu = pool::vec_zeros(n);
+        let mut wh = pool::zeros(n, d);
         for (o, c) in self.outs.iter().enumerate() {
             let ub: Vec<f64> = (0..d).map(|r| vt_bar[(r, o)]).collect();
             let pu: Vec<f64> = (0..d)
@@ -527,7 +529,49 @@ impl MomentCache {
             }
         }
         crate::linalg::symmetrise(&mut sig_bar);
+        for m in [sh, ash, vt_bar, vt, wh] {
+            pool::put(m);
+        }
+        pool::put_vec(hu);
+        pool::put_vec(mg_bar);
         Ok((mu_bar, sig_bar))
+    }
+}
+
+impl MomentCache {
+    /// Give the buffers back to the per-thread pool ([`crate::pool`]) for
+    /// the next moment-matching call of the same sizes.
+    pub(crate) fn recycle(self) {
+        pool::put(self.amat);
+        pool::put(self.sigma);
+        for o in self.outs {
+            pool::put(o.p);
+            pool::put(o.z);
+            pool::put(o.h);
+            pool::put_vec(o.vt);
+            pool::put_vec(o.w);
+            pool::put_vec(o.q);
+            pool::put_vec(o.lsq);
+        }
+        for pr in self.pairs {
+            pool::put(pr.p);
+            pool::put(pr.y);
+            pool::put_vec(pr.pm1);
+            if let Some(pp) = pr.params {
+                let PairParams {
+                    g,
+                    dla,
+                    dlb,
+                    qb,
+                    qta,
+                } = *pp;
+                pool::put(g);
+                pool::put_vec(dla);
+                pool::put_vec(dlb);
+                pool::put_vec(qb);
+                pool::put_vec(qta);
+            }
+        }
     }
 }
 
@@ -558,6 +602,16 @@ pub struct ParamAdjoint {
     pub beta: Mat<f64>,
 }
 
+impl ParamAdjoint {
+    /// Give the buffers back to the per-thread pool ([`crate::pool`]).
+    pub(crate) fn recycle(self) {
+        pool::put(self.inputs);
+        pool::put(self.log_lengthscales);
+        pool::put(self.beta);
+        pool::put_vec(self.log_signal_std);
+    }
+}
+
 impl MomentCache {
     fn output_adjoints(
         &self,
@@ -581,10 +635,10 @@ impl MomentCache {
                 v_bar.ncols()
             )));
         }
-        let sh = Mat::from_fn(e, e, |a, b| 0.5 * (s_bar[(a, b)] + s_bar[(b, a)]));
-        let mut ash = Mat::<f64>::zeros(d, e);
+        let sh = pool::from_fn(e, e, |a, b| 0.5 * (s_bar[(a, b)] + s_bar[(b, a)]));
+        let mut ash = pool::zeros(d, e);
         mm(&mut ash, self.amat.transpose(), sh.as_ref());
-        let mut vt_bar = v_bar.to_owned();
+        let mut vt_bar = pool::copy(v_bar);
         mm_acc(&mut vt_bar, self.sigma.as_ref(), ash.as_ref(), 2.0);
         let mg_bar = (0..e)
             .map(|o| m_bar[o] - 2.0 * (0..e).map(|b| sh[(o, b)] * self.outs[b].m).sum::<f64>())
@@ -617,15 +671,19 @@ impl MomentCache {
     ) -> Result<ParamAdjoint, GpError> {
         let (e, d) = (self.amat.nrows(), self.amat.ncols());
         let OutputAdjoints {
-            sh, vt_bar, mg_bar, ..
+            sh,
+            ash,
+            vt_bar,
+            mg_bar,
         } = self.output_adjoints(m_bar, s_bar, v_bar)?;
+        pool::put(ash);
         let n = self.outs.first().map_or(0, |o| o.h.nrows());
-        let mut zb = Mat::<f64>::zeros(n, d);
-        let mut lb = Mat::<f64>::zeros(d, e);
-        let mut bb = Mat::<f64>::zeros(n, e);
-        let mut sfb = vec![0.0; e];
-        let mut pu = vec![0.0; d];
-        let mut coef = vec![0.0; n];
+        let mut zb = pool::zeros(n, d);
+        let mut lb = pool::zeros(d, e);
+        let mut bb = pool::zeros(n, e);
+        let mut sfb = pool::vec_zeros(e);
+        let mut pu = pool::vec_zeros(d);
+        let mut coef = pool::vec_zeros(n);
         for (o, c) in self.outs.iter().enumerate() {
             if c.q.len() != n || c.lsq.len() != d {
                 return Err(GpError::Dimension(
@@ -685,6 +743,11 @@ impl MomentCache {
             sfb[pr.a] += 2.0 * tau * pr.t;
             sfb[pr.b] += 2.0 * tau * pr.t;
         }
+        pool::put(sh);
+        pool::put(vt_bar);
+        pool::put_vec(mg_bar);
+        pool::put_vec(pu);
+        pool::put_vec(coef);
         Ok(ParamAdjoint {
             inputs: zb,
             log_lengthscales: lb,
@@ -721,39 +784,39 @@ struct PairInputs<'a> {
 /// `n x n` by `n x 2D` matrix products.
 fn pair_params(p: PairInputs<'_>) -> PairParams {
     let (n, d) = (p.zeta.nrows(), p.zeta.ncols());
-    let mut sp = Mat::<f64>::zeros(d, d); // Σ P; P Σ = spᵀ
+    let mut sp = pool::zeros(d, d); // Σ P; P Σ = spᵀ
     mm(&mut sp, p.sigma, p.pab);
     // [ζ | V P Σ] and [ζ | U P Σ].
-    let mut zh = Mat::<f64>::zeros(n, 2 * d);
-    let mut zg = Mat::<f64>::zeros(n, 2 * d);
+    let mut zh = pool::zeros(n, 2 * d);
+    let mut zg = pool::zeros(n, 2 * d);
     zh.as_mut().subcols_mut(0, d).copy_from(p.zeta);
     zg.as_mut().subcols_mut(0, d).copy_from(p.zeta);
-    let mut hm = Mat::<f64>::zeros(n, d);
+    let mut hm = pool::zeros(n, d);
     mm(&mut hm, p.v, sp.transpose());
-    let mut gm = Mat::<f64>::zeros(n, d);
+    let mut gm = pool::zeros(n, d);
     mm(&mut gm, p.u, sp.transpose());
     zh.as_mut().subcols_mut(d, d).copy_from(hm.as_ref());
     zg.as_mut().subcols_mut(d, d).copy_from(gm.as_ref());
-    let mut ozh = Mat::<f64>::zeros(n, 2 * d); // [Ω ζ | Ω hm]
-    let mut otzg = Mat::<f64>::zeros(n, 2 * d); // [Ωᵀ ζ | Ωᵀ gm]
+    let mut ozh = pool::zeros(n, 2 * d); // [Ω ζ | Ω hm]
+    let mut otzg = pool::zeros(n, 2 * d); // [Ωᵀ ζ | Ωᵀ gm]
     mm(&mut ozh, p.omega, zh.as_ref());
     mm(&mut otzg, p.omega.transpose(), zg.as_ref());
     // ∂T/∂ζ = (Ωζ - diag(r)ζ + Ωᵀζ - diag(c)ζ) N
     //         - (diag(r)U + Ωζ Cb) P Ca - (Ωᵀζ Ca + diag(c)V) P Cb.
-    let y1 = Mat::from_fn(n, d, |i, c| p.r[i] * p.u[(i, c)] + ozh[(i, c)] * p.cb[c]);
-    let y2 = Mat::from_fn(n, d, |i, c| otzg[(i, c)] * p.ca[c] + p.cs[i] * p.v[(i, c)]);
-    let mut y1p = Mat::<f64>::zeros(n, d);
-    let mut y2p = Mat::<f64>::zeros(n, d);
+    let y1 = pool::from_fn(n, d, |i, c| p.r[i] * p.u[(i, c)] + ozh[(i, c)] * p.cb[c]);
+    let y2 = pool::from_fn(n, d, |i, c| otzg[(i, c)] * p.ca[c] + p.cs[i] * p.v[(i, c)]);
+    let mut y1p = pool::zeros(n, d);
+    let mut y2p = pool::zeros(n, d);
     mm(&mut y1p, y1.as_ref(), p.pab);
     mm(&mut y2p, y2.as_ref(), p.pab);
-    let g = Mat::from_fn(n, d, |k, c| {
+    let g = pool::from_fn(n, d, |k, c| {
         let z = p.zeta[(k, c)];
         (ozh[(k, c)] - p.r[k] * z + otzg[(k, c)] - p.cs[k] * z) * p.inv_sum[c]
             - y1p[(k, c)] * p.ca[c]
             - y2p[(k, c)] * p.cb[c]
     });
-    let mut dla = vec![0.0; d];
-    let mut dlb = vec![0.0; d];
+    let mut dla = pool::vec_zeros(d);
+    let mut dlb = pool::vec_zeros(d);
     for c in 0..d {
         let xi_cc = p.lab[c] * sp[(c, c)];
         let mut sa = 0.0;
@@ -769,12 +832,15 @@ fn pair_params(p: PairInputs<'_>) -> PairParams {
         dla[c] = (xi_cc * p.t + sa) / p.lsq_a[c];
         dlb[c] = (xi_cc * p.t + sb) / p.lsq_b[c];
     }
+    for m in [sp, zh, zg, hm, gm, ozh, otzg, y1, y2, y1p, y2p] {
+        pool::put(m);
+    }
     PairParams {
         g,
         dla,
         dlb,
-        qb: p.qb.to_vec(),
-        qta: p.qta.to_vec(),
+        qb: pool::vec_copy(p.qb),
+        qta: pool::vec_copy(p.qta),
     }
 }
 
@@ -1024,7 +1090,7 @@ fn pair_pass(
     for c in 0..d {
         bm[(c, c)] += lab[c];
     }
-    let mut pab = Mat::<f64>::zeros(d, d);
+    let mut pab = pool::zeros(d, d);
     let log_det_bm = spd_inverse_logdet_into(bm.as_ref(), &mut pab, || {
         format!("Sigma + Lambda_ab of outputs ({a}, {bidx})")
     })?;
@@ -1152,7 +1218,7 @@ fn pair_pass(
         // Row and column sums of Ω, accumulated in the loop above.
         let r = &r_buf[..];
         let cs = &cs_buf[..];
-        m1 = vec![0.0; d];
+        m1 = pool::vec_zeros(d);
         for c in 0..d {
             let mut s = 0.0;
             for i in 0..n {
@@ -1173,18 +1239,22 @@ fn pair_pass(
         mm_acc(z2, u.transpose(), ov.as_ref(), 1.0);
         mm_acc(z2, ov.transpose(), u.as_ref(), 1.0);
         mm(pz, pab.as_ref(), z2.as_ref());
-        y = Mat::<f64>::zeros(d, d);
+        y = pool::zeros(d, d);
         mm(&mut y, pz.as_ref(), pab.as_ref());
         if want_cache {
             cached = Some(CachedPair {
                 a,
                 b: bidx,
-                p: pab.clone(),
+                p: pool::copy(pab.as_ref()),
                 t,
-                pm1: (0..d)
-                    .map(|l| (0..d).map(|c| pab[(l, c)] * m1[c]).sum())
-                    .collect(),
-                y: y.clone(),
+                pm1: {
+                    let mut pm1 = pool::vec_zeros(d);
+                    for (l, v) in pm1.iter_mut().enumerate() {
+                        *v = (0..d).map(|c| pab[(l, c)] * m1[c]).sum();
+                    }
+                    pm1
+                },
+                y: pool::copy(y.as_ref()),
                 params: want_params.then(|| {
                     Box::new(pair_params(PairInputs {
                         omega: omega.as_ref(),
@@ -1230,6 +1300,9 @@ fn pair_pass(
         }
     }
     let _ = (e, want_cache);
+    pool::put(pab);
+    pool::put(y);
+    pool::put_vec(m1);
     Ok(PairOut {
         a,
         b: bidx,
@@ -1379,19 +1452,20 @@ fn moment_match_body(
     let mut w = vec![0.0; n];
     let mut qv = vec![0.0; if want_params { n } else { 0 }];
     for (a, o) in parts.outputs.iter().enumerate() {
-        let mut b = sigma.to_owned();
+        let mut b = pool::copy(sigma);
         for c in 0..d {
             b[(c, c)] += o.lengthscales_sq[c];
         }
-        let mut p = Mat::<f64>::zeros(d, d);
+        let mut p = pool::zeros(d, d);
         let log_det_b = spd_inverse_logdet_into(b.as_ref(), &mut p, || {
             format!("Sigma + Lambda of output {a}")
         })?;
+        pool::put(b);
         let log_lambda: f64 = o.lengthscales_sq.iter().map(|l| l.ln()).sum();
         let log_c = o.signal_var.ln() + 0.5 * log_lambda - 0.5 * log_det_b;
         mm(h, zeta.as_ref(), p.as_ref());
         let mut m = 0.0;
-        let mut vt = vec![0.0; d];
+        let mut vt = pool::vec_zeros(d);
         for i in 0..n {
             let mut quad = 0.0;
             for c in 0..d {
@@ -1415,7 +1489,7 @@ fn moment_match_body(
                     wh[(i, c)] = w[i] * h[(i, c)];
                 }
             }
-            let mut z = Mat::<f64>::zeros(d, d);
+            let mut z = pool::zeros(d, d);
             mm(&mut z, h.transpose(), wh.as_ref());
             crate::linalg::symmetrise(&mut z);
             let t3 = if derivs {
@@ -1436,15 +1510,15 @@ fn moment_match_body(
         };
         if want_cache {
             cached_outs.push(CachedOutput {
-                p: p.clone(),
+                p: pool::copy(p.as_ref()),
                 m,
-                vt: vt.clone(),
-                z: z.clone(),
-                h: h.clone(),
-                w: w.clone(),
-                q: qv.clone(),
+                vt: pool::vec_copy(&vt),
+                z: pool::copy(z.as_ref()),
+                h: pool::copy(h.as_ref()),
+                w: pool::vec_copy(&w),
+                q: pool::vec_copy(&qv),
                 lsq: if want_params {
-                    o.lengthscales_sq.to_vec()
+                    pool::vec_copy(o.lengthscales_sq)
                 } else {
                     Vec::new()
                 },
@@ -1454,7 +1528,7 @@ fn moment_match_body(
     }
 
     // ---- Covariance pass over output pairs ------------------------------
-    let mut sg = Mat::<f64>::zeros(e, e);
+    let mut sg = pool::zeros(e, e);
     // dS_g/dmu (E² x D) and dS_g/dSigma (E² x D²), filled for both (a,b), (b,a).
     let mut ds_dmu = if derivs {
         Mat::<f64>::zeros(e * e, d)
@@ -1544,26 +1618,28 @@ fn moment_match_body(
     }
 
     // ---- Assemble with the affine mean ----------------------------------
-    let amat = Mat::from_fn(e, d, |a, c| parts.outputs[a].mean_weights[c]);
-    let vt = Mat::from_fn(d, e, |c, a| outs[a].vt[c]);
+    let amat = pool::from_fn(e, d, |a, c| parts.outputs[a].mean_weights[c]);
+    let vt = pool::from_fn(d, e, |c, a| outs[a].vt[c]);
     let mean: Vec<f64> = (0..e)
         .map(|a| {
             let o = &parts.outputs[a];
             outs[a].m + o.mean_bias + (0..d).map(|c| o.mean_weights[c] * mu[c]).sum::<f64>()
         })
         .collect();
-    let mut cg = Mat::<f64>::zeros(d, e);
+    let mut cg = pool::zeros(d, e);
     mm(&mut cg, sigma, vt.as_ref());
-    let mut a_sigma = Mat::<f64>::zeros(e, d);
+    let mut a_sigma = pool::zeros(e, d);
     mm(&mut a_sigma, amat.as_ref(), sigma);
-    let mut cov = sg.clone();
+    let mut cov = pool::copy(sg.as_ref());
+    pool::put(sg);
     mm_acc(&mut cov, a_sigma.as_ref(), amat.transpose(), 1.0);
     mm_acc(&mut cov, amat.as_ref(), cg.as_ref(), 1.0);
     mm_acc(&mut cov, cg.transpose(), amat.transpose(), 1.0);
     crate::linalg::symmetrise(&mut cov);
-    let v = Mat::from_fn(d, e, |c, a| vt[(c, a)] + amat[(a, c)]);
-    let mut io_cov = Mat::<f64>::zeros(d, e);
+    let v = pool::from_fn(d, e, |c, a| vt[(c, a)] + amat[(a, c)]);
+    let mut io_cov = pool::zeros(d, e);
     mm(&mut io_cov, sigma, v.as_ref());
+    pool::put(cg);
 
     let derivs = if derivs {
         let dm_dmu = Mat::from_fn(e, d, |a, c| outs[a].vt[c] + amat[(a, c)]);
@@ -1636,12 +1712,24 @@ fn moment_match_body(
         None
     };
 
-    let cache = want_cache.then(|| MomentCache {
-        amat,
-        sigma: sigma.to_owned(),
-        outs: cached_outs,
-        pairs: cached_pairs,
-    });
+    pool::put(a_sigma);
+    pool::put(vt);
+    for o in outs {
+        pool::put(o.p);
+        pool::put(o.z);
+        pool::put_vec(o.vt);
+    }
+    let cache = if want_cache {
+        Some(MomentCache {
+            amat,
+            sigma: pool::copy(sigma),
+            outs: cached_outs,
+            pairs: cached_pairs,
+        })
+    } else {
+        pool::put(amat);
+        None
+    };
     Ok((
         Moments {
             mean,

@@ -375,8 +375,8 @@ impl MeanOnlyGp {
                 grad.inputs[(i, c)] += pa.inputs[(i, c)];
             }
         }
-        let mut gsum = Mat::<f64>::zeros(n, n);
-        let mut gx = Mat::<f64>::zeros(n, d);
+        let mut gsum = crate::pool::zeros(n, n);
+        let mut gx = crate::pool::zeros(n, d);
         for (a, o) in self.outs.iter().enumerate() {
             for c in 0..d {
                 grad.hyp[(c, a)] += pa.log_lengthscales[(c, a)];
@@ -417,6 +417,9 @@ impl MeanOnlyGp {
             grad.hyp[(d, a)] -= 2.0 * akb;
             grad.hyp[(d + 1, a)] -= 2.0 * o.noise_var * ab;
         }
+        crate::pool::put(gsum);
+        crate::pool::put(gx);
+        pa.recycle();
         Ok(state)
     }
 
