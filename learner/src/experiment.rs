@@ -254,6 +254,13 @@ pub struct ModelSpec {
     pub train_restarts: usize,
     /// Line searches per start. Default 300 (PILCO).
     pub train_line_searches: usize,
+    /// Linear mean only: a Gaussian prior on its weights centred on the
+    /// identity, with this relative width
+    /// ([`pilco::gp::train::NlmlProblem::with_mean_prior`]). Absent: flat
+    /// (maximum likelihood). For models whose inputs are collinear and
+    /// explored only near the start, where a free fit extrapolates badly.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mean_prior_scale: Option<f64>,
 }
 
 impl Default for ModelSpec {
@@ -262,6 +269,7 @@ impl Default for ModelSpec {
             mean: MeanChoice::Linear,
             train_restarts: 0,
             train_line_searches: 300,
+            mean_prior_scale: None,
         }
     }
 }
@@ -447,6 +455,14 @@ impl Experiment {
         }
         if self.model.train_line_searches == 0 {
             return Err(invalid("model.train_line_searches", "must be at least 1"));
+        }
+        if let Some(s) = self.model.mean_prior_scale {
+            if !(s.is_finite() && s > 0.0) {
+                return Err(invalid(
+                    "model.mean_prior_scale",
+                    format!("must be finite and > 0, got {s}"),
+                ));
+            }
         }
         let pol = &self.policy;
         if pol.controller == ControllerChoice::Rbf && pol.centres == 0 {
@@ -642,6 +658,17 @@ weights = [0.01, 0.0]
         assert_eq!(field_of(e.unwrap_err()), "cost.wrap_angles[1]");
         let e = with("horizon = 15", "horizon = 15\nrandom_horizon = 0");
         assert_eq!(field_of(e.unwrap_err()), "protocol.random_horizon");
+        for bad in ["0.0", "-0.1", "nan", "inf"] {
+            let e = with(
+                "[cost]",
+                &format!("[model]\nmean_prior_scale = {bad}\n[cost]"),
+            );
+            assert_eq!(field_of(e.unwrap_err()), "model.mean_prior_scale", "{bad}");
+        }
+        let ok = with("[cost]", "[model]\nmean_prior_scale = 0.1\n[cost]").unwrap();
+        assert_eq!(ok.model.mean_prior_scale, Some(0.1));
+        let again = Experiment::from_toml_str(&ok.to_toml_string().unwrap(), "again").unwrap();
+        assert_eq!(again.model.mean_prior_scale, Some(0.1));
     }
 
     #[test]

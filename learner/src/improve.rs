@@ -105,6 +105,7 @@ impl LearnConfig {
             restarts: exp.model.train_restarts,
             max_line_searches: exp.model.train_line_searches,
             max_evals: 10 * exp.model.train_line_searches,
+            mean_prior_scale: exp.model.mean_prior_scale,
             ..TrainOptions::default()
         };
         let optim = OptimOptions {

@@ -47,10 +47,7 @@ impl<W: std::io::Write + std::io::Seek> Log<W> {
             recorder::channel::META_ZENOH_ENCODING.to_string(),
             encoding_for::<M>(WireFormat::Bincode).to_string(),
         )]);
-        let id = self
-            .writer
-            .add_channel(0, topic, "bincode", &meta)
-            .unwrap();
+        let id = self.writer.add_channel(0, topic, "bincode", &meta).unwrap();
         self.channels.insert(topic, id);
         id
     }
@@ -102,7 +99,11 @@ fn a_rollout_received_before_its_request_still_answers_it() {
 
     let run = learner::offline::read_run(&path, false).unwrap();
     let episodes: Vec<u64> = run.episodes.iter().map(|e| e.rollout.episode).collect();
-    assert_eq!(episodes, vec![0, 1, 2], "every requested episode is found once");
+    assert_eq!(
+        episodes,
+        vec![0, 1, 2],
+        "every requested episode is found once"
+    );
     for e in &run.episodes {
         assert_eq!(e.request.episode, e.rollout.episode);
     }

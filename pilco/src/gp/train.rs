@@ -153,6 +153,18 @@ pub struct TrainOptions {
     pub seed: u64,
     /// `σ_n ≥ noise_floor_rel · std(r0)`, by clamping (0 disables).
     pub noise_floor_rel: f64,
+    /// Known lower bounds of the noise per output (`σ_n,e ≥ noise_std_min[e]`,
+    /// by the same clamping), e.g. a sensor's measurement noise: the
+    /// observed next state is at least that noisy, so a fit that explains
+    /// the data with less noise is overfitting it. Empty: no bound; else one
+    /// value `≥ 0` per output (0: none for that output).
+    #[serde(default)]
+    pub noise_std_min: Vec<f64>,
+    /// A Gaussian prior on the linear mean's weights centred on the
+    /// identity ([`NlmlProblem::with_mean_prior`]); `None`: flat (maximum
+    /// likelihood, the paper's choice).
+    #[serde(default)]
+    pub mean_prior_scale: Option<f64>,
 }
 
 impl Default for TrainOptions {
@@ -168,6 +180,8 @@ impl Default for TrainOptions {
             restart_spread: 1.0,
             seed: 0,
             noise_floor_rel: 1e-6,
+            noise_std_min: Vec::new(),
+            mean_prior_scale: None,
         }
     }
 }
@@ -182,6 +196,15 @@ impl TrainOptions {
             return Err(GpError::InvalidOptions(format!(
                 "noise_floor_rel must be in [0, 1), got {}",
                 self.noise_floor_rel
+            )));
+        }
+        if let Some(bad) = self
+            .noise_std_min
+            .iter()
+            .find(|v| !(v.is_finite() && **v >= 0.0))
+        {
+            return Err(GpError::InvalidOptions(format!(
+                "noise_std_min entries must be finite and >= 0, got {bad}"
             )));
         }
         if !(self.restart_spread >= 0.0 && self.restart_spread.is_finite()) {
@@ -451,6 +474,10 @@ pub struct NlmlProblem {
     y: Vec<f64>,
     log_std_x: Vec<f64>,
     penalty: Option<HypPenalty>,
+    /// Gaussian prior on the linear mean's weights: centre and precision
+    /// per weight (empty: flat).
+    prior_centre: Vec<f64>,
+    prior_precision: Vec<f64>,
     k: Mat<f64>,
     r: Mat<f64>,
     inv_lsq: Vec<f64>,
@@ -512,6 +539,8 @@ impl NlmlProblem {
             y,
             log_std_x: log_input_std(inputs),
             penalty,
+            prior_centre: Vec::new(),
+            prior_precision: Vec::new(),
             k: Mat::zeros(n, n),
             r: Mat::zeros(n, 1),
             inv_lsq: vec![0.0; d],
@@ -522,6 +551,72 @@ impl NlmlProblem {
     /// Length of θ.
     pub fn dim(&self) -> usize {
         theta_len(self.mean, self.d)
+    }
+
+    /// Adds a Gaussian prior on the [`MeanKind::Linear`] weights (MAP
+    /// instead of maximum likelihood for them), centred on the identity
+    /// row (`a = e_output`, the next state equals the state; zeros for an
+    /// output without a state input):
+    ///
+    /// ```text
+    /// ½ Σ_c ((a_c - a0_c) / τ_c)²,   τ_c = scale · std(y - x_output) / std(X_c)
+    /// ```
+    ///
+    /// so one prior standard deviation of `a_c` moves the mean by `scale`
+    /// times the spread of the identity residual per input standard
+    /// deviation. Where the data determine a weight (likelihood precision
+    /// ≈ `n var(X_c) / σ_n²`, far above `1 / τ_c²`) the prior does not
+    /// matter; along directions the data leave open (collinear inputs,
+    /// a plant explored only near its start) it keeps the mean near the
+    /// identity instead of extrapolating a fit of the noise. Constant
+    /// input columns get no prior. No effect for the other means.
+    pub fn with_mean_prior(
+        mut self,
+        inputs: &Mat<f64>,
+        targets: &[f64],
+        output: usize,
+        scale: f64,
+    ) -> Result<Self, GpError> {
+        if self.mean != MeanKind::Linear {
+            return Ok(self);
+        }
+        if !(scale.is_finite() && scale > 0.0) {
+            return Err(GpError::InvalidOptions(format!(
+                "mean_prior_scale must be finite and > 0, got {scale}"
+            )));
+        }
+        let d = self.d;
+        let r: Vec<f64> = (0..self.n)
+            .map(|i| {
+                if output < d {
+                    targets[i] - inputs[(i, output)]
+                } else {
+                    targets[i]
+                }
+            })
+            .collect();
+        let mut sr = sample_std(&r);
+        if !(sr > 0.0 && sr.is_finite()) {
+            sr = sample_std(targets);
+        }
+        if !(sr > 0.0 && sr.is_finite()) {
+            sr = 1.0;
+        }
+        self.prior_centre = (0..d)
+            .map(|c| if c == output { 1.0 } else { 0.0 })
+            .collect();
+        self.prior_precision = (0..d)
+            .map(|c| {
+                let sx = sample_std(&column(inputs, c));
+                if sx > 0.0 {
+                    let tau = scale * sr / sx;
+                    1.0 / (tau * tau)
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        Ok(self)
     }
 
     /// `log std(X_d)` used by the penalty.
@@ -658,6 +753,13 @@ impl NlmlProblem {
             grad[d] += gs;
             grad[d + 1] -= gs;
         }
+        if self.mean == MeanKind::Linear && !self.prior_precision.is_empty() {
+            for c in 0..d {
+                let dev = theta[d + 2 + c] - self.prior_centre[c];
+                penalty += 0.5 * self.prior_precision[c] * dev * dev;
+                grad[d + 2 + c] += self.prior_precision[c] * dev;
+            }
+        }
         Ok(NlmlValue { nlml, penalty })
     }
 }
@@ -742,20 +844,34 @@ pub fn train(
         return Err(GpError::IdentityNeedsStateInputs { e, d });
     }
     let oo = opts.optim_options()?;
+    if !opts.noise_std_min.is_empty() && opts.noise_std_min.len() != e {
+        return Err(GpError::InvalidOptions(format!(
+            "noise_std_min has {} entries for {e} outputs",
+            opts.noise_std_min.len()
+        )));
+    }
 
     let mut hypers = Vec::with_capacity(e);
     let mut reports = Vec::with_capacity(e);
     for out in 0..e {
         let t_out = Instant::now();
         let y = column(&targets, out);
-        let problem = NlmlProblem::new(&inputs, &y, mean, out, opts.penalty)?;
+        let mut problem = NlmlProblem::new(&inputs, &y, mean, out, opts.penalty)?;
+        if let Some(scale) = opts.mean_prior_scale {
+            problem = problem.with_mean_prior(&inputs, &y, out, scale)?;
+        }
         let theta0 = init_theta(&inputs, &y, mean, out)?;
-        let log_floor = if opts.noise_floor_rel > 0.0 {
+        let rel_floor = if opts.noise_floor_rel > 0.0 {
             // theta0[d] = log std(r0) (with its fallbacks).
             theta0[d] + opts.noise_floor_rel.ln()
         } else {
             f64::NEG_INFINITY
         };
+        let abs_floor = match opts.noise_std_min.get(out) {
+            Some(&v) if v > 0.0 => v.ln(),
+            _ => f64::NEG_INFINITY,
+        };
+        let log_floor = rel_floor.max(abs_floor);
         let p = theta0.len();
         let mut obj = TrainObjective {
             problem,
