@@ -23,8 +23,8 @@ use learner::{
     derive_seed, improve, Dataset, Experiment, LearnConfig, LearnedController, MeanChoice,
     Progress, SeedUse,
 };
-use std::path::PathBuf;
 use policy_runner::policy::EpisodePolicy;
+use std::path::PathBuf;
 use std::time::Instant;
 
 fn plant(config: &PlantConfig) -> Result<(Box<dyn Plant>, bus::CostFn)> {
@@ -110,7 +110,14 @@ fn run_phase(
     for _ in 0..exp.protocol.random_episodes {
         let seed = derive_seed(exp.seed, SeedUse::Episode, u64::from(index));
         let horizon = exp.protocol.horizon_of(EpisodeMode::Random);
-        let r = rollout(plant.as_mut(), &cost, &random, EpisodeMode::Random, horizon, seed)?;
+        let r = rollout(
+            plant.as_mut(),
+            &cost,
+            &random,
+            EpisodeMode::Random,
+            horizon,
+            seed,
+        )?;
         report(index, &r);
         data.add_rollout(&r)?;
         rollouts.push(r);
@@ -149,7 +156,14 @@ fn run_phase(
         };
         let seed = derive_seed(exp.seed, SeedUse::Episode, u64::from(index));
         let horizon = exp.protocol.horizon_of(EpisodeMode::Policy);
-        let r = rollout(plant.as_mut(), &cost, &policy, EpisodeMode::Policy, horizon, seed)?;
+        let r = rollout(
+            plant.as_mut(),
+            &cost,
+            &policy,
+            EpisodeMode::Policy,
+            horizon,
+            seed,
+        )?;
         report(index, &r);
         data.add_rollout(&r)?;
         rollouts.push(r);
@@ -176,7 +190,9 @@ fn main() -> Result<()> {
     let mut overrides = Overrides::default();
     let (mut then, mut out) = (None, None);
     while let Some(flag) = args.next() {
-        let value = args.next().with_context(|| format!("{flag} needs a value"))?;
+        let value = args
+            .next()
+            .with_context(|| format!("{flag} needs a value"))?;
         match flag.as_str() {
             "--seed" => overrides.seed = Some(value.parse().context("--seed")?),
             "--mean" => {
