@@ -104,23 +104,26 @@ fn run_phase(
             score.map(|(ok, s)| (ok, (s * 100.0).round() / 100.0))
         );
     };
+    // One episode as the plant node runs it, scored, added to the data.
+    let mut episode = |policy: &PolicyMsg,
+                       mode: EpisodeMode,
+                       index: u32,
+                       data: &mut Dataset,
+                       rollouts: &mut Vec<RolloutMsg>|
+     -> Result<()> {
+        let seed = derive_seed(exp.seed, SeedUse::Episode, u64::from(index));
+        let horizon = exp.protocol.horizon_of(mode);
+        let r = rollout(plant.as_mut(), &cost, policy, mode, horizon, seed)?;
+        report(index, &r);
+        data.add_rollout(&r)?;
+        rollouts.push(r);
+        Ok(())
+    };
     let mut rollouts = Vec::new();
     let mut last = None;
     let mut index = 0u32;
     for _ in 0..exp.protocol.random_episodes {
-        let seed = derive_seed(exp.seed, SeedUse::Episode, u64::from(index));
-        let horizon = exp.protocol.horizon_of(EpisodeMode::Random);
-        let r = rollout(
-            plant.as_mut(),
-            &cost,
-            &random,
-            EpisodeMode::Random,
-            horizon,
-            seed,
-        )?;
-        report(index, &r);
-        data.add_rollout(&r)?;
-        rollouts.push(r);
+        episode(&random, EpisodeMode::Random, index, data, &mut rollouts)?;
         index += 1;
     }
     for iteration in 0..exp.protocol.learn_episodes {
@@ -154,19 +157,7 @@ fn run_phase(
             controller: imp.controller.to_params(),
             u_max: exp.task.action_max.clone(),
         };
-        let seed = derive_seed(exp.seed, SeedUse::Episode, u64::from(index));
-        let horizon = exp.protocol.horizon_of(EpisodeMode::Policy);
-        let r = rollout(
-            plant.as_mut(),
-            &cost,
-            &policy,
-            EpisodeMode::Policy,
-            horizon,
-            seed,
-        )?;
-        report(index, &r);
-        data.add_rollout(&r)?;
-        rollouts.push(r);
+        episode(&policy, EpisodeMode::Policy, index, data, &mut rollouts)?;
         previous = Some(imp.controller);
         last = Some(policy);
         index += 1;

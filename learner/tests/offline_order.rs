@@ -38,6 +38,17 @@ struct Log<W: std::io::Write + std::io::Seek> {
     sequence: u32,
 }
 
+impl Log<BufWriter<std::fs::File>> {
+    fn create(path: &std::path::Path) -> Self {
+        let file = BufWriter::new(std::fs::File::create(path).unwrap());
+        Log {
+            writer: mcap::Writer::new(file).unwrap(),
+            channels: BTreeMap::new(),
+            sequence: 0,
+        }
+    }
+}
+
 impl<W: std::io::Write + std::io::Seek> Log<W> {
     fn channel<M: Message>(&mut self, topic: &'static str) -> u16 {
         if let Some(id) = self.channels.get(topic) {
@@ -74,12 +85,7 @@ impl<W: std::io::Write + std::io::Seek> Log<W> {
 fn a_rollout_received_before_its_request_still_answers_it() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("log.mcap");
-    let file = BufWriter::new(std::fs::File::create(&path).unwrap());
-    let mut log = Log {
-        writer: mcap::Writer::new(file).unwrap(),
-        channels: BTreeMap::new(),
-        sequence: 0,
-    };
+    let mut log = Log::create(&path);
     let (req, out) = ("pilco/t/episode", "pilco/t/rollout");
     // Episode 0 in causal order.
     log.put(req, &request(0), 100, 90);
@@ -119,12 +125,7 @@ fn without_timestamps_an_early_rollout_is_held_until_its_request() {
     // rollout of episode 1 still comes first; it is held and matched.
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("log.mcap");
-    let file = BufWriter::new(std::fs::File::create(&path).unwrap());
-    let mut log = Log {
-        writer: mcap::Writer::new(file).unwrap(),
-        channels: BTreeMap::new(),
-        sequence: 0,
-    };
+    let mut log = Log::create(&path);
     let (req, out) = ("pilco/t/episode", "pilco/t/rollout");
     log.put(req, &request(0), 100, 100);
     log.put(out, &rollout(0), 200, 200);
