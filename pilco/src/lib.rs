@@ -31,4 +31,5 @@ pub mod optim;
 pub mod policy_search;
 mod pool;
 pub mod propagate;
+pub mod simd;
 pub mod squash;

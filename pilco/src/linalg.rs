@@ -178,8 +178,29 @@ pub fn spd_inverse_logdet_into(
     if inv.nrows() != n || inv.ncols() != n {
         *inv = Mat::zeros(n, n);
     }
-    // Lower factor L (row-major in a stack buffer), then L⁻¹, then L⁻ᵀ L⁻¹.
-    let mut l = [0.0_f64; SMALL_SPD * SMALL_SPD];
+    // Stack buffers sized to the matrix (zeroing 2 x 24² entries for a 3 x 3
+    // input cost more than the factorisation); the arithmetic is the same
+    // whichever buffer holds it.
+    if n <= 4 {
+        small_spd_inverse_logdet::<16>(a, inv, what)
+    } else if n <= 8 {
+        small_spd_inverse_logdet::<64>(a, inv, what)
+    } else {
+        small_spd_inverse_logdet::<{ SMALL_SPD * SMALL_SPD }>(a, inv, what)
+    }
+}
+
+/// [`spd_inverse_logdet_into`] for `n² <= CAP`, with `L` and `L⁻¹` in
+/// row-major stack buffers of stride `n`.
+#[inline(always)]
+fn small_spd_inverse_logdet<const CAP: usize>(
+    a: MatRef<'_, f64>,
+    inv: &mut Mat<f64>,
+    what: impl FnOnce() -> String,
+) -> Result<f64, LinalgError> {
+    let n = a.nrows();
+    // Lower factor L, then L⁻¹, then L⁻ᵀ L⁻¹.
+    let mut l = [0.0_f64; CAP];
     let mut log_det = 0.0;
     for j in 0..n {
         for i in j..n {
@@ -193,7 +214,7 @@ pub fn spd_inverse_logdet_into(
             }
             let mut s = aij;
             for k in 0..j {
-                s -= l[i * SMALL_SPD + k] * l[j * SMALL_SPD + k];
+                s -= l[i * n + k] * l[j * n + k];
             }
             if i == j {
                 if s.is_nan() || s <= 0.0 {
@@ -205,23 +226,23 @@ pub fn spd_inverse_logdet_into(
                     });
                 }
                 let d = s.sqrt();
-                l[j * SMALL_SPD + j] = d;
+                l[j * n + j] = d;
                 log_det += 2.0 * d.ln();
             } else {
-                l[i * SMALL_SPD + j] = s / l[j * SMALL_SPD + j];
+                l[i * n + j] = s / l[j * n + j];
             }
         }
     }
     // M = L⁻¹ (lower), column by column.
-    let mut m = [0.0_f64; SMALL_SPD * SMALL_SPD];
+    let mut m = [0.0_f64; CAP];
     for j in 0..n {
-        m[j * SMALL_SPD + j] = 1.0 / l[j * SMALL_SPD + j];
+        m[j * n + j] = 1.0 / l[j * n + j];
         for i in j + 1..n {
             let mut s = 0.0;
             for k in j..i {
-                s -= l[i * SMALL_SPD + k] * m[k * SMALL_SPD + j];
+                s -= l[i * n + k] * m[k * n + j];
             }
-            m[i * SMALL_SPD + j] = s / l[i * SMALL_SPD + i];
+            m[i * n + j] = s / l[i * n + i];
         }
     }
     // inv = Mᵀ M: inv_ij = Σ_{k ≥ max(i, j)} M_ki M_kj.
@@ -229,7 +250,7 @@ pub fn spd_inverse_logdet_into(
         for i in j..n {
             let mut s = 0.0;
             for k in i..n {
-                s += m[k * SMALL_SPD + i] * m[k * SMALL_SPD + j];
+                s += m[k * n + i] * m[k * n + j];
             }
             inv[(i, j)] = s;
             inv[(j, i)] = s;
@@ -433,8 +454,8 @@ pub const SMALL_PRODUCT: usize = 32 * 1024;
 /// `dst_j += lhs_p (alpha rhs_pj)` column by column (vectorised over rows);
 /// with a row-major `lhs` (a transposed view) and a column-major `rhs`, dot
 /// products of contiguous slices. (Plain `a * b + c`, not `mul_add`: this
-/// is also compiled outside `pulp` dispatch, where `mul_add` is a library
-/// call.) Inlined, so that inside a `pulp` dispatch the loops are compiled
+/// is also compiled outside [`crate::simd::dispatch`], where `mul_add` is a library
+/// call.) Inlined, so that inside a dispatched kernel the loops are compiled
 /// for the dispatched instruction set.
 #[inline(always)]
 pub fn matmul_small(
@@ -664,7 +685,7 @@ fn exp_scale(x: f64, t: f64, shift: f64, p: f64) -> f64 {
 
 /// [`exp_fast`] with the polynomial and the reduction in fused multiply-adds
 /// (`f64::mul_add`): for loops compiled with FMA enabled (inside a
-/// `pulp::Arch::dispatch`), where it halves the latency of the Horner chain
+/// [`crate::simd::dispatch`]), where it halves the latency of the Horner chain
 /// and vectorises as `exp_fast` does. Without hardware FMA, `mul_add` is a
 /// (correct, slow) library call. Same accuracy (within two ulp; the FMA
 /// rounds less).

@@ -36,6 +36,7 @@ use std::cell::RefCell;
 use faer::{Mat, MatRef};
 
 use crate::pool;
+use crate::simd::{dispatch, Kernel};
 
 use super::{GpError, GpModel};
 use crate::linalg::{
@@ -307,7 +308,7 @@ struct OutputMean {
 /// Moment matching of `parts` at `x ~ N(mu, sigma)`.
 ///
 /// The body is compiled for the best instruction set the CPU offers
-/// (runtime dispatch through `pulp`), so the exponential loops over the
+/// (runtime dispatch, [`crate::simd`]), so the exponential loops over the
 /// `n x n` matrices run on full-width SIMD registers.
 pub fn moment_match(
     parts: &GpParts<'_>,
@@ -315,17 +316,16 @@ pub fn moment_match(
     sigma: MatRef<'_, f64>,
     opts: MomentOptions,
 ) -> Result<Moments, GpError> {
-    pulp::Arch::new()
-        .dispatch(MomentMatch {
-            parts,
-            mu,
-            sigma,
-            opts,
-            cache: false,
-            params: false,
-            threads: 1,
-        })
-        .map(|(m, _)| m)
+    dispatch(MomentMatch {
+        parts,
+        mu,
+        sigma,
+        opts,
+        cache: false,
+        params: false,
+        threads: 1,
+    })
+    .map(|(m, _)| m)
 }
 
 /// Moment matching that also keeps what a reverse (adjoint) sweep needs:
@@ -355,7 +355,7 @@ pub fn moment_match_with_cache_threads(
     opts: MomentOptions,
     threads: usize,
 ) -> Result<(Moments, MomentCache), GpError> {
-    let (m, cache) = pulp::Arch::new().dispatch(MomentMatch {
+    let (m, cache) = dispatch(MomentMatch {
         parts,
         mu,
         sigma,
@@ -380,7 +380,7 @@ pub fn moment_match_with_param_cache(
     mu: &[f64],
     sigma: MatRef<'_, f64>,
 ) -> Result<(Moments, MomentCache), GpError> {
-    let (m, cache) = pulp::Arch::new().dispatch(MomentMatch {
+    let (m, cache) = dispatch(MomentMatch {
         parts,
         mu,
         sigma,
@@ -844,7 +844,7 @@ fn pair_params(p: PairInputs<'_>) -> PairParams {
     }
 }
 
-/// The moment-matching call as a `pulp` operation, so its body is inlined
+/// The moment-matching call as a [`Kernel`], so its body is inlined
 /// into code compiled with the CPU's vector extensions.
 struct MomentMatch<'p, 'a> {
     parts: &'p GpParts<'a>,
@@ -857,11 +857,11 @@ struct MomentMatch<'p, 'a> {
     threads: usize,
 }
 
-impl pulp::WithSimd for MomentMatch<'_, '_> {
+impl Kernel for MomentMatch<'_, '_> {
     type Output = Result<(Moments, Option<MomentCache>), GpError>;
 
     #[inline(always)]
-    fn with_simd<S: pulp::Simd>(self, _simd: S) -> Self::Output {
+    fn run(self) -> Self::Output {
         moment_match_impl(
             self.parts,
             self.mu,
@@ -1313,7 +1313,7 @@ fn pair_pass(
     })
 }
 
-/// A chunk of output pairs on one thread, under its own `pulp` dispatch.
+/// A chunk of output pairs on one thread, under its own dispatch.
 struct PairChunk<'c, 'a> {
     ctx: &'c PairCtx<'c, 'a>,
     pairs: &'c [(usize, usize)],
@@ -1321,11 +1321,11 @@ struct PairChunk<'c, 'a> {
     scratch: Option<&'c mut PairScratch>,
 }
 
-impl pulp::WithSimd for PairChunk<'_, '_> {
+impl Kernel for PairChunk<'_, '_> {
     type Output = Result<Vec<PairOut>, GpError>;
 
     #[inline(always)]
-    fn with_simd<S: pulp::Simd>(self, _simd: S) -> Self::Output {
+    fn run(self) -> Self::Output {
         match self.scratch {
             Some(scr) => run_pairs(self.ctx, self.pairs, scr),
             None => {
@@ -1567,7 +1567,7 @@ fn moment_match_body(
                 .map(|chunk| {
                     let ctx = &ctx;
                     scope.spawn(move || {
-                        pulp::Arch::new().dispatch(PairChunk {
+                        dispatch(PairChunk {
                             ctx,
                             pairs: chunk,
                             scratch: None,
@@ -1577,7 +1577,7 @@ fn moment_match_body(
                 .collect();
             // Dispatched again: this closure is not compiled for the
             // caller's instruction set.
-            let first = pulp::Arch::new().dispatch(PairChunk {
+            let first = dispatch(PairChunk {
                 ctx: &ctx,
                 pairs: &pairs[..per.min(pairs.len())],
                 scratch: Some(&mut *pair_scr),
