@@ -261,6 +261,13 @@ pub struct ModelSpec {
     /// explored only near the start, where a free fit extrapolates badly.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub mean_prior_scale: Option<f64>,
+    /// Known lower bounds of the GP's noise standard deviation, one per
+    /// state dimension (the sensor's measurement noise; 0: none): the
+    /// observed next state is at least that noisy, so a fit with less noise
+    /// is interpolating it ([`pilco::gp::train::TrainOptions::noise_std_min`]).
+    /// Absent: no bounds.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub noise_std_min: Option<Vec<f64>>,
 }
 
 impl Default for ModelSpec {
@@ -270,6 +277,7 @@ impl Default for ModelSpec {
             train_restarts: 0,
             train_line_searches: 300,
             mean_prior_scale: None,
+            noise_std_min: None,
         }
     }
 }
@@ -461,6 +469,15 @@ impl Experiment {
                 return Err(invalid(
                     "model.mean_prior_scale",
                     format!("must be finite and > 0, got {s}"),
+                ));
+            }
+        }
+        if let Some(floors) = &self.model.noise_std_min {
+            check_vec("model.noise_std_min", floors, Some(d))?;
+            if let Some(i) = floors.iter().position(|&v| v < 0.0) {
+                return Err(invalid(
+                    format!("model.noise_std_min[{i}]"),
+                    format!("must be >= 0, got {}", floors[i]),
                 ));
             }
         }
@@ -669,6 +686,18 @@ weights = [0.01, 0.0]
         assert_eq!(ok.model.mean_prior_scale, Some(0.1));
         let again = Experiment::from_toml_str(&ok.to_toml_string().unwrap(), "again").unwrap();
         assert_eq!(again.model.mean_prior_scale, Some(0.1));
+        for (bad, field) in [
+            ("[0.01]", "model.noise_std_min"),
+            ("[0.01, -0.1]", "model.noise_std_min[1]"),
+            ("[0.01, nan]", "model.noise_std_min[1]"),
+        ] {
+            let e = with("[cost]", &format!("[model]\nnoise_std_min = {bad}\n[cost]"));
+            assert_eq!(field_of(e.unwrap_err()), field, "{bad}");
+        }
+        let ok = with("[cost]", "[model]\nnoise_std_min = [0.003, 0.0]\n[cost]").unwrap();
+        assert_eq!(ok.model.noise_std_min, Some(vec![0.003, 0.0]));
+        let again = Experiment::from_toml_str(&ok.to_toml_string().unwrap(), "again").unwrap();
+        assert_eq!(again.model.noise_std_min, Some(vec![0.003, 0.0]));
     }
 
     #[test]

@@ -106,6 +106,7 @@ impl LearnConfig {
             max_line_searches: exp.model.train_line_searches,
             max_evals: 10 * exp.model.train_line_searches,
             mean_prior_scale: exp.model.mean_prior_scale,
+            noise_std_min: exp.model.noise_std_min.clone().unwrap_or_default(),
             ..TrainOptions::default()
         };
         let optim = OptimOptions {
