@@ -313,6 +313,11 @@ pub struct PolicySpec {
     /// Extra optimisation runs from fresh random controllers; the lowest
     /// predicted `J` wins. Default 0 (PILCO warm-starts from the previous policy).
     pub restarts: usize,
+    /// Extra runs from fresh random controllers at the first learning
+    /// iteration only, on top of `restarts`: the one iteration that has no
+    /// previous policy to warm-start from, whose optimum decides where the
+    /// first learned episode (and so the next data) goes. Default 0.
+    pub first_restarts: usize,
 }
 
 impl Default for PolicySpec {
@@ -325,6 +330,7 @@ impl Default for PolicySpec {
             max_line_searches: 150,
             max_evals: 1500,
             restarts: 0,
+            first_restarts: 0,
         }
     }
 }

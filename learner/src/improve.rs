@@ -14,7 +14,9 @@
 //!   observed states, pseudo targets `N(0, init_target_std²)`, length scales
 //!   the data's state standard deviations unless configured); later
 //!   iterations warm-start from the previous policy, as PILCO does.
-//!   `restarts` adds runs from fresh random controllers; the lowest `J` wins.
+//!   `restarts` adds runs from fresh random controllers (and
+//!   `first_restarts` more where there is no previous policy); the lowest
+//!   `J` wins.
 //!
 //! Everything is seeded by the caller, and the maths is single-threaded, so
 //! the same data and seeds give bit-identical policies.
@@ -83,6 +85,8 @@ pub struct LearnConfig {
     pub optim: OptimOptions,
     /// Extra random restarts.
     pub restarts: usize,
+    /// More extra random restarts when there is no previous policy.
+    pub first_restarts: usize,
     /// Horizon `H`.
     pub horizon: usize,
     /// Start state distribution.
@@ -123,6 +127,7 @@ impl LearnConfig {
             init_target_std: exp.policy.init_target_std,
             optim,
             restarts: exp.policy.restarts,
+            first_restarts: exp.policy.first_restarts,
             horizon: exp.protocol.horizon as usize,
             initial: GaussianInput::new(exp.task.start_mean.clone(), cov),
             cost: LearnCost::new(&exp.cost)?,
@@ -494,7 +499,8 @@ fn optimise_any(
 }
 
 /// One iteration: train on `data`, optimise from `previous` (warm start) or
-/// a random controller, plus `restarts` random ones. `train_seed` seeds the
+/// a random controller, plus `restarts` random ones (`restarts +
+/// first_restarts` without a previous policy). `train_seed` seeds the
 /// GP restarts, `policy_seed` the random controllers.
 pub fn improve(
     config: &LearnConfig,
@@ -520,12 +526,16 @@ pub fn improve(
 
     let t1 = Instant::now();
     let mut rng = ChaCha8Rng::seed_from_u64(policy_seed);
-    let mut starts = Vec::with_capacity(config.restarts + 1);
+    let extra = match previous {
+        Some(_) => config.restarts,
+        None => config.restarts + config.first_restarts,
+    };
+    let mut starts = Vec::with_capacity(extra + 1);
     match previous {
         Some(p) => starts.push(p.clone()),
         None => starts.push(random_controller(config, data, &mut rng)?),
     }
-    for _ in 0..config.restarts {
+    for _ in 0..extra {
         starts.push(random_controller(config, data, &mut rng)?);
     }
     let mut best: Option<(RunOutcome, LearnedController)> = None;
@@ -629,6 +639,77 @@ mod tests {
             weights: CostWeights::Sum(vec![vec![1.0, 1.0], vec![25.0, 100.0]]),
             wrap_angles: wrap,
         }
+    }
+
+    /// The valve experiment with a small optimisation budget, and 3 short
+    /// rollouts of a damped linear plant under a few fixed actions.
+    fn small_valve_problem() -> (LearnConfig, Dataset) {
+        let text = include_str!("../../experiments/valve.toml");
+        let mut exp = Experiment::from_toml_str(text, "valve.toml").unwrap();
+        exp.policy.centres = 4;
+        exp.policy.max_line_searches = 4;
+        exp.policy.max_evals = 40;
+        exp.model.train_line_searches = 30;
+        let config = LearnConfig::from_experiment(&exp).unwrap();
+        let mut data = Dataset::new(2, 1);
+        for (k, u0) in [0.5, -1.0, 2.0].into_iter().enumerate() {
+            let mut x = vec![0.2 * k as f64, -0.1];
+            let (mut states, mut actions) = (vec![x.clone()], Vec::new());
+            for t in 0..8 {
+                let u = u0 * (0.7_f64).powi(t) - 0.3 * x[0];
+                x = vec![
+                    0.9 * x[0] + 0.1 * x[1] + 0.05 * u,
+                    -0.2 * x[0] + 0.8 * x[1] + 0.1 * u,
+                ];
+                states.push(x.clone());
+                actions.push(vec![u]);
+            }
+            let n = actions.len();
+            data.add_rollout(&bus::RolloutMsg {
+                episode: k as u64,
+                policy_version: 0,
+                states,
+                actions_applied: actions,
+                late_steps: 0,
+                step_costs: vec![0.0; n + 1],
+                cost: 0.0,
+            })
+            .unwrap();
+        }
+        (config, data)
+    }
+
+    #[test]
+    fn first_restarts_add_starts_only_without_a_previous_policy() {
+        let (mut config, data) = small_valve_problem();
+        let mut quiet = |_: Progress| {};
+        let plain = improve(&config, &data, None, 1, 2, &mut quiet).unwrap();
+        config.first_restarts = 2;
+        let more = improve(&config, &data, None, 1, 2, &mut quiet).unwrap();
+        // The first start is the same random controller; the best of three
+        // runs cannot be worse than it, and the extra runs cost evaluations.
+        assert!(
+            more.predicted_j <= plain.predicted_j,
+            "{} > {}",
+            more.predicted_j,
+            plain.predicted_j
+        );
+        assert!(
+            more.evals > plain.evals,
+            "{} <= {}",
+            more.evals,
+            plain.evals
+        );
+        // With a previous policy (a warm start) first_restarts does nothing.
+        let warm0 = {
+            config.first_restarts = 0;
+            improve(&config, &data, Some(&plain.controller), 1, 3, &mut quiet).unwrap()
+        };
+        config.first_restarts = 2;
+        let warm2 = improve(&config, &data, Some(&plain.controller), 1, 3, &mut quiet).unwrap();
+        assert_eq!(warm0.predicted_j.to_bits(), warm2.predicted_j.to_bits());
+        assert_eq!(warm0.evals, warm2.evals);
+        assert_eq!(warm0.controller.to_params(), warm2.controller.to_params());
     }
 
     #[test]
