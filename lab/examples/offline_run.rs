@@ -20,8 +20,7 @@ use bus::{ActionBounds, ControllerParams, EpisodeMode, Plant, PolicyMsg, Rollout
 use lab::resolve::{find_experiment, resolve, Overrides, PlantConfig};
 use learner::offline::controller_from_policy;
 use learner::{
-    derive_seed, improve, Dataset, Experiment, LearnConfig, LearnedController, MeanChoice,
-    Progress, SeedUse,
+    derive_seed, improve, Dataset, Experiment, LearnConfig, LearnedController, MeanChoice, SeedUse,
 };
 use policy_runner::policy::EpisodePolicy;
 use std::path::PathBuf;
@@ -127,18 +126,13 @@ fn run_phase(
         index += 1;
     }
     for iteration in 0..exp.protocol.learn_episodes {
-        let mut evals = 0;
         let imp = improve(
             &config,
             data,
             previous.as_ref(),
             derive_seed(exp.seed, SeedUse::Train, u64::from(iteration)),
             derive_seed(exp.seed, SeedUse::Policy, u64::from(iteration)),
-            &mut |p| {
-                if let Progress::Optimising { evals: e, .. } = p {
-                    evals = e;
-                }
-            },
+            &mut |_| {},
         )?;
         println!(
             "{} iteration {iteration}: nlml {:.2}, J {:.3} -> {:.3} ({}, {} line searches, {} evals), train {:.1} s, optimise {:.1} s",
@@ -148,7 +142,7 @@ fn run_phase(
             imp.predicted_j,
             imp.status,
             imp.iterations,
-            evals,
+            imp.evals,
             imp.train_secs,
             imp.optimise_secs,
         );
