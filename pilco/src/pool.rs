@@ -130,13 +130,7 @@ pub(crate) fn put(m: Mat<f64>) {
     }
     let _ = POOL.try_with(|p| {
         if let Ok(mut p) = p.try_borrow_mut() {
-            if let Some(slot) = p.mats.iter_mut().find(|(k, _)| *k == key) {
-                if slot.1.len() < MAX_PER_SHAPE {
-                    slot.1.push(m);
-                }
-            } else if p.mats.len() < MAX_SHAPES {
-                p.mats.push((key, vec![m]));
-            }
+            keep(&mut p.mats, key, m);
         }
     });
 }
@@ -149,13 +143,19 @@ pub(crate) fn put_vec(v: Vec<f64>) {
     }
     let _ = POOL.try_with(|p| {
         if let Ok(mut p) = p.try_borrow_mut() {
-            if let Some(slot) = p.vecs.iter_mut().find(|(k, _)| *k == len) {
-                if slot.1.len() < MAX_PER_SHAPE {
-                    slot.1.push(v);
-                }
-            } else if p.vecs.len() < MAX_SHAPES {
-                p.vecs.push((len, vec![v]));
-            }
+            keep(&mut p.vecs, len, v);
         }
     });
+}
+
+/// Files `item` under `key` in `slots`, within the pool's bounds
+/// (at most [`MAX_SHAPES`] keys, [`MAX_PER_SHAPE`] items per key).
+fn keep<K: PartialEq, T>(slots: &mut Vec<(K, Vec<T>)>, key: K, item: T) {
+    if let Some(slot) = slots.iter_mut().find(|(k, _)| *k == key) {
+        if slot.1.len() < MAX_PER_SHAPE {
+            slot.1.push(item);
+        }
+    } else if slots.len() < MAX_SHAPES {
+        slots.push((key, vec![item]));
+    }
 }
