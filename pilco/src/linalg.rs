@@ -512,7 +512,29 @@ fn axpy_product(
         if !accumulate {
             dcol.fill(0.0);
         }
-        for p in 0..lhs.ncols() {
+        // Four columns of `lhs` per pass over `dcol` (a quarter of its
+        // loads and stores), each entry still summed in the order of `p`.
+        let k = lhs.ncols();
+        let mut p = 0;
+        while p + 4 <= k {
+            let cols = [0, 1, 2, 3].map(|t| lhs.col(p + t).try_as_col_major());
+            let [Some(l0), Some(l1), Some(l2), Some(l3)] = cols else {
+                p += 4;
+                continue;
+            };
+            let b = [0, 1, 2, 3].map(|t| alpha * rhs[(p + t, j)]);
+            let (l0, l1, l2, l3) = (l0.as_slice(), l1.as_slice(), l2.as_slice(), l3.as_slice());
+            for ((((x, a0), a1), a2), a3) in dcol.iter_mut().zip(l0).zip(l1).zip(l2).zip(l3) {
+                let mut v = *x;
+                v += a0 * b[0];
+                v += a1 * b[1];
+                v += a2 * b[2];
+                v += a3 * b[3];
+                *x = v;
+            }
+            p += 4;
+        }
+        for p in p..k {
             let b = alpha * rhs[(p, j)];
             let Some(lcol) = lhs.col(p).try_as_col_major() else {
                 continue;
