@@ -15,7 +15,9 @@
 //! ~1e-9. A Jacobian passes when `max |analytic - FD| ≤ 1e-6 · max |FD|`,
 //! or `≤ 1e-8` absolutely when the Jacobian is itself tiny (the absolute
 //! floor sits an order above the FD error and far below typical entries,
-//! 1e-3 .. 1). Covariance columns are compared along symmetric
+//! 1e-3 .. 1); the `dJ/dθ` check takes a second look at `h / 4` when a
+//! random problem is curved on the scale of `h` (see
+//! `check_value_gradient`). Covariance columns are compared along symmetric
 //! perturbations `s + h (E_kl + E_lk) / 2`, what the symmetrised analytic
 //! columns represent, with `h = min(1e-3, 0.02 min_k s_kk)`: the moments
 //! vary with `s` on the scale of `s` (initial variances are 0.01 .. 0.1), so
@@ -281,17 +283,34 @@ fn check_value_gradient(seed: u64) -> Result<f64, TestCaseError> {
     let pred = prop.value(&p.initial, &p.horizon, &*p.cost, true).unwrap();
     let g = pred.gradient.unwrap();
     let np = theta.len();
-    let mut fd = Mat::<f64>::zeros(1, np);
-    for q in 0..np {
-        let col = stencil(&mut |h| {
-            let mut t = theta.clone();
-            t[q] += h;
-            vec![value(&mut p, &t)]
-        });
-        fd[(0, q)] = col[0];
-    }
+    let analytic = Mat::from_fn(1, np, |_, q| g[q]);
     let what = p.what.clone();
-    compare(&what, "dJ/dθ", &Mat::from_fn(1, np, |_, q| g[q]), &fd)
+    let mut fd_at = |step: f64| {
+        let mut fd = Mat::<f64>::zeros(1, np);
+        for q in 0..np {
+            let col = stencil_h(step, &mut |h| {
+                let mut t = theta.clone();
+                t[q] += h;
+                vec![value(&mut p, &t)]
+            });
+            fd[(0, q)] = col[0];
+        }
+        fd
+    };
+    // A problem curved on a scale near h (seen: seed 12537165853514685174,
+    // FD error 9.6e-8 of 1.1e-2 at h = 1e-3, then 7.7e-10 at 3e-4 and
+    // 7.8e-12 at 1e-4: the h⁴ truncation) gets a second look at h / 4,
+    // where the truncation is 256 times smaller and the round-off (~4e-9)
+    // still far below the tolerance. A gradient wrong by 1e-5 relative
+    // fails at both steps.
+    compare(&what, "dJ/dθ", &analytic, &fd_at(H))
+        .or_else(|_| compare(&what, "dJ/dθ (h / 4)", &analytic, &fd_at(H / 4.0)))
+}
+
+/// The case that needed the second step ([`check_value_gradient`]).
+#[test]
+fn value_gradient_of_a_problem_curved_on_the_step_scale() {
+    check_value_gradient(12_537_165_853_514_685_174).unwrap();
 }
 
 fn check_step_jacobians(seed: u64) -> Result<f64, TestCaseError> {

@@ -505,12 +505,24 @@ impl MomentCache {
                 }
             }
             // ½ Σ_i w_i (ū·η_i) η_i η_iᵀ = ½ Hᵀ diag(w ∘ H ū) H.
-            for i in 0..n {
-                hu[i] = c.w[i] * (0..d).map(|r| c.h[(i, r)] * ub[r]).sum::<f64>();
+            // hu_i = w_i Σ_r h_ir ū_r (summed over r in order, column by column).
+            hu.fill(0.0);
+            for (r, ubr) in ub.iter().enumerate() {
+                for (acc, hv) in hu.iter_mut().zip(c.h.col_as_slice(r)) {
+                    *acc += hv * ubr;
+                }
+            }
+            for (acc, wv) in hu.iter_mut().zip(&c.w) {
+                *acc *= wv;
             }
             for k in 0..d {
-                for i in 0..n {
-                    wh[(i, k)] = hu[i] * c.h[(i, k)];
+                for ((o, hv), huv) in wh
+                    .col_as_slice_mut(k)
+                    .iter_mut()
+                    .zip(c.h.col_as_slice(k))
+                    .zip(&hu)
+                {
+                    *o = huv * hv;
                 }
             }
             mm_acc(&mut sig_bar, c.h.transpose(), wh.as_ref(), 0.5);
@@ -884,6 +896,8 @@ struct PairScratch {
     vp: Mat<f64>,
     fi: Vec<f64>,
     gj: Vec<f64>,
+    /// `ζ_iᵀ (Λ_a + Λ_b)⁻¹ ζ_i` (n).
+    sq: Vec<f64>,
     qb_buf: Vec<f64>,
     qta_buf: Vec<f64>,
     r_buf: Vec<f64>,
@@ -917,6 +931,7 @@ impl PairScratch {
             vp: Mat::zeros(n, d),
             fi: vec![0.0; n],
             gj: vec![0.0; n],
+            sq: vec![0.0; n],
             qb_buf: vec![0.0; np],
             qta_buf: vec![0.0; np],
             r_buf: vec![0.0; nr],
@@ -1062,6 +1077,7 @@ fn pair_pass(
         vp,
         fi,
         gj,
+        sq,
         qb_buf,
         qta_buf,
         r_buf,
@@ -1096,26 +1112,46 @@ fn pair_pass(
     })?;
     let log_lab: f64 = lab.iter().map(|l| l.ln()).sum();
     let log_c = oa.signal_var.ln() + ob.signal_var.ln() + 0.5 * log_lab - 0.5 * log_det_bm;
+    // Column slices instead of indexing (no per-entry bounds checks); every
+    // sum below still runs over c = 0..d in order for each row.
+    let zcols = zeta
+        .try_as_col_major()
+        .ok_or_else(|| GpError::Dimension("centred inputs must be column-major".into()))?;
     for c in 0..d {
-        for i in 0..n {
-            u[(i, c)] = ca[c] * zeta[(i, c)];
-            vm[(i, c)] = cb[c] * zeta[(i, c)];
+        let z = zcols.col(c).as_slice();
+        for (ui, zi) in u.col_as_slice_mut(c).iter_mut().zip(z) {
+            *ui = ca[c] * zi;
+        }
+        for (vi, zi) in vm.col_as_slice_mut(c).iter_mut().zip(z) {
+            *vi = cb[c] * zi;
         }
     }
     mm(up, u.as_ref(), pab.as_ref());
     mm(vp, vm.as_ref(), pab.as_ref());
-    for i in 0..n {
-        let mut sq = 0.0;
-        let mut fu = 0.0;
-        let mut gv = 0.0;
-        for c in 0..d {
-            let z = zeta[(i, c)];
-            sq += z * z * inv_sum[c];
-            fu += up[(i, c)] * u[(i, c)];
-            gv += vp[(i, c)] * vm[(i, c)];
+    // sq_i, fu_i, gv_i accumulated column by column (in fi, gj and sq).
+    fi.fill(0.0);
+    gj.fill(0.0);
+    sq.fill(0.0);
+    for c in 0..d {
+        let z = zcols.col(c).as_slice();
+        let isc = inv_sum[c];
+        for (s, zi) in sq.iter_mut().zip(z) {
+            *s += zi * zi * isc;
         }
-        fi[i] = log_c - 0.5 * sq - 0.5 * fu;
-        gj[i] = -0.5 * sq - 0.5 * gv;
+        for ((f, a), b) in fi.iter_mut().zip(up.col_as_slice(c)).zip(u.col_as_slice(c)) {
+            *f += a * b;
+        }
+        for ((g, a), b) in gj
+            .iter_mut()
+            .zip(vp.col_as_slice(c))
+            .zip(vm.col_as_slice(c))
+        {
+            *g += a * b;
+        }
+    }
+    for ((f, g), s) in fi.iter_mut().zip(gj.iter_mut()).zip(sq.iter()) {
+        *f = log_c - 0.5 * s - 0.5 * *f;
+        *g = -0.5 * s - 0.5 * *g;
     }
     // cross_ij = ζ_iᵀ (diag(inv_sum) - diag(ca) P diag(cb)) ζ_j
     for c in 0..d {
@@ -1220,17 +1256,30 @@ fn pair_pass(
         let cs = &cs_buf[..];
         m1 = pool::vec_zeros(d);
         for c in 0..d {
+            let (uc, vcol) = (u.col_as_slice(c), vm.col_as_slice(c));
             let mut s = 0.0;
-            for i in 0..n {
-                s += u[(i, c)] * r[i] + vm[(i, c)] * cs[i];
+            for (((ui, ri), vi), ci) in uc.iter().zip(r).zip(vcol).zip(cs) {
+                s += ui * ri + vi * ci;
             }
             m1[c] = s;
         }
         // Z2 = Uᵀ diag(r) U + Vᵀ diag(c) V + Uᵀ Ω V + (Uᵀ Ω V)ᵀ
         for c in 0..d {
-            for i in 0..n {
-                ur[(i, c)] = r[i] * u[(i, c)];
-                vc[(i, c)] = cs[i] * vm[(i, c)];
+            for ((o, ri), ui) in ur
+                .col_as_slice_mut(c)
+                .iter_mut()
+                .zip(r)
+                .zip(u.col_as_slice(c))
+            {
+                *o = ri * ui;
+            }
+            for ((o, ci), vi) in vc
+                .col_as_slice_mut(c)
+                .iter_mut()
+                .zip(cs)
+                .zip(vm.col_as_slice(c))
+            {
+                *o = ci * vi;
             }
         }
         mm(ov, omega.as_ref(), vm.as_ref());
@@ -1466,11 +1515,16 @@ fn moment_match_body(
         mm(h, zeta.as_ref(), p.as_ref());
         let mut m = 0.0;
         let mut vt = pool::vec_zeros(d);
-        for i in 0..n {
-            let mut quad = 0.0;
-            for c in 0..d {
-                quad += zeta[(i, c)] * h[(i, c)];
+        // quad_i = ζ_iᵀ P ζ_i, summed over c in order, column by column (in w).
+        w.fill(0.0);
+        for c in 0..d {
+            let zc = zeta.col_as_slice(c);
+            for ((q, z), hv) in w.iter_mut().zip(zc).zip(h.col_as_slice(c)) {
+                *q += z * hv;
             }
+        }
+        for i in 0..n {
+            let quad = w[i];
             let qi = exp_fast(log_c - 0.5 * quad);
             if want_params {
                 qv[i] = qi;
@@ -1485,8 +1539,13 @@ fn moment_match_body(
         }
         let (z, t3) = if need {
             for c in 0..d {
-                for i in 0..n {
-                    wh[(i, c)] = w[i] * h[(i, c)];
+                for ((o, wv), hv) in wh
+                    .col_as_slice_mut(c)
+                    .iter_mut()
+                    .zip(&w)
+                    .zip(h.col_as_slice(c))
+                {
+                    *o = wv * hv;
                 }
             }
             let mut z = pool::zeros(d, d);
