@@ -517,19 +517,28 @@ fn axpy_product(
         let k = lhs.ncols();
         let mut p = 0;
         while p + 4 <= k {
-            let cols = [0, 1, 2, 3].map(|t| lhs.col(p + t).try_as_col_major());
-            let [Some(l0), Some(l1), Some(l2), Some(l3)] = cols else {
+            let (Some(l0), Some(l1), Some(l2), Some(l3)) = (
+                lhs.col(p).try_as_col_major(),
+                lhs.col(p + 1).try_as_col_major(),
+                lhs.col(p + 2).try_as_col_major(),
+                lhs.col(p + 3).try_as_col_major(),
+            ) else {
                 p += 4;
                 continue;
             };
-            let b = [0, 1, 2, 3].map(|t| alpha * rhs[(p + t, j)]);
+            let (b0, b1, b2, b3) = (
+                alpha * rhs[(p, j)],
+                alpha * rhs[(p + 1, j)],
+                alpha * rhs[(p + 2, j)],
+                alpha * rhs[(p + 3, j)],
+            );
             let (l0, l1, l2, l3) = (l0.as_slice(), l1.as_slice(), l2.as_slice(), l3.as_slice());
             for ((((x, a0), a1), a2), a3) in dcol.iter_mut().zip(l0).zip(l1).zip(l2).zip(l3) {
                 let mut v = *x;
-                v += a0 * b[0];
-                v += a1 * b[1];
-                v += a2 * b[2];
-                v += a3 * b[3];
+                v += a0 * b0;
+                v += a1 * b1;
+                v += a2 * b2;
+                v += a3 * b3;
                 *x = v;
             }
             p += 4;
