@@ -437,3 +437,35 @@ proptest! {
         check(&p)?;
     }
 }
+
+/// Spreading the output pairs over threads changes nothing, bit for bit:
+/// at the Robotino shape (n = 200, 45 pairs: enough work for up to 6
+/// threads) for 2 and 3 threads, adjoint and forward mode; at the valve
+/// shape the pairs stay on the calling thread whatever is asked.
+#[test]
+fn thread_counts_give_the_same_bits() {
+    for (d, f, n, nc, steps) in [(9, 9, 200, 10, 2), (2, 1, 75, 10, 15)] {
+        let p = shaped_problem(11, d, f, n, nc, true, false, MeanKind::Linear, steps);
+        let run = |threads: usize| {
+            let prop = Propagator::new(&p.structure, &p.gp, &*p.ctrl)
+                .unwrap()
+                .with_threads(threads);
+            let adj = prop
+                .value_adjoint(&p.initial, &p.horizon, &*p.cost)
+                .unwrap();
+            let fwd = prop.value(&p.initial, &p.horizon, &*p.cost, true).unwrap();
+            let bits = |v: f64| v.to_bits();
+            let mut out = vec![bits(adj.value), bits(fwd.value)];
+            out.extend(adj.gradient.unwrap().iter().map(|&v| bits(v)));
+            out.extend(fwd.gradient.unwrap().iter().map(|&v| bits(v)));
+            for s in &adj.covs {
+                out.extend((0..d * d).map(|k| bits(s[(k % d, k / d)])));
+            }
+            out
+        };
+        let one = run(1);
+        for threads in [2, 3] {
+            assert_eq!(run(threads), one, "{} with {threads} threads", p.what);
+        }
+    }
+}

@@ -342,12 +342,19 @@ pub fn moment_match_with_cache(
     moment_match_with_cache_threads(parts, mu, sigma, opts, 1)
 }
 
+/// The least `n x n` pair entries (`n² E (E + 1) / 2` per call) a thread
+/// of [`moment_match_with_cache_threads`] is given: ~0.5 ms of work at
+/// ~2 ns per entry, against 10-50 µs for spawning it. The valve model
+/// (n = 75, 3 pairs: 17k entries) runs on the calling thread whatever the
+/// thread count; the Robotino model (n = 200, 45 pairs: 1.8 M) uses up to 6.
+const MIN_PAIR_ENTRIES_PER_THREAD: usize = 1 << 18;
+
 /// [`moment_match_with_cache`] with the output pairs (the `E (E + 1) / 2`
 /// `n x n` passes that dominate at large `n`) spread over `threads` scoped
 /// threads (1: none). The result does not depend on `threads`: every pair
 /// is computed the same way and gathered in order. Spawning costs some
-/// 10-50 µs per call, so this pays only when a call takes milliseconds
-/// (Robotino scale), not at valve scale.
+/// 10-50 µs per call, so calls with little pair work stay on one thread
+/// ([`MIN_PAIR_ENTRIES_PER_THREAD`]).
 pub fn moment_match_with_cache_threads(
     parts: &GpParts<'_>,
     mu: &[f64],
@@ -1611,7 +1618,12 @@ fn moment_match_body(
         full,
     };
     let pairs: Vec<(usize, usize)> = (0..e).flat_map(|a| (0..=a).map(move |b| (a, b))).collect();
-    let threads = threads.clamp(1, pairs.len().max(1));
+    // A thread only for a share of at least MIN_PAIR_ENTRIES_PER_THREAD
+    // pair entries: below that, spawning costs more than it saves.
+    let work = n.saturating_mul(n).saturating_mul(pairs.len());
+    let threads = threads
+        .min(work / MIN_PAIR_ENTRIES_PER_THREAD)
+        .clamp(1, pairs.len().max(1));
     let results: Vec<PairOut> = if threads == 1 {
         run_pairs(&ctx, &pairs, pair_scr)?
     } else {
