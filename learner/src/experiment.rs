@@ -318,6 +318,12 @@ pub struct PolicySpec {
     /// previous policy to warm-start from, whose optimum decides where the
     /// first learned episode (and so the next data) goes. Default 0.
     pub first_restarts: usize,
+    /// Threads over which the dynamics model's output pairs are spread in
+    /// every `J` / `∇J` evaluation (1 to 64). The results are the same bits
+    /// for any count; it pays for large models (the Robotino's 45 pairs at
+    /// n = 200: 1.5x on 2 cores), and small calls (the valve) stay on one
+    /// thread whatever is set. Default 1.
+    pub threads: usize,
 }
 
 impl Default for PolicySpec {
@@ -331,6 +337,7 @@ impl Default for PolicySpec {
             max_evals: 1500,
             restarts: 0,
             first_restarts: 0,
+            threads: 1,
         }
     }
 }
@@ -511,6 +518,12 @@ impl Experiment {
         }
         if pol.max_evals == 0 {
             return Err(invalid("policy.max_evals", "must be at least 1"));
+        }
+        if !(1..=64).contains(&pol.threads) {
+            return Err(invalid(
+                "policy.threads",
+                format!("is {}, must be 1 to 64", pol.threads),
+            ));
         }
         let _ = f;
         Ok(())
@@ -704,6 +717,16 @@ weights = [0.01, 0.0]
         assert_eq!(ok.model.noise_std_min, Some(vec![0.003, 0.0]));
         let again = Experiment::from_toml_str(&ok.to_toml_string().unwrap(), "again").unwrap();
         assert_eq!(again.model.noise_std_min, Some(vec![0.003, 0.0]));
+        for bad in ["0", "65"] {
+            let e = with("[cost]", &format!("[policy]\nthreads = {bad}\n[cost]"));
+            let err = e.unwrap_err();
+            assert!(err.to_string().contains(&format!("is {bad}")), "{err}");
+            assert_eq!(field_of(err), "policy.threads", "{bad}");
+        }
+        let ok = with("[cost]", "[policy]\nthreads = 2\n[cost]").unwrap();
+        assert_eq!(ok.policy.threads, 2);
+        let again = Experiment::from_toml_str(&ok.to_toml_string().unwrap(), "again").unwrap();
+        assert_eq!(again.policy.threads, 2);
     }
 
     #[test]

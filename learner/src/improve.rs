@@ -87,6 +87,9 @@ pub struct LearnConfig {
     pub restarts: usize,
     /// More extra random restarts when there is no previous policy.
     pub first_restarts: usize,
+    /// Threads for the dynamics model's output pairs (same results for any
+    /// count).
+    pub threads: usize,
     /// Horizon `H`.
     pub horizon: usize,
     /// Start state distribution.
@@ -128,6 +131,7 @@ impl LearnConfig {
             optim,
             restarts: exp.policy.restarts,
             first_restarts: exp.policy.first_restarts,
+            threads: exp.policy.threads,
             horizon: exp.protocol.horizon as usize,
             initial: GaussianInput::new(exp.task.start_mean.clone(), cov),
             cost: LearnCost::new(&exp.cost)?,
@@ -600,7 +604,7 @@ mod search {
                 controller,
                 config.horizon,
             )
-            .map(Search)
+            .map(|s| Search(s.with_threads(config.threads)))
             .map_err(fail)
         }
         pub(super) fn num_params(&self) -> usize {
