@@ -18,8 +18,9 @@
 //!   `first_restarts` more where there is no previous policy); the lowest
 //!   `J` wins.
 //!
-//! Everything is seeded by the caller, and the maths is single-threaded, so
-//! the same data and seeds give bit-identical policies.
+//! Everything is seeded by the caller, and the maths gives the same bits
+//! for any `threads` count, so the same data and seeds give bit-identical
+//! policies.
 
 use crate::dataset::Dataset;
 use crate::experiment::{ControllerChoice, CostSpec, Experiment};

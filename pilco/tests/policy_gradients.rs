@@ -282,29 +282,41 @@ fn check_value_gradient(seed: u64) -> Result<f64, TestCaseError> {
     let prop = Propagator::new(&p.structure, &p.gp, &*p.ctrl).unwrap();
     let pred = prop.value(&p.initial, &p.horizon, &*p.cost, true).unwrap();
     let g = pred.gradient.unwrap();
-    let np = theta.len();
-    let analytic = Mat::from_fn(1, np, |_, q| g[q]);
+    let analytic = Mat::from_fn(1, theta.len(), |_, q| g[q]);
     let what = p.what.clone();
-    let mut fd_at = |step: f64| {
-        let mut fd = Mat::<f64>::zeros(1, np);
-        for q in 0..np {
-            let col = stencil_h(step, &mut |h| {
-                let mut t = theta.clone();
-                t[q] += h;
-                vec![value(&mut p, &t)]
-            });
-            fd[(0, q)] = col[0];
-        }
-        fd
-    };
-    // A problem curved on a scale near h (seen: seed 12537165853514685174,
-    // FD error 9.6e-8 of 1.1e-2 at h = 1e-3, then 7.7e-10 at 3e-4 and
-    // 7.8e-12 at 1e-4: the h⁴ truncation) gets a second look at h / 4,
-    // where the truncation is 256 times smaller and the round-off (~4e-9)
-    // still far below the tolerance. A gradient wrong by 1e-5 relative
-    // fails at both steps.
-    compare(&what, "dJ/dθ", &analytic, &fd_at(H))
-        .or_else(|_| compare(&what, "dJ/dθ (h / 4)", &analytic, &fd_at(H / 4.0)))
+    compare_value_gradient(&what, &analytic, &mut p, &theta)
+}
+
+/// `dJ/dθ` by the 5-point stencil at `step`, one parameter at a time.
+fn fd_value_gradient(p: &mut Problem, theta: &[f64], step: f64) -> Mat<f64> {
+    let mut fd = Mat::<f64>::zeros(1, theta.len());
+    for q in 0..theta.len() {
+        fd[(0, q)] = stencil_h(step, &mut |h| {
+            let mut t = theta.to_vec();
+            t[q] += h;
+            vec![value(p, &t)]
+        })[0];
+    }
+    fd
+}
+
+/// [`compare`] against the differences at `H`, and at `H / 4` if that
+/// fails. A problem curved on a scale near h (seen: seed
+/// 12537165853514685174, FD error 9.6e-8 of 1.1e-2 at h = 1e-3, then
+/// 7.7e-10 at 3e-4 and 7.8e-12 at 1e-4: the h⁴ truncation) passes at h / 4,
+/// where the truncation is 256 times smaller and the round-off (~4e-9)
+/// still far below the tolerance; a gradient wrong by 1e-5 relative fails
+/// at both steps ([`a_wrong_gradient_is_detected`]).
+fn compare_value_gradient(
+    what: &str,
+    analytic: &Mat<f64>,
+    p: &mut Problem,
+    theta: &[f64],
+) -> Result<f64, TestCaseError> {
+    compare(what, "dJ/dθ", analytic, &fd_value_gradient(p, theta, H)).or_else(|_| {
+        let fd = fd_value_gradient(p, theta, H / 4.0);
+        compare(what, "dJ/dθ (h / 4)", analytic, &fd)
+    })
 }
 
 /// The case that needed the second step ([`check_value_gradient`]).
@@ -498,21 +510,16 @@ fn a_wrong_gradient_is_detected() {
         .gradient
         .unwrap();
     let np = theta.len();
-    let mut fd = Mat::<f64>::zeros(1, np);
-    for q in 0..np {
-        fd[(0, q)] = stencil(&mut |h| {
-            let mut t = theta.clone();
-            t[q] += h;
-            vec![value(&mut p, &t)]
-        })[0];
-    }
     let q = (0..np)
         .max_by(|&a, &b| g[a].abs().total_cmp(&g[b].abs()))
         .unwrap();
     let mut wrong = Mat::from_fn(1, np, |_, k| g[k]);
     wrong[(0, q)] *= 1.0 + 1e-5;
+    let fd = fd_value_gradient(&mut p, &theta, H);
     assert!(compare("perturbed", "dJ/dθ", &wrong, &fd).is_err());
     assert!(compare("exact", "dJ/dθ", &Mat::from_fn(1, np, |_, k| g[k]), &fd).is_ok());
+    // Nor does the second step of the property check let it through.
+    assert!(compare_value_gradient("perturbed", &wrong, &mut p, &theta).is_err());
 }
 
 /// The same checks over a fixed set of seeds, reporting the worst measured
