@@ -653,9 +653,9 @@ mod small_product_tests {
 
 /// Below this, `exp` is under the smallest normal double; [`exp_slice`]
 /// returns 0 there (the subnormal range holds no value that changes a GP sum).
-const EXP_MIN_ARG: f64 = -708.39;
+pub(crate) const EXP_MIN_ARG: f64 = -708.39;
 /// Above this, `exp` overflows.
-const EXP_MAX_ARG: f64 = 709.78;
+pub(crate) const EXP_MAX_ARG: f64 = 709.78;
 
 /// `exp(x)` to within two ulp of the correctly rounded result, written so
 /// that loops over it vectorise (no libm call, no branch on the hot path).

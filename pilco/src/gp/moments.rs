@@ -36,11 +36,13 @@ use std::cell::RefCell;
 use faer::{Mat, MatRef};
 
 use crate::pool;
+use crate::simd::omega::{omega_columns, OmegaColumns};
 use crate::simd::{dispatch, Kernel};
 
 use super::{GpError, GpModel};
 use crate::linalg::{
     exp_fast, exp_fma, matmul_small, spd_inverse_logdet_into, symmetrise_cov_columns, vec_index,
+    SMALL_PRODUCT,
 };
 
 /// A Gaussian input `N(mean, cov)`.
@@ -237,8 +239,6 @@ fn check_input(d: usize, mu: &[f64], sigma: MatRef<'_, f64>) -> Result<(), GpErr
     Ok(())
 }
 
-/// Sum with eight independent accumulators, so the loop vectorises and is
-/// not bound by the latency of one long chain of additions.
 #[cfg(test)]
 mod input_tests {
     use super::check_input;
@@ -257,6 +257,8 @@ mod input_tests {
     }
 }
 
+/// Sum with eight independent accumulators, so the loop vectorises and is
+/// not bound by the latency of one long chain of additions.
 #[inline(always)]
 fn sum_lanes(xs: &[f64]) -> f64 {
     let mut acc = [0.0_f64; 8];
@@ -354,7 +356,7 @@ const MIN_PAIR_ENTRIES_PER_THREAD: usize = 1 << 18;
 /// threads (1: none). The result does not depend on `threads`: every pair
 /// is computed the same way and gathered in order. Spawning costs some
 /// 10-50 µs per call, so calls with little pair work stay on one thread
-/// ([`MIN_PAIR_ENTRIES_PER_THREAD`]).
+/// (`MIN_PAIR_ENTRIES_PER_THREAD`).
 pub fn moment_match_with_cache_threads(
     parts: &GpParts<'_>,
     mu: &[f64],
@@ -923,6 +925,8 @@ struct PairScratch {
     kmat: Mat<f64>,
     z2: Mat<f64>,
     pz: Mat<f64>,
+    /// Scratch of `crate::simd::omega` (16 n, `D <= FUSED_D`).
+    lanes: Vec<f64>,
 }
 
 impl PairScratch {
@@ -954,6 +958,7 @@ impl PairScratch {
             kmat: Mat::zeros(d, d),
             z2: Mat::zeros(d, d),
             pz: Mat::zeros(d, d),
+            lanes: vec![0.0; if d <= FUSED_D { 16 * n } else { 0 }],
         }
     }
 }
@@ -1100,6 +1105,7 @@ fn pair_pass(
         kmat,
         z2,
         pz,
+        lanes: omega_lanes,
     } = scr;
     for c in 0..d {
         let ila = 1.0 / oa.lengthscales_sq[c];
@@ -1176,14 +1182,39 @@ fn pair_pass(
     }
     let diag = a == bidx && full;
     let ik = if diag { oa.inv_k } else { None };
+    // One pass per column, Ω never stored (crate::simd::omega), where it
+    // gives the general loop's bits: no parameter cache (which needs Ω),
+    // the cross term summed in the loop, and Ω V small enough for
+    // matmul_small's axpy form (the order the kernel sums in).
     let mut t = 0.0;
+    let mut one_pass = false;
+    if fused && !want_params && n * n * d <= SMALL_PRODUCT {
+        if let Some(total) = omega_columns(OmegaColumns {
+            fi,
+            gj,
+            zk,
+            zeta,
+            vm,
+            beta_a: oa.beta,
+            beta_b: ob.beta,
+            ik,
+            need,
+            r: r_buf,
+            cs: cs_buf,
+            ov,
+            lanes: omega_lanes,
+        }) {
+            t = total;
+            one_pass = true;
+        }
+    }
     if want_params {
         qb_buf.fill(0.0);
     }
-    if need {
+    if need && !one_pass {
         r_buf.fill(0.0);
     }
-    for j in 0..n {
+    for j in (0..n).filter(|_| !one_pass) {
         let col = q.col_as_slice_mut(j);
         let gjj = gj[j];
         if fused {
@@ -1289,7 +1320,9 @@ fn pair_pass(
                 *o = ci * vi;
             }
         }
-        mm(ov, omega.as_ref(), vm.as_ref());
+        if !one_pass {
+            mm(ov, omega.as_ref(), vm.as_ref());
+        }
         mm(z2, u.transpose(), ur.as_ref());
         mm_acc(z2, vm.transpose(), vc.as_ref(), 1.0);
         mm_acc(z2, u.transpose(), ov.as_ref(), 1.0);
@@ -1811,4 +1844,111 @@ fn moment_match_body(
         },
         cache,
     ))
+}
+
+/// The one-pass pair kernel (`crate::simd::omega`, AVX-512) against the
+/// general loop it replaces: every output, derivative and adjoint the same
+/// bits.
+#[cfg(test)]
+mod kernel_tests {
+    use super::*;
+    use crate::gp::{MeanKind, OutputHyper};
+    use crate::simd::omega::tests::GENERAL_LOOP_ONLY;
+
+    fn model(n: usize, d: usize, e: usize) -> (GpModel, Vec<f64>, Mat<f64>) {
+        let x = Mat::from_fn(n, d, |i, c| ((i * 7 + c * 13) % 17) as f64 / 8.0 - 1.0);
+        let y = Mat::from_fn(n, e, |i, o| {
+            (x[(i, o % d)] + 0.3 * x[(i, (o + 1) % d)]).sin()
+        });
+        let hypers = (0..e)
+            .map(|o| OutputHyper {
+                log_lengthscales: (0..d).map(|c| 0.2 + 0.07 * ((c + o) % 4) as f64).collect(),
+                log_signal_std: -0.1 * o as f64,
+                log_noise_std: -3.0,
+                mean_weights: (0..d).map(|c| if c == o { 0.8 } else { 0.05 }).collect(),
+                mean_bias: 0.1,
+            })
+            .collect();
+        let gp = GpModel::new(x, y, MeanKind::Linear, hypers).expect("model");
+        let mu = (0..d).map(|c| 0.05 * c as f64 - 0.1).collect();
+        let b = Mat::from_fn(d, d, |i, j| {
+            0.1 * (((i * 5 + j * 3) % 7) as f64 / 7.0 - 0.4)
+        });
+        let mut sigma = &b * b.transpose();
+        for i in 0..d {
+            sigma[(i, i)] += 0.02;
+        }
+        (gp, mu, sigma)
+    }
+
+    fn bits(m: MatRef<'_, f64>) -> Vec<u64> {
+        (0..m.ncols())
+            .flat_map(|j| (0..m.nrows()).map(move |i| m[(i, j)].to_bits()))
+            .collect()
+    }
+
+    /// Moments, derivatives, and the adjoint of fixed output adjoints.
+    fn run(gp: &GpModel, mu: &[f64], sigma: &Mat<f64>, general: bool) -> Vec<Vec<u64>> {
+        GENERAL_LOOP_ONLY.with(|c| c.set(general));
+        let parts = gp.parts();
+        let (e, d) = (parts.outputs.len(), mu.len());
+        let input = GaussianInput::new(mu.to_vec(), sigma.clone());
+        let full = gp
+            .moments(&input, MomentOptions::FULL_WITH_DERIVATIVES)
+            .expect("moments");
+        let der = full.derivs.as_ref().expect("derivatives");
+        let (m, cache) = moment_match_with_cache(&parts, mu, sigma.as_ref(), MomentOptions::FULL)
+            .expect("cache");
+        let m_bar: Vec<f64> = (0..e).map(|a| 0.3 + a as f64).collect();
+        let s_bar = Mat::from_fn(e, e, |a, b| if a == b { 1.0 } else { 0.2 });
+        let v_bar = Mat::from_fn(d, e, |c, a| 0.01 * (c + 2 * a) as f64 - 0.02);
+        let (mu_bar, sig_bar) = cache
+            .vjp(&m_bar, s_bar.as_ref(), v_bar.as_ref())
+            .expect("vjp");
+        GENERAL_LOOP_ONLY.with(|c| c.set(false));
+        vec![
+            full.mean.iter().map(|v| v.to_bits()).collect(),
+            bits(full.cov.as_ref()),
+            bits(full.v.as_ref()),
+            bits(der.dm_dmu.as_ref()),
+            bits(der.dm_dsigma.as_ref()),
+            bits(der.ds_dmu.as_ref()),
+            bits(der.ds_dsigma.as_ref()),
+            bits(der.dv_dmu.as_ref()),
+            bits(der.dv_dsigma.as_ref()),
+            m.mean.iter().map(|v| v.to_bits()).collect(),
+            bits(m.cov.as_ref()),
+            mu_bar.iter().map(|v| v.to_bits()).collect(),
+            bits(sig_bar.as_ref()),
+        ]
+    }
+
+    #[test]
+    fn one_pass_kernel_and_general_loop_agree_to_the_bit() {
+        // The valve's model shape, a partial last chunk, fewer rows than a
+        // vector, and the kernel's largest D.
+        for (n, d, e) in [(75, 3, 2), (13, 2, 3), (5, 1, 1), (40, 8, 2)] {
+            let (gp, mu, sigma) = model(n, d, e);
+            let kernel = run(&gp, &mu, &sigma, false);
+            let general = run(&gp, &mu, &sigma, true);
+            let names = [
+                "M",
+                "S",
+                "V",
+                "dM/dmu",
+                "dM/dSigma",
+                "dS/dmu",
+                "dS/dSigma",
+                "dV/dmu",
+                "dV/dSigma",
+                "M (cache)",
+                "S (cache)",
+                "mu_bar",
+                "Sigma_bar",
+            ];
+            for ((k, g), name) in kernel.iter().zip(&general).zip(names) {
+                assert_eq!(k, g, "n {n}, D {d}, E {e}: {name}");
+            }
+        }
+    }
 }

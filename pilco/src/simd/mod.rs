@@ -11,6 +11,13 @@
 //! same at every width, only faster. `PILCO_SIMD=avx2` or `PILCO_SIMD=none`
 //! in the environment caps the width (to compare, or to profile under
 //! tools that lack AVX-512, such as valgrind).
+//!
+//! One loop is written in intrinsics instead: `simd::omega`, moment matching's
+//! pair pass at small input dimension, with AVX-512 masked loads for the
+//! rows the compiler would leave scalar. It performs the same operations in
+//! the same order as the plain loop it replaces, so it keeps the same bits.
+
+pub(crate) mod omega;
 
 use std::sync::OnceLock;
 
