@@ -53,7 +53,7 @@ pub(crate) struct OmegaColumns<'s> {
     pub cs: &'s mut [f64],
     /// `Ω V` (n x D, `need`).
     pub ov: &'s mut Mat<f64>,
-    /// Scratch of at least `16 n` entries (contents ignored).
+    /// Scratch of at least `17 n` entries (contents ignored).
     pub lanes: &'s mut [f64],
 }
 
@@ -66,7 +66,7 @@ pub(crate) fn omega_columns(p: OmegaColumns<'_>) -> Option<f64> {
     let d = p.zk.ncols();
     let shapes = (1..=MAX_D).contains(&d)
         && n > 0
-        && p.lanes.len() >= 2 * LANES * n
+        && p.lanes.len() >= (2 * LANES + 1) * n
         && p.gj.len() == n
         && p.zk.nrows() == n
         && p.zeta.nrows() == n
@@ -214,32 +214,172 @@ mod avx512 {
         _mm512_maskz_loadu_pd(mask, ptr.add(base))
     }
 
-    /// See [`super::omega_columns`]; the caller checked the shapes and the
-    /// CPU features. Eight rows at a time (the last chunk masked), all
-    /// columns for them: the rows' `f`, `Zk`, `β_a` and their sums `r` and
-    /// `Ω V` stay in registers, each column's sum goes through its
-    /// accumulator vector in `lanes`.
-    #[target_feature(enable = "avx2,fma,avx512f,avx512vl,avx512dq,avx512bw,avx512cd")]
-    pub(super) unsafe fn omega_blocks(p: OmegaColumns<'_>) -> f64 {
-        let n = p.fi.len();
-        let d = p.zk.ncols();
-        let full = n / LANES * LANES;
-        let rest = n - full;
-        let tail: __mmask8 = ((1_u32 << rest) - 1) as __mmask8;
-        let mut zkp = [std::ptr::null::<f64>(); MAX_D];
-        let mut zeta_p = [std::ptr::null::<f64>(); MAX_D];
-        let mut vm_p = [std::ptr::null::<f64>(); MAX_D];
-        for k in 0..d {
-            zkp[k] = p.zk.col_as_slice(k).as_ptr();
-            zeta_p[k] = p.zeta.col(k).as_ptr();
-            if p.need {
-                vm_p[k] = p.vm.col_as_slice(k).as_ptr();
+    /// Where one call's operands live (raw: the kernel reads them by
+    /// offsets the caller's shape checks bound).
+    struct Ptrs<const D: usize> {
+        n: usize,
+        fi: *const f64,
+        gj: *const f64,
+        ba: *const f64,
+        bb: *const f64,
+        zk: [*const f64; D],
+        zeta: [*const f64; D],
+        zeta_rs: isize,
+        vm: [*const f64; D],
+        /// `K⁻¹`, or one column of zeros with column stride 0 for the
+        /// pairs without it (`w - 0.0` is `w`, bit for bit).
+        ik: *const f64,
+        ik_cs: isize,
+        r: *mut f64,
+        ov: [*mut f64; D],
+        acc: *mut f64,
+        tails: *mut f64,
+    }
+
+    /// How a row block meets the column sums: the first whole block starts
+    /// them, the next whole blocks add to them, the partial last block is
+    /// kept apart (its rows are added in order at the end).
+    const FIRST: u8 = 0;
+    const NEXT: u8 = 1;
+    const PARTIAL: u8 = 2;
+
+    /// `ω` for column `j` of the block at `base` (row operands `f`, `β_a`,
+    /// `Zk` in registers), stored to that column's sum.
+    #[inline(always)]
+    unsafe fn omega_at<const D: usize, const ACC: u8>(
+        p: &Ptrs<D>,
+        f: &__m512d,
+        ba: &__m512d,
+        zk: &[__m512d; D],
+        mask: __mmask8,
+        base: usize,
+        j: usize,
+    ) -> __m512d {
+        let mut x = _mm512_add_pd(*f, _mm512_set1_pd(*p.gj.add(j)));
+        for k in 0..D {
+            let z = *p.zeta[k].offset(j as isize * p.zeta_rs);
+            x = _mm512_fmadd_pd(zk[k], _mm512_set1_pd(z), x);
+        }
+        let q = exp8(x);
+        let w = _mm512_mul_pd(*ba, _mm512_set1_pd(*p.bb.add(j)));
+        let w = _mm512_sub_pd(w, ld(mask, p.ik.offset(j as isize * p.ik_cs), base));
+        let x = _mm512_mul_pd(q, w);
+        let a = p.acc.add(LANES * j);
+        match ACC {
+            // sum_lanes' accumulators start at 0.0 (0.0 + x, not x: the same
+            // bits for x = -0.0 too).
+            FIRST => _mm512_storeu_pd(a, _mm512_add_pd(_mm512_setzero_pd(), x)),
+            NEXT => _mm512_storeu_pd(a, _mm512_add_pd(_mm512_loadu_pd(a), x)),
+            _ => _mm512_storeu_pd(p.tails.add(LANES * j), x),
+        }
+        x
+    }
+
+    /// `r += ω`, `Ω V += ω v_j` for the block's rows.
+    #[inline(always)]
+    unsafe fn add_row_sums<const D: usize>(
+        p: &Ptrs<D>,
+        r_acc: &mut __m512d,
+        ov_acc: &mut [__m512d; D],
+        j: usize,
+        x: __m512d,
+    ) {
+        *r_acc = _mm512_add_pd(*r_acc, x);
+        for c in 0..D {
+            let v = _mm512_set1_pd(*p.vm[c].add(j));
+            ov_acc[c] = _mm512_add_pd(ov_acc[c], _mm512_mul_pd(x, v));
+        }
+    }
+
+    /// The rows `base..base + 8` (within `mask`) against every column.
+    #[inline(always)]
+    unsafe fn row_block<const D: usize, const NEED: bool, const ACC: u8>(
+        p: &Ptrs<D>,
+        mask: __mmask8,
+        base: usize,
+    ) {
+        let f = ld(mask, p.fi, base);
+        let ba = ld(mask, p.ba, base);
+        let mut zk = [_mm512_setzero_pd(); D];
+        for k in 0..D {
+            zk[k] = ld(mask, p.zk[k], base);
+        }
+        let mut r_acc = _mm512_setzero_pd();
+        let mut ov_acc = [_mm512_setzero_pd(); D];
+        // Two columns per pass (independent exponentials in flight), their
+        // row sums added in column order.
+        let mut j = 0;
+        while j + 2 <= p.n {
+            let x0 = omega_at::<D, ACC>(p, &f, &ba, &zk, mask, base, j);
+            let x1 = omega_at::<D, ACC>(p, &f, &ba, &zk, mask, base, j + 1);
+            if NEED {
+                add_row_sums(p, &mut r_acc, &mut ov_acc, j, x0);
+                add_row_sums(p, &mut r_acc, &mut ov_acc, j + 1, x1);
+            }
+            j += 2;
+        }
+        if j < p.n {
+            let x0 = omega_at::<D, ACC>(p, &f, &ba, &zk, mask, base, j);
+            if NEED {
+                add_row_sums(p, &mut r_acc, &mut ov_acc, j, x0);
             }
         }
-        let zeta_rs = p.zeta.row_stride();
+        if NEED {
+            _mm512_mask_storeu_pd(p.r.add(base), mask, r_acc);
+            for c in 0..D {
+                _mm512_mask_storeu_pd(p.ov[c].add(base), mask, ov_acc[c]);
+            }
+        }
+    }
+
+    /// All row blocks, then the column sums and their total.
+    #[inline(always)]
+    unsafe fn blocks<const D: usize, const NEED: bool>(p: &Ptrs<D>, cs: &mut [f64]) -> f64 {
+        let n = p.n;
+        let full = n / LANES * LANES;
+        let rest = n - full;
+        let mut base = 0;
+        while base < full {
+            if base == 0 {
+                row_block::<D, NEED, FIRST>(p, 0xff, base);
+            } else {
+                row_block::<D, NEED, NEXT>(p, 0xff, base);
+            }
+            base += LANES;
+        }
+        if rest > 0 {
+            let tail = ((1_u32 << rest) - 1) as __mmask8;
+            row_block::<D, NEED, PARTIAL>(p, tail, full);
+        }
+        let mut t = 0.0;
+        for j in 0..n {
+            let mut a = [0.0; LANES];
+            if full > 0 {
+                _mm512_storeu_pd(a.as_mut_ptr(), _mm512_loadu_pd(p.acc.add(LANES * j)));
+            }
+            let mut cj = ((a[0] + a[4]) + (a[1] + a[5])) + ((a[2] + a[6]) + (a[3] + a[7]));
+            for l in 0..rest {
+                cj += *p.tails.add(LANES * j + l);
+            }
+            t += cj;
+            if NEED {
+                cs[j] = cj;
+            }
+        }
+        t
+    }
+
+    /// [`blocks`] for `D` inputs (loops over `D` unrolled, the rows'
+    /// operands in registers).
+    #[target_feature(enable = "avx2,fma,avx512f,avx512vl,avx512dq,avx512bw,avx512cd")]
+    unsafe fn omega_d<const D: usize>(p: OmegaColumns<'_>) -> f64 {
+        let n = p.fi.len();
         let OmegaColumns {
             fi,
             gj,
+            zk,
+            zeta,
+            vm,
             beta_a,
             beta_b,
             ik,
@@ -248,89 +388,67 @@ mod avx512 {
             cs,
             ov,
             lanes,
-            ..
         } = p;
         // Per column: the accumulator vector of its sum over the whole
-        // chunks of eight rows, then the values of its last (partial) chunk.
-        let (acc, tails) = lanes.split_at_mut(LANES * n);
-        let (acc, tails) = (acc.as_mut_ptr(), tails.as_mut_ptr());
-        let (ik_p, ik_cs) = ik.map_or((std::ptr::null(), 0), |m| (m.as_ptr(), m.col_stride()));
-        let mut ovp = [std::ptr::null_mut::<f64>(); MAX_D];
-        for (c, o) in ovp.iter_mut().enumerate().take(d) {
+        // chunks of eight rows, then the values of its last (partial) chunk;
+        // after them, n zeros standing in for K⁻¹'s column when there is none.
+        let (acc, rest) = lanes.split_at_mut(LANES * n);
+        let (tails, zeros) = rest.split_at_mut(LANES * n);
+        let (ik_p, ik_cs) = match ik {
+            Some(m) => (m.as_ptr(), m.col_stride()),
+            None => {
+                zeros[..n].fill(0.0);
+                (zeros.as_ptr(), 0)
+            }
+        };
+        let mut ptrs = Ptrs::<D> {
+            n,
+            fi: fi.as_ptr(),
+            gj: gj.as_ptr(),
+            ba: beta_a.as_ptr(),
+            bb: beta_b.as_ptr(),
+            zk: [std::ptr::null(); D],
+            zeta: [std::ptr::null(); D],
+            zeta_rs: zeta.row_stride(),
+            vm: [std::ptr::null(); D],
+            ik: ik_p,
+            ik_cs,
+            r: r.as_mut_ptr(),
+            ov: [std::ptr::null_mut(); D],
+            acc: acc.as_mut_ptr(),
+            tails: tails.as_mut_ptr(),
+        };
+        for k in 0..D {
+            ptrs.zk[k] = zk.col_as_slice(k).as_ptr();
+            ptrs.zeta[k] = zeta.col(k).as_ptr();
             if need {
-                *o = ov.col_as_slice_mut(c).as_mut_ptr();
+                ptrs.vm[k] = vm.col_as_slice(k).as_ptr();
+                ptrs.ov[k] = ov.col_as_slice_mut(k).as_mut_ptr();
             }
         }
-        let rp = r.as_mut_ptr();
-        let mut base = 0;
-        while base < n {
-            let mask: __mmask8 = if base < full { 0xff } else { tail };
-            let f = ld(mask, fi.as_ptr(), base);
-            let ba = ld(mask, beta_a.as_ptr(), base);
-            let mut zk = [_mm512_setzero_pd(); MAX_D];
-            for k in 0..d {
-                zk[k] = ld(mask, zkp[k], base);
-            }
-            let mut r_acc = _mm512_setzero_pd();
-            let mut ov_acc = [_mm512_setzero_pd(); MAX_D];
-            for j in 0..n {
-                let mut x = _mm512_add_pd(f, _mm512_set1_pd(*gj.get_unchecked(j)));
-                for k in 0..d {
-                    let z = *zeta_p[k].offset(j as isize * zeta_rs);
-                    x = _mm512_fmadd_pd(zk[k], _mm512_set1_pd(z), x);
-                }
-                let q = exp8(x);
-                let mut w = _mm512_mul_pd(ba, _mm512_set1_pd(*beta_b.get_unchecked(j)));
-                if !ik_p.is_null() {
-                    let col = ik_p.offset(j as isize * ik_cs);
-                    w = _mm512_sub_pd(w, ld(mask, col, base));
-                }
-                let x = _mm512_mul_pd(q, w);
-                if mask != 0xff {
-                    _mm512_storeu_pd(tails.add(LANES * j), x);
-                } else {
-                    // sum_lanes' accumulators start at 0.0 (0.0 + x, not x:
-                    // the same bits for x = -0.0 too).
-                    let a = acc.add(LANES * j);
-                    let prev = if base == 0 {
-                        _mm512_setzero_pd()
-                    } else {
-                        _mm512_loadu_pd(a)
-                    };
-                    _mm512_storeu_pd(a, _mm512_add_pd(prev, x));
-                }
-                if need {
-                    r_acc = _mm512_add_pd(r_acc, x);
-                    for c in 0..d {
-                        let v = *vm_p[c].add(j);
-                        ov_acc[c] = _mm512_add_pd(ov_acc[c], _mm512_mul_pd(x, _mm512_set1_pd(v)));
-                    }
-                }
-            }
-            if need {
-                _mm512_mask_storeu_pd(rp.add(base), mask, r_acc);
-                for c in 0..d {
-                    _mm512_mask_storeu_pd(ovp[c].add(base), mask, ov_acc[c]);
-                }
-            }
-            base += LANES;
+        if need {
+            blocks::<D, true>(&ptrs, cs)
+        } else {
+            blocks::<D, false>(&ptrs, cs)
         }
-        let mut t = 0.0;
-        for j in 0..n {
-            let mut a = [0.0; LANES];
-            if full > 0 {
-                _mm512_storeu_pd(a.as_mut_ptr(), _mm512_loadu_pd(acc.add(LANES * j)));
-            }
-            let mut cj = ((a[0] + a[4]) + (a[1] + a[5])) + ((a[2] + a[6]) + (a[3] + a[7]));
-            for l in 0..rest {
-                cj += *tails.add(LANES * j + l);
-            }
-            t += cj;
-            if need {
-                cs[j] = cj;
-            }
+    }
+
+    /// See [`super::omega_columns`]; the caller checked the shapes and the
+    /// CPU features. Eight rows at a time (the last chunk masked), all
+    /// columns for them: the rows' `f`, `Zk`, `β_a` and their sums `r` and
+    /// `Ω V` stay in registers, each column's sum goes through its
+    /// accumulator vector in `lanes`.
+    pub(super) unsafe fn omega_blocks(p: OmegaColumns<'_>) -> f64 {
+        match p.zk.ncols() {
+            1 => omega_d::<1>(p),
+            2 => omega_d::<2>(p),
+            3 => omega_d::<3>(p),
+            4 => omega_d::<4>(p),
+            5 => omega_d::<5>(p),
+            6 => omega_d::<6>(p),
+            7 => omega_d::<7>(p),
+            _ => omega_d::<MAX_D>(p),
         }
-        t
     }
 }
 
@@ -435,7 +553,7 @@ pub(crate) mod tests {
                             Mat::from_fn(n, n, |i, j| unif() + if i == j { unif() } else { 0.0 });
                         let (mut r, mut cs) = (vec![7.0; n], vec![7.0; n]);
                         let mut ov = Mat::from_fn(n, d, |_, _| 7.0);
-                        let mut lanes = vec![7.0; 16 * n];
+                        let mut lanes = vec![7.0; 17 * n];
                         let p = OmegaColumns {
                             fi: &fi,
                             gj: &gj,
@@ -484,7 +602,7 @@ pub(crate) mod tests {
         let vm = Mat::<f64>::zeros(4, 9);
         let (mut r, mut cs) = (vec![0.0; 4], vec![0.0; 4]);
         let mut ov = Mat::<f64>::zeros(4, 9);
-        let mut lanes = vec![0.0; 64];
+        let mut lanes = vec![0.0; 68];
         let p = OmegaColumns {
             fi: &fi,
             gj: &fi,
@@ -503,7 +621,7 @@ pub(crate) mod tests {
         assert!(omega_columns(p).is_none(), "D = 9 > MAX_D");
         let zk = Mat::<f64>::zeros(4, 2);
         let zeta = Mat::<f64>::zeros(4, 2);
-        let mut short = vec![0.0; 63];
+        let mut short = vec![0.0; 67];
         let p = OmegaColumns {
             fi: &fi,
             gj: &fi,
@@ -519,6 +637,6 @@ pub(crate) mod tests {
             ov: &mut ov,
             lanes: &mut short,
         };
-        assert!(omega_columns(p).is_none(), "scratch shorter than 16 n");
+        assert!(omega_columns(p).is_none(), "scratch shorter than 17 n");
     }
 }
