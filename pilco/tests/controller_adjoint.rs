@@ -259,6 +259,16 @@ proptest! {
         let from_inputs: Vec<f64> = (0..d)
             .map(|c| -(0..n).map(|i| pa.inputs[(i, c)]).sum::<f64>())
             .collect();
-        close("mu from X̄", &from_inputs, &mu_bar)?;
+        // A sum of n terms that can cancel to far below their size (seed
+        // 5857790825329956655, D = 1, E = 3, n = 14: |mū| ≈ 1e-4 from terms
+        // up to 15, the two sides 1.5e-13 apart, 1e-14 of the terms), so
+        // compared at the scale of the terms.
+        let terms = max_abs(mat_entries(&pa.inputs).into_iter());
+        close_at(
+            "mu from X̄",
+            &from_inputs,
+            &mu_bar,
+            terms.max(max_abs(mu_bar.iter().copied())),
+        )?;
     }
 }

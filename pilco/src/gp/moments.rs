@@ -1563,19 +1563,35 @@ fn moment_match_body(
                 *q += z * hv;
             }
         }
-        for i in 0..n {
-            let quad = w[i];
-            let qi = exp_fast(log_c - 0.5 * quad);
-            if want_params {
-                qv[i] = qi;
-            }
-            let wi = o.beta[i] * qi;
-            w[i] = wi;
-            m += wi;
+        // q_i = exp(log c - quad_i / 2) in a loop of its own (it vectorises),
+        // then w = β ∘ q and its sum m in order.
+        for q in w.iter_mut() {
+            *q = exp_fast(log_c - 0.5 * *q);
         }
-        for c in 0..d {
-            let col = h.col_as_slice(c);
-            vt[c] = col.iter().zip(&w).map(|(hv, wv)| hv * wv).sum();
+        if want_params {
+            qv.copy_from_slice(&w);
+        }
+        for (wi, b) in w.iter_mut().zip(o.beta) {
+            *wi *= b;
+            m += *wi;
+        }
+        // Ṽ_c = Σ_i h_ic w_i, each sum in order over i, the D sums
+        // interleaved (independent chains of additions); from -0.0, where
+        // `Iterator::sum` of floats starts.
+        let mut vsum = [-0.0; FUSED_D];
+        if d <= FUSED_D {
+            for i in 0..n {
+                let wi = w[i];
+                for c in 0..d {
+                    vsum[c] += h[(i, c)] * wi;
+                }
+            }
+            vt.copy_from_slice(&vsum[..d]);
+        } else {
+            for c in 0..d {
+                let col = h.col_as_slice(c);
+                vt[c] = col.iter().zip(&w).map(|(hv, wv)| hv * wv).sum();
+            }
         }
         let (z, t3) = if need {
             for c in 0..d {
