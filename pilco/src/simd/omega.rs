@@ -154,14 +154,12 @@ mod avx512 {
             for &c in &C[1..] {
                 p = _mm512_fmadd_pd(p, r, _mm512_set1_pd(c));
             }
-            let ni = _mm512_sub_epi64(
+            // n + 1023 = bits(t) - bits(SHIFT) + 1023, in one wrapping add.
+            let biased = _mm512_add_epi64(
                 _mm512_castpd_si512(t),
-                _mm512_set1_epi64(SHIFT.to_bits() as i64),
+                _mm512_set1_epi64(1023_i64.wrapping_sub(SHIFT.to_bits() as i64)),
             );
-            let scale = _mm512_castsi512_pd(_mm512_slli_epi64::<52>(_mm512_add_epi64(
-                ni,
-                _mm512_set1_epi64(1023),
-            )));
+            let scale = _mm512_castsi512_pd(_mm512_slli_epi64::<52>(biased));
             return _mm512_mul_pd(p, scale);
         }
         // clamp: for a NaN x the lanes below are garbage, replaced by x at
