@@ -52,7 +52,7 @@ async fn session_pair(keys: &RunKeys) -> (Session, Session) {
 /// components (base speed 0.25 m/s, ω 0.5 rad/s, Δp ±0.5 bar).
 fn scripted_action(step: u32) -> Vec<f64> {
     let s = f64::from(step);
-    let sign = if step % 2 == 0 { 1.0 } else { -1.0 };
+    let sign = if step.is_multiple_of(2) { 1.0 } else { -1.0 };
     vec![
         0.25,
         0.05 * sign,
