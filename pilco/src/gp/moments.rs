@@ -1518,8 +1518,15 @@ fn moment_match_body(
     let derivs = opts.derivatives;
     let need = derivs || want_cache;
     let full = opts.variance == VarianceKind::Full;
-    let mut cached_outs: Vec<CachedOutput> = Vec::new();
-    let mut cached_pairs: Vec<CachedPair> = Vec::new();
+    // Sized up front: growing them one large entry at a time made malloc
+    // consolidate its free lists on every call (1 % of a valve J + ∇J).
+    let (n_outs, n_pairs) = if want_cache {
+        (e, e * (e + 1) / 2)
+    } else {
+        (0, 0)
+    };
+    let mut cached_outs: Vec<CachedOutput> = Vec::with_capacity(n_outs);
+    let mut cached_pairs: Vec<CachedPair> = Vec::with_capacity(n_pairs);
     let Workspace {
         zeta,
         h,
