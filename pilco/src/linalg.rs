@@ -657,6 +657,31 @@ pub(crate) const EXP_MIN_ARG: f64 = -708.39;
 /// Above this, `exp` overflows.
 pub(crate) const EXP_MAX_ARG: f64 = 709.78;
 
+/// `ln 2` split for the reduction `r = x - n ln 2` of [`exp_fast`],
+/// [`exp_fma`] and the AVX-512 kernel's `exp`: a high part exact in a few
+/// bits and the rest.
+pub(crate) const EXP_LN2_HI: f64 = 6.931_471_803_691_238e-1;
+pub(crate) const EXP_LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+/// 1.5 * 2^52: adding it rounds to an integer held in the low mantissa bits.
+pub(crate) const EXP_SHIFT: f64 = 6_755_399_441_055_744.0;
+/// The Taylor polynomial of `exp` of degree 12 on |r| <= ln2/2 (truncation
+/// < 2e-16 relative), highest coefficient first, for Horner's rule.
+pub(crate) const EXP_POLY: [f64; 13] = [
+    1.0 / 479_001_600.0,
+    1.0 / 39_916_800.0,
+    1.0 / 3_628_800.0,
+    1.0 / 362_880.0,
+    1.0 / 40_320.0,
+    1.0 / 5_040.0,
+    1.0 / 720.0,
+    1.0 / 120.0,
+    1.0 / 24.0,
+    1.0 / 6.0,
+    0.5,
+    1.0,
+    1.0,
+];
+
 /// `exp(x)` to within two ulp of the correctly rounded result, written so
 /// that loops over it vectorise (no libm call, no branch on the hot path).
 /// Arguments below -708.39 give 0, above 709.78 give +∞, NaN gives NaN.
@@ -665,30 +690,15 @@ pub(crate) const EXP_MAX_ARG: f64 = 709.78;
 /// matrices between distant points are full of; this keeps those at full speed.
 #[inline(always)]
 pub fn exp_fast(x: f64) -> f64 {
-    const LOG2E: f64 = std::f64::consts::LOG2_E;
-    const LN2_HI: f64 = 6.931_471_803_691_238e-1;
-    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
-    // 1.5 * 2^52: adding it rounds to an integer held in the low mantissa bits.
-    const SHIFT: f64 = 6_755_399_441_055_744.0;
     let xc = x.clamp(EXP_MIN_ARG, EXP_MAX_ARG);
-    let t = xc * LOG2E + SHIFT;
-    let n = t - SHIFT;
-    let r = (xc - n * LN2_HI) - n * LN2_LO;
-    // Taylor polynomial of degree 12 on |r| <= ln2/2: truncation < 2e-16 relative.
-    let mut p = 1.0 / 479_001_600.0;
-    p = p * r + 1.0 / 39_916_800.0;
-    p = p * r + 1.0 / 3_628_800.0;
-    p = p * r + 1.0 / 362_880.0;
-    p = p * r + 1.0 / 40_320.0;
-    p = p * r + 1.0 / 5_040.0;
-    p = p * r + 1.0 / 720.0;
-    p = p * r + 1.0 / 120.0;
-    p = p * r + 1.0 / 24.0;
-    p = p * r + 1.0 / 6.0;
-    p = p * r + 0.5;
-    p = p * r + 1.0;
-    p = p * r + 1.0;
-    exp_scale(x, t, SHIFT, p)
+    let t = xc * std::f64::consts::LOG2_E + EXP_SHIFT;
+    let n = t - EXP_SHIFT;
+    let r = (xc - n * EXP_LN2_HI) - n * EXP_LN2_LO;
+    let mut p = EXP_POLY[0];
+    for &c in &EXP_POLY[1..] {
+        p = p * r + c;
+    }
+    exp_scale(x, t, EXP_SHIFT, p)
 }
 
 /// The common end of [`exp_fast`] and [`exp_fma`]: `p · 2^n` with `n` read
@@ -722,28 +732,15 @@ fn exp_scale(x: f64, t: f64, shift: f64, p: f64) -> f64 {
 /// rounds less).
 #[inline(always)]
 pub fn exp_fma(x: f64) -> f64 {
-    const LOG2E: f64 = std::f64::consts::LOG2_E;
-    const LN2_HI: f64 = 6.931_471_803_691_238e-1;
-    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
-    const SHIFT: f64 = 6_755_399_441_055_744.0;
     let xc = x.clamp(EXP_MIN_ARG, EXP_MAX_ARG);
-    let t = xc.mul_add(LOG2E, SHIFT);
-    let n = t - SHIFT;
-    let r = (-n).mul_add(LN2_LO, (-n).mul_add(LN2_HI, xc));
-    let mut p: f64 = 1.0 / 479_001_600.0;
-    p = p.mul_add(r, 1.0 / 39_916_800.0);
-    p = p.mul_add(r, 1.0 / 3_628_800.0);
-    p = p.mul_add(r, 1.0 / 362_880.0);
-    p = p.mul_add(r, 1.0 / 40_320.0);
-    p = p.mul_add(r, 1.0 / 5_040.0);
-    p = p.mul_add(r, 1.0 / 720.0);
-    p = p.mul_add(r, 1.0 / 120.0);
-    p = p.mul_add(r, 1.0 / 24.0);
-    p = p.mul_add(r, 1.0 / 6.0);
-    p = p.mul_add(r, 0.5);
-    p = p.mul_add(r, 1.0);
-    p = p.mul_add(r, 1.0);
-    exp_scale(x, t, SHIFT, p)
+    let t = xc.mul_add(std::f64::consts::LOG2_E, EXP_SHIFT);
+    let n = t - EXP_SHIFT;
+    let r = (-n).mul_add(EXP_LN2_LO, (-n).mul_add(EXP_LN2_HI, xc));
+    let mut p = EXP_POLY[0];
+    for &c in &EXP_POLY[1..] {
+        p = p.mul_add(r, c);
+    }
+    exp_scale(x, t, EXP_SHIFT, p)
 }
 
 /// Replace every entry of `xs` by its exponential ([`exp_fast`]).

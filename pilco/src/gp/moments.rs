@@ -260,7 +260,7 @@ mod input_tests {
 /// Sum with eight independent accumulators, so the loop vectorises and is
 /// not bound by the latency of one long chain of additions.
 #[inline(always)]
-fn sum_lanes(xs: &[f64]) -> f64 {
+pub(crate) fn sum_lanes(xs: &[f64]) -> f64 {
     let mut acc = [0.0_f64; 8];
     let chunks = xs.chunks_exact(8);
     let rest = chunks.remainder();
@@ -1211,68 +1211,72 @@ fn pair_pass(
     if want_params {
         qb_buf.fill(0.0);
     }
-    if need && !one_pass {
-        r_buf.fill(0.0);
-    }
-    for j in (0..n).filter(|_| !one_pass) {
-        let col = q.col_as_slice_mut(j);
-        let gjj = gj[j];
-        if fused {
-            for (c, f) in col.iter_mut().zip(fi.iter()) {
-                *c = f + gjj;
-            }
-            for k in 0..d {
-                let z = zeta[(j, k)];
-                for (c, zkv) in col.iter_mut().zip(zk.col_as_slice(k)) {
-                    *c = zkv.mul_add(z, *c);
-                }
-            }
-            for c in col.iter_mut() {
-                *c = exp_fma(*c);
-            }
-        } else {
-            for (c, f) in col.iter_mut().zip(fi.iter()) {
-                *c = exp_fma(*c + f + gjj);
-            }
-        }
-        // Ω = W ∘ Q stored in place of Q.
-        let bbj = ob.beta[j];
-        if want_params {
-            let mut s = 0.0;
-            for ((qbi, c), ba) in qb_buf.iter_mut().zip(col.iter()).zip(oa.beta) {
-                *qbi += c * bbj;
-                s += c * ba;
-            }
-            qta_buf[j] = s;
-        }
-        match ik {
-            Some(ik) => {
-                let ikc = ik.col(j);
-                match ikc.try_as_col_major() {
-                    Some(ikc) => {
-                        for ((c, ba), k) in col.iter_mut().zip(oa.beta).zip(ikc.as_slice()) {
-                            *c *= ba * bbj - k;
-                        }
-                    }
-                    None => {
-                        for ((c, ba), k) in col.iter_mut().zip(oa.beta).zip(ikc.iter()) {
-                            *c *= ba * bbj - k;
-                        }
-                    }
-                }
-            }
-            None => {
-                for (c, ba) in col.iter_mut().zip(oa.beta) {
-                    *c *= ba * bbj;
-                }
-            }
-        }
-        let cj = sum_lanes(col);
-        t += cj;
+    // The general loop: Q column by column, stored (the parameter cache
+    // and, at D > FUSED_D, the Q = Zk ζᵀ product need it).
+    if !one_pass {
         if need {
-            cs_buf[j] = cj;
-            for (ri, c) in r_buf.iter_mut().zip(col.iter()) {
-                *ri += c;
+            r_buf.fill(0.0);
+        }
+        for j in 0..n {
+            let col = q.col_as_slice_mut(j);
+            let gjj = gj[j];
+            if fused {
+                for (c, f) in col.iter_mut().zip(fi.iter()) {
+                    *c = f + gjj;
+                }
+                for k in 0..d {
+                    let z = zeta[(j, k)];
+                    for (c, zkv) in col.iter_mut().zip(zk.col_as_slice(k)) {
+                        *c = zkv.mul_add(z, *c);
+                    }
+                }
+                for c in col.iter_mut() {
+                    *c = exp_fma(*c);
+                }
+            } else {
+                for (c, f) in col.iter_mut().zip(fi.iter()) {
+                    *c = exp_fma(*c + f + gjj);
+                }
+            }
+            // Ω = W ∘ Q stored in place of Q.
+            let bbj = ob.beta[j];
+            if want_params {
+                let mut s = 0.0;
+                for ((qbi, c), ba) in qb_buf.iter_mut().zip(col.iter()).zip(oa.beta) {
+                    *qbi += c * bbj;
+                    s += c * ba;
+                }
+                qta_buf[j] = s;
+            }
+            match ik {
+                Some(ik) => {
+                    let ikc = ik.col(j);
+                    match ikc.try_as_col_major() {
+                        Some(ikc) => {
+                            for ((c, ba), k) in col.iter_mut().zip(oa.beta).zip(ikc.as_slice()) {
+                                *c *= ba * bbj - k;
+                            }
+                        }
+                        None => {
+                            for ((c, ba), k) in col.iter_mut().zip(oa.beta).zip(ikc.iter()) {
+                                *c *= ba * bbj - k;
+                            }
+                        }
+                    }
+                }
+                None => {
+                    for (c, ba) in col.iter_mut().zip(oa.beta) {
+                        *c *= ba * bbj;
+                    }
+                }
+            }
+            let cj = sum_lanes(col);
+            t += cj;
+            if need {
+                cs_buf[j] = cj;
+                for (ri, c) in r_buf.iter_mut().zip(col.iter()) {
+                    *ri += c;
+                }
             }
         }
     }

@@ -107,35 +107,39 @@ pub(crate) fn omega_columns(p: OmegaColumns<'_>) -> Option<f64> {
 #[allow(unsafe_code)]
 mod avx512 {
     use super::{OmegaColumns, LANES, MAX_D};
-    use crate::linalg::{EXP_MAX_ARG, EXP_MIN_ARG};
+    use crate::linalg::{EXP_LN2_HI, EXP_LN2_LO, EXP_MAX_ARG, EXP_MIN_ARG, EXP_POLY, EXP_SHIFT};
     use std::arch::x86_64::*;
+
+    /// `t = x log2(e) + shift` and the polynomial `p ≈ exp(x - n ln 2)` of
+    /// [`crate::linalg::exp_fma`], eight lanes, for `x` already in range.
+    #[inline(always)]
+    unsafe fn reduce8(x: __m512d) -> (__m512d, __m512d) {
+        let t = _mm512_fmadd_pd(
+            x,
+            _mm512_set1_pd(std::f64::consts::LOG2_E),
+            _mm512_set1_pd(EXP_SHIFT),
+        );
+        let n = _mm512_sub_pd(t, _mm512_set1_pd(EXP_SHIFT));
+        // (-n).mul_add(c, y) is -(n c) + y.
+        let r = _mm512_fnmadd_pd(
+            n,
+            _mm512_set1_pd(EXP_LN2_LO),
+            _mm512_fnmadd_pd(n, _mm512_set1_pd(EXP_LN2_HI), x),
+        );
+        let mut p = _mm512_set1_pd(EXP_POLY[0]);
+        for &c in &EXP_POLY[1..] {
+            p = _mm512_fmadd_pd(p, r, _mm512_set1_pd(c));
+        }
+        (t, p)
+    }
 
     /// [`crate::linalg::exp_fma`], eight lanes: the same clamp, reduction,
     /// degree-12 Horner chain and scaling, and the same results for
     /// underflow, overflow and NaN.
     #[inline(always)]
     unsafe fn exp8(x: __m512d) -> __m512d {
-        const LOG2E: f64 = std::f64::consts::LOG2_E;
-        const LN2_HI: f64 = 6.931_471_803_691_238e-1;
-        const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
-        const SHIFT: f64 = 6_755_399_441_055_744.0;
         // 709 log2(e) < 1022.9: n ≤ 1023 below this.
         const SAFE_MAX: f64 = 709.0;
-        const C: [f64; 13] = [
-            1.0 / 479_001_600.0,
-            1.0 / 39_916_800.0,
-            1.0 / 3_628_800.0,
-            1.0 / 362_880.0,
-            1.0 / 40_320.0,
-            1.0 / 5_040.0,
-            1.0 / 720.0,
-            1.0 / 120.0,
-            1.0 / 24.0,
-            1.0 / 6.0,
-            0.5,
-            1.0,
-            1.0,
-        ];
         // Every lane in [EXP_MIN_ARG, SAFE_MAX] (the usual case: moment
         // matching's exponents are at most log σ_f² and rarely below -700):
         // the clamp is the identity and the scaling below cannot overflow
@@ -143,21 +147,11 @@ mod avx512 {
         let in_range = _mm512_cmp_pd_mask::<_CMP_GE_OQ>(x, _mm512_set1_pd(EXP_MIN_ARG))
             & _mm512_cmp_pd_mask::<_CMP_LE_OQ>(x, _mm512_set1_pd(SAFE_MAX));
         if in_range == 0xff {
-            let t = _mm512_fmadd_pd(x, _mm512_set1_pd(LOG2E), _mm512_set1_pd(SHIFT));
-            let n = _mm512_sub_pd(t, _mm512_set1_pd(SHIFT));
-            let r = _mm512_fnmadd_pd(
-                n,
-                _mm512_set1_pd(LN2_LO),
-                _mm512_fnmadd_pd(n, _mm512_set1_pd(LN2_HI), x),
-            );
-            let mut p = _mm512_set1_pd(C[0]);
-            for &c in &C[1..] {
-                p = _mm512_fmadd_pd(p, r, _mm512_set1_pd(c));
-            }
+            let (t, p) = reduce8(x);
             // n + 1023 = bits(t) - bits(SHIFT) + 1023, in one wrapping add.
             let biased = _mm512_add_epi64(
                 _mm512_castpd_si512(t),
-                _mm512_set1_epi64(1023_i64.wrapping_sub(SHIFT.to_bits() as i64)),
+                _mm512_set1_epi64(1023_i64.wrapping_sub(EXP_SHIFT.to_bits() as i64)),
             );
             let scale = _mm512_castsi512_pd(_mm512_slli_epi64::<52>(biased));
             return _mm512_mul_pd(p, scale);
@@ -168,22 +162,11 @@ mod avx512 {
             _mm512_max_pd(x, _mm512_set1_pd(EXP_MIN_ARG)),
             _mm512_set1_pd(EXP_MAX_ARG),
         );
-        let t = _mm512_fmadd_pd(xc, _mm512_set1_pd(LOG2E), _mm512_set1_pd(SHIFT));
-        let n = _mm512_sub_pd(t, _mm512_set1_pd(SHIFT));
-        // (-n).mul_add(c, y) is -(n c) + y.
-        let r = _mm512_fnmadd_pd(
-            n,
-            _mm512_set1_pd(LN2_LO),
-            _mm512_fnmadd_pd(n, _mm512_set1_pd(LN2_HI), xc),
-        );
-        let mut p = _mm512_set1_pd(C[0]);
-        for &c in &C[1..] {
-            p = _mm512_fmadd_pd(p, r, _mm512_set1_pd(c));
-        }
+        let (t, p) = reduce8(xc);
         // exp_scale: p 2^n, n from the low bits of t.
         let ni = _mm512_sub_epi64(
             _mm512_castpd_si512(t),
-            _mm512_set1_epi64(SHIFT.to_bits() as i64),
+            _mm512_set1_epi64(EXP_SHIFT.to_bits() as i64),
         );
         let scale = _mm512_castsi512_pd(_mm512_slli_epi64::<52>(_mm512_add_epi64(
             ni,
@@ -453,6 +436,7 @@ mod avx512 {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use crate::gp::moments::sum_lanes;
     use crate::linalg::exp_fma;
     use std::cell::Cell;
 
@@ -487,20 +471,7 @@ pub(crate) mod tests {
                 omega[(i, j)] = *c;
                 r[i] += *c;
             }
-            // sum_lanes
-            let mut acc = [0.0; 8];
-            let chunks = col.chunks_exact(8);
-            let rest = chunks.remainder();
-            for ch in chunks {
-                for l in 0..8 {
-                    acc[l] += ch[l];
-                }
-            }
-            let mut cj =
-                ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
-            for v in rest {
-                cj += v;
-            }
+            let cj = sum_lanes(&col);
             cs[j] = cj;
             t += cj;
         }
