@@ -36,7 +36,7 @@ use std::cell::RefCell;
 use faer::{Mat, MatRef};
 
 use crate::pool;
-use crate::simd::omega::{omega_columns, OmegaColumns};
+use crate::simd::omega::{omega_columns, scratch_len, OmegaColumns};
 use crate::simd::{dispatch, Kernel};
 
 use super::{GpError, GpModel};
@@ -925,7 +925,7 @@ struct PairScratch {
     kmat: Mat<f64>,
     z2: Mat<f64>,
     pz: Mat<f64>,
-    /// Scratch of `crate::simd::omega` (17 n, `D <= FUSED_D`).
+    /// Scratch of `crate::simd::omega` (`D <= FUSED_D`).
     lanes: Vec<f64>,
 }
 
@@ -958,7 +958,7 @@ impl PairScratch {
             kmat: Mat::zeros(d, d),
             z2: Mat::zeros(d, d),
             pz: Mat::zeros(d, d),
-            lanes: vec![0.0; if d <= FUSED_D { 17 * n } else { 0 }],
+            lanes: vec![0.0; if d <= FUSED_D { scratch_len(n) } else { 0 }],
         }
     }
 }

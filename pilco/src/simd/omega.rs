@@ -28,6 +28,12 @@ const LANES: usize = 8;
 /// fused-cross-term limit).
 pub(crate) const MAX_D: usize = 8;
 
+/// The scratch [`OmegaColumns::lanes`] needs for `n` rows: per column an
+/// accumulator vector and the last partial chunk, and a zero column.
+pub(crate) const fn scratch_len(n: usize) -> usize {
+    (2 * LANES + 1) * n
+}
+
 /// What [`omega_columns`] reads and fills, for one output pair.
 pub(crate) struct OmegaColumns<'s> {
     /// `f_i` (n): the row part of the exponent.
@@ -53,7 +59,7 @@ pub(crate) struct OmegaColumns<'s> {
     pub cs: &'s mut [f64],
     /// `Ω V` (n x D, `need`).
     pub ov: &'s mut Mat<f64>,
-    /// Scratch of at least `17 n` entries (contents ignored).
+    /// Scratch of at least [`scratch_len`]`(n)` entries (contents ignored).
     pub lanes: &'s mut [f64],
 }
 
@@ -66,7 +72,7 @@ pub(crate) fn omega_columns(p: OmegaColumns<'_>) -> Option<f64> {
     let d = p.zk.ncols();
     let shapes = (1..=MAX_D).contains(&d)
         && n > 0
-        && p.lanes.len() >= (2 * LANES + 1) * n
+        && p.lanes.len() >= scratch_len(n)
         && p.gj.len() == n
         && p.zk.nrows() == n
         && p.zeta.nrows() == n
@@ -522,7 +528,7 @@ pub(crate) mod tests {
                             Mat::from_fn(n, n, |i, j| unif() + if i == j { unif() } else { 0.0 });
                         let (mut r, mut cs) = (vec![7.0; n], vec![7.0; n]);
                         let mut ov = Mat::from_fn(n, d, |_, _| 7.0);
-                        let mut lanes = vec![7.0; 17 * n];
+                        let mut lanes = vec![7.0; scratch_len(n)];
                         let p = OmegaColumns {
                             fi: &fi,
                             gj: &gj,
@@ -571,7 +577,7 @@ pub(crate) mod tests {
         let vm = Mat::<f64>::zeros(4, 9);
         let (mut r, mut cs) = (vec![0.0; 4], vec![0.0; 4]);
         let mut ov = Mat::<f64>::zeros(4, 9);
-        let mut lanes = vec![0.0; 68];
+        let mut lanes = vec![0.0; scratch_len(4)];
         let p = OmegaColumns {
             fi: &fi,
             gj: &fi,
@@ -590,7 +596,7 @@ pub(crate) mod tests {
         assert!(omega_columns(p).is_none(), "D = 9 > MAX_D");
         let zk = Mat::<f64>::zeros(4, 2);
         let zeta = Mat::<f64>::zeros(4, 2);
-        let mut short = vec![0.0; 67];
+        let mut short = vec![0.0; scratch_len(4) - 1];
         let p = OmegaColumns {
             fi: &fi,
             gj: &fi,
@@ -606,6 +612,9 @@ pub(crate) mod tests {
             ov: &mut ov,
             lanes: &mut short,
         };
-        assert!(omega_columns(p).is_none(), "scratch shorter than 17 n");
+        assert!(
+            omega_columns(p).is_none(),
+            "scratch shorter than scratch_len(n)"
+        );
     }
 }
