@@ -42,7 +42,6 @@ use crate::simd::{dispatch, Kernel};
 use super::{GpError, GpModel};
 use crate::linalg::{
     exp_fast, exp_fma, matmul_small, spd_inverse_logdet_into, symmetrise_cov_columns, vec_index,
-    SMALL_PRODUCT,
 };
 
 /// A Gaussian input `N(mean, cov)`.
@@ -287,6 +286,27 @@ fn mm(dst: &mut Mat<f64>, lhs: MatRef<'_, f64>, rhs: MatRef<'_, f64>) {
 #[inline(always)]
 fn mm_acc(dst: &mut Mat<f64>, lhs: MatRef<'_, f64>, rhs: MatRef<'_, f64>, alpha: f64) {
     matmul_small(dst.as_mut(), true, lhs, rhs, alpha);
+}
+
+thread_local! {
+    /// Set by tests to make the pair pass form the whole of `Ω` and
+    /// multiply it by `V` afterwards (the route the parameter cache takes)
+    /// on this thread, to check the column-at-a-time and symmetric forms
+    /// against it.
+    #[cfg(test)]
+    static FULL_OMEGA_ONLY: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+#[inline(always)]
+fn full_omega_only() -> bool {
+    #[cfg(test)]
+    {
+        FULL_OMEGA_ONLY.with(|c| c.get())
+    }
+    #[cfg(not(test))]
+    {
+        false
+    }
 }
 
 /// Up to this input dimension the pair loop sums `Zk ζᵀ` inside its
@@ -901,6 +921,8 @@ struct PairScratch {
     vm: Mat<f64>,
     zk: Mat<f64>,
     q: Mat<f64>,
+    /// `Q`, for the parameter cache of a pair `(a, a)`.
+    qs: Mat<f64>,
     up: Mat<f64>,
     vp: Mat<f64>,
     fi: Vec<f64>,
@@ -938,6 +960,7 @@ impl PairScratch {
             vm: Mat::zeros(n, d),
             zk: Mat::zeros(n, d),
             q: Mat::zeros(n, n),
+            qs: Mat::zeros(np, np),
             up: Mat::zeros(n, d),
             vp: Mat::zeros(n, d),
             fi: vec![0.0; n],
@@ -1085,6 +1108,7 @@ fn pair_pass(
         vm,
         zk,
         q,
+        qs,
         up,
         vp,
         fi,
@@ -1182,13 +1206,19 @@ fn pair_pass(
     }
     let diag = a == bidx && full;
     let ik = if diag { oa.inv_k } else { None };
-    // One pass per column, Ω never stored (crate::simd::omega), where it
-    // gives the general loop's bits: no parameter cache (which needs Ω),
-    // the cross term summed in the loop, and Ω V small enough for
-    // matmul_small's axpy form (the order the kernel sums in).
+    // Without the parameter cache (which needs Ω stored) and with the cross
+    // term summed in the loop, Ω is formed one column at a time and used at
+    // once: `Ω V` by fused multiply-adds as the column comes, and for a pair
+    // `(a, a)`, whose `Ω` is symmetric, only the upper triangle
+    // `T` (`i ≤ j`, diagonal halved: `Ω = T + Tᵀ`), which halves the
+    // exponentials; its sums are turned into `Ω`'s below. The AVX-512
+    // kernel (crate::simd::omega) does this in one pass, with the general
+    // loop's operations in its order, so both give the same bits.
+    let by_column = fused && !full_omega_only();
+    let sym = by_column && a == bidx;
     let mut t = 0.0;
     let mut one_pass = false;
-    if fused && !want_params && n * n * d <= SMALL_PRODUCT {
+    if by_column && !want_params {
         if let Some(total) = omega_columns(OmegaColumns {
             fi,
             gj,
@@ -1198,6 +1228,7 @@ fn pair_pass(
             beta_a: oa.beta,
             beta_b: ob.beta,
             ik,
+            sym,
             need,
             r: r_buf,
             cs: cs_buf,
@@ -1211,14 +1242,19 @@ fn pair_pass(
     if want_params {
         qb_buf.fill(0.0);
     }
-    // The general loop: Q column by column, stored (the parameter cache
-    // and, at D > FUSED_D, the Q = Zk ζᵀ product need it).
+    // The general loop: Q column by column (for a pair (a, a) rows i ≤ j),
+    // stored: the parameter cache needs Ω, and at D > FUSED_D the exponents
+    // come from the Q = Zk ζᵀ product.
     if !one_pass {
         if need {
             r_buf.fill(0.0);
+            if by_column {
+                ov.fill(0.0);
+            }
         }
         for j in 0..n {
-            let col = q.col_as_slice_mut(j);
+            let len = if sym { j + 1 } else { n };
+            let col = &mut q.col_as_slice_mut(j)[..len];
             let gjj = gj[j];
             if fused {
                 for (c, f) in col.iter_mut().zip(fi.iter()) {
@@ -1240,7 +1276,9 @@ fn pair_pass(
             }
             // Ω = W ∘ Q stored in place of Q.
             let bbj = ob.beta[j];
-            if want_params {
+            if want_params && sym {
+                qs.col_as_slice_mut(j)[..len].copy_from_slice(col);
+            } else if want_params {
                 let mut s = 0.0;
                 for ((qbi, c), ba) in qb_buf.iter_mut().zip(col.iter()).zip(oa.beta) {
                     *qbi += c * bbj;
@@ -1270,6 +1308,9 @@ fn pair_pass(
                     }
                 }
             }
+            if sym {
+                col[j] *= 0.5;
+            }
             let cj = sum_lanes(col);
             t += cj;
             if need {
@@ -1277,6 +1318,46 @@ fn pair_pass(
                 for (ri, c) in r_buf.iter_mut().zip(col.iter()) {
                     *ri += c;
                 }
+                if by_column {
+                    for k in 0..d {
+                        let v = vm[(j, k)];
+                        for (o, c) in ov.col_as_slice_mut(k).iter_mut().zip(col.iter()) {
+                            *o = c.mul_add(v, *o);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    if want_params && sym {
+        // The parameter cache needs Q's row and column sums against β and
+        // all of Ω: both mirrored from their upper triangles (Ω's diagonal
+        // doubled back), the sums then as the loop above forms them.
+        for j in 0..n {
+            for i in j + 1..n {
+                qs[(i, j)] = qs[(j, i)];
+                q[(i, j)] = q[(j, i)];
+            }
+            q[(j, j)] *= 2.0;
+        }
+        for j in 0..n {
+            let (col, bbj) = (qs.col_as_slice(j), ob.beta[j]);
+            let mut s = 0.0;
+            for ((qbi, c), ba) in qb_buf.iter_mut().zip(col.iter()).zip(oa.beta) {
+                *qbi += c * bbj;
+                s += c * ba;
+            }
+            qta_buf[j] = s;
+        }
+    }
+    if sym {
+        // Σ Ω = 2 Σ T; Ω's row sums (= its column sums) are T's row plus
+        // column sums.
+        t *= 2.0;
+        if need {
+            for (ri, ci) in r_buf.iter_mut().zip(cs_buf.iter_mut()) {
+                *ri += *ci;
+                *ci = *ri;
             }
         }
     }
@@ -1324,13 +1405,24 @@ fn pair_pass(
                 *o = ci * vi;
             }
         }
-        if !one_pass {
+        if !by_column {
             mm(ov, omega.as_ref(), vm.as_ref());
         }
         mm(z2, u.transpose(), ur.as_ref());
         mm_acc(z2, vm.transpose(), vc.as_ref(), 1.0);
-        mm_acc(z2, u.transpose(), ov.as_ref(), 1.0);
-        mm_acc(z2, ov.transpose(), u.as_ref(), 1.0);
+        if sym {
+            // U = V and Ω = T + Tᵀ: Uᵀ Ω V = M + Mᵀ with M = Uᵀ (T V)
+            // (`ov` holds T V), so Uᵀ Ω V + (Uᵀ Ω V)ᵀ = 2 (M + Mᵀ).
+            mm(pz, u.transpose(), ov.as_ref());
+            for c in 0..d {
+                for r in 0..d {
+                    z2[(r, c)] += 2.0 * (pz[(r, c)] + pz[(c, r)]);
+                }
+            }
+        } else {
+            mm_acc(z2, u.transpose(), ov.as_ref(), 1.0);
+            mm_acc(z2, ov.transpose(), u.as_ref(), 1.0);
+        }
         mm(pz, pab.as_ref(), z2.as_ref());
         y = pool::zeros(d, d);
         mm(&mut y, pz.as_ref(), pab.as_ref());
@@ -1954,7 +2046,7 @@ mod kernel_tests {
     fn one_pass_kernel_and_general_loop_agree_to_the_bit() {
         // The valve's model shape, a partial last chunk, fewer rows than a
         // vector, and the kernel's largest D.
-        for (n, d, e) in [(75, 3, 2), (13, 2, 3), (5, 1, 1), (40, 8, 2)] {
+        for (n, d, e) in [(75, 3, 2), (13, 2, 3), (5, 1, 1), (40, 8, 2), (130, 3, 2)] {
             let (gp, mu, sigma) = model(n, d, e);
             let kernel = run(&gp, &mu, &sigma, false);
             let general = run(&gp, &mu, &sigma, true);
@@ -1975,6 +2067,94 @@ mod kernel_tests {
             ];
             for ((k, g), name) in kernel.iter().zip(&general).zip(names) {
                 assert_eq!(k, g, "n {n}, D {d}, E {e}: {name}");
+            }
+        }
+    }
+
+    /// A model on `n` distinct pseudo-random inputs (`K` well conditioned),
+    /// unlike [`model`]'s 17 levels per input.
+    fn distinct_model(n: usize, d: usize, e: usize) -> (GpModel, Vec<f64>, Mat<f64>) {
+        let (gp, mu, sigma) = model(n, d, e);
+        let mut state = 0x2545_f491_4f6c_dd1d_u64;
+        let mut unif = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        };
+        let x = Mat::from_fn(n, d, |_, _| unif());
+        let y = Mat::from_fn(n, e, |i, o| {
+            (x[(i, o % d)] + 0.3 * x[(i, (o + 1) % d)]).sin()
+        });
+        let hypers = gp.hypers().to_vec();
+        let gp = GpModel::new(x, y, MeanKind::Linear, hypers).expect("model");
+        (gp, mu, sigma)
+    }
+
+    /// An upper bound of `Σ_ij |Ω_ij|` over the pairs: `0 < Q_ij ≤ σ_a² σ_b²`,
+    /// so `|Ω_ij| ≤ σ_a² σ_b² (|β_ai β_bj| + |K⁻¹_ij|)`.
+    fn omega_abs_bound(gp: &GpModel) -> f64 {
+        let parts = gp.parts();
+        let mut worst = 0.0_f64;
+        for oa in &parts.outputs {
+            for ob in &parts.outputs {
+                let l1 = |b: &[f64]| b.iter().map(|v| v.abs()).sum::<f64>();
+                let mut s = l1(oa.beta) * l1(ob.beta);
+                if let Some(ik) = oa.inv_k {
+                    s += (0..ik.ncols())
+                        .flat_map(|j| (0..ik.nrows()).map(move |i| ik[(i, j)].abs()))
+                        .sum::<f64>();
+                }
+                worst = worst.max(oa.signal_var * ob.signal_var * s);
+            }
+        }
+        worst
+    }
+
+    /// The column-at-a-time pass (`Ω V` fused, the pairs `(a, a)` from
+    /// `Ω`'s upper triangle) against forming all of `Ω` and multiplying it
+    /// by `V` afterwards: the same sums in a different rounding. `S` is a
+    /// sum of terms up to `κ = Σ|Ω_ij| / max|S|` times larger than itself
+    /// (10⁴ to 10⁷ here: small noise, large `β` and `K⁻¹`), so two
+    /// roundings of it differ by up to about `ε κ` of its size, and the
+    /// derivatives, made of the same sums, likewise. Measured: 0.02 to 0.08
+    /// of `ε κ` for every output; a slip in the symmetric algebra (a factor
+    /// 2, a missed diagonal) is of the order of `S` itself.
+    #[test]
+    fn symmetric_pairs_match_the_whole_omega() {
+        for (n, d, e, distinct) in [
+            (75, 3, 2, true),
+            (75, 3, 2, false),
+            (13, 2, 3, false),
+            (5, 1, 1, false),
+            (40, 8, 2, true),
+            (130, 3, 2, true),
+        ] {
+            let (gp, mu, sigma) = if distinct {
+                distinct_model(n, d, e)
+            } else {
+                model(n, d, e)
+            };
+            let by_column = run(&gp, &mu, &sigma, false);
+            FULL_OMEGA_ONLY.with(|c| c.set(true));
+            let whole = run(&gp, &mu, &sigma, false);
+            FULL_OMEGA_ONLY.with(|c| c.set(false));
+            let values = |b: &[u64]| b.iter().map(|v| f64::from_bits(*v)).collect::<Vec<_>>();
+            let s_max = values(&whole[1])
+                .iter()
+                .fold(0.0_f64, |m, v| m.max(v.abs()));
+            let kappa = omega_abs_bound(&gp) / s_max;
+            for (i, (k, g)) in by_column.iter().zip(&whole).enumerate() {
+                let (k, g) = (values(k), values(g));
+                let scale = g.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+                let err = k
+                    .iter()
+                    .zip(&g)
+                    .fold(0.0_f64, |m, (a, b)| m.max((a - b).abs()));
+                assert!(
+                    err <= f64::EPSILON * kappa * scale,
+                    "n {n}, D {d}, E {e}, output {i}: {err:e} of {scale:e}, kappa {kappa:e}"
+                );
             }
         }
     }

@@ -3,21 +3,22 @@
 //! For an output pair `(a, b)` the general loop in `gp::moments` forms each
 //! column `j` of `Ω = W ∘ Q` in several vectorised passes (the exponent, its
 //! cross term one input dimension at a time, `exp`, the weights, the column
-//! sum, the row sums) and then `Ω V` by a matrix product, and the last
-//! `n mod 8` rows of every pass run scalar. At the valve's sizes (`n = 75`,
-//! `D = 3`) those passes and tails cost about as much as the exponentials.
-//! [`omega_columns`] does the same work in one pass over `Ω`, eight rows at
-//! a time with the last rows as a masked vector, `Ω` itself never stored,
-//! and skips the clamping and range selects of `exp` for vectors whose
-//! lanes are all in range.
+//! sum, the row sums, `Ω V`), and the last `n mod 8` rows of every pass run
+//! scalar. At the valve's sizes (`n = 75`, `D = 3`) those passes and tails
+//! cost about as much as the exponentials. [`omega_columns`] does the same
+//! work in one pass over `Ω`, eight rows at a time with the last rows as a
+//! masked vector, `Ω` itself never stored, and skips the clamping and range
+//! selects of `exp` for vectors whose lanes are all in range. For a pair
+//! `(a, a)` both form only the upper triangle of the symmetric `Ω` (the
+//! diagonal halved), about half the exponentials.
 //!
 //! Every value is computed by the same IEEE operations in the same order as
 //! in the general loop: fused multiply-adds exactly where it has `mul_add`,
 //! `exp` by the reduction and polynomial of [`crate::linalg::exp_fma`], each
 //! column sum in `sum_lanes`' eight accumulators with the rows past the last
-//! whole chunk added in order, `r` and `Ω V` summed over `j` in order as
-//! `linalg::matmul_small`'s axpy form does. So the results are the same
-//! bits as at the other vector widths; the tests compare the two paths.
+//! whole chunk added in order, `r` and `Ω V` summed over `j` in order. So
+//! the results are the same bits as at the other vector widths; the tests
+//! compare the two paths.
 
 use faer::{Mat, MatRef};
 
@@ -51,13 +52,18 @@ pub(crate) struct OmegaColumns<'s> {
     pub beta_b: &'s [f64],
     /// `K⁻¹` (n x n) for a diagonal pair: the weights are `β_a β_bᵀ - K⁻¹`.
     pub ik: Option<MatRef<'s, f64>>,
+    /// A pair `(a, a)`: `Ω` is symmetric, and only its upper triangle
+    /// `T` (`i ≤ j`, the diagonal halved, so that `Ω = T + Tᵀ`) is
+    /// formed; `r`, `cs`, `ov` and the total are then those of `T`.
+    pub sym: bool,
     /// Fill `r`, `cs` and `ov`.
     pub need: bool,
     /// Row sums of `Ω` (n, `need`).
     pub r: &'s mut [f64],
     /// Column sums of `Ω` (n, `need`).
     pub cs: &'s mut [f64],
-    /// `Ω V` (n x D, `need`).
+    /// `Ω V` (n x D, `need`), each entry a chain of fused multiply-adds
+    /// over `j` in order from 0.
     pub ov: &'s mut Mat<f64>,
     /// Scratch of at least [`scratch_len`]`(n)` entries (contents ignored).
     pub lanes: &'s mut [f64],
@@ -223,22 +229,25 @@ mod avx512 {
         tails: *mut f64,
     }
 
-    /// How a row block meets the column sums: the first whole block starts
-    /// them, the next whole blocks add to them, the partial last block is
-    /// kept apart (its rows are added in order at the end).
+    /// How a row block meets a column's sum: the first whole chunk of eight
+    /// rows starts it, the next whole chunks add to it, a partial last
+    /// chunk is kept apart (its rows are added in order at the end).
     const FIRST: u8 = 0;
     const NEXT: u8 = 1;
     const PARTIAL: u8 = 2;
 
     /// `ω` for column `j` of the block at `base` (row operands `f`, `β_a`,
-    /// `Zk` in registers), stored to that column's sum.
+    /// `Zk` in registers), halved in lane `half` (none: `half == 0`), stored
+    /// to that column's sum.
     #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
     unsafe fn omega_at<const D: usize, const ACC: u8>(
         p: &Ptrs<D>,
         f: &__m512d,
         ba: &__m512d,
         zk: &[__m512d; D],
         mask: __mmask8,
+        half: __mmask8,
         base: usize,
         j: usize,
     ) -> __m512d {
@@ -251,6 +260,7 @@ mod avx512 {
         let w = _mm512_mul_pd(*ba, _mm512_set1_pd(*p.bb.add(j)));
         let w = _mm512_sub_pd(w, ld(mask, p.ik.offset(j as isize * p.ik_cs), base));
         let x = _mm512_mul_pd(q, w);
+        let x = _mm512_mask_mul_pd(x, half, x, _mm512_set1_pd(0.5));
         let a = p.acc.add(LANES * j);
         match ACC {
             // sum_lanes' accumulators start at 0.0 (0.0 + x, not x: the same
@@ -262,25 +272,30 @@ mod avx512 {
         x
     }
 
-    /// `r += ω`, `Ω V += ω v_j` for the block's rows.
+    /// `r += ω`, `Ω V += ω v_j` (fused) for the block's rows in `rows`
+    /// (the others keep their sums).
     #[inline(always)]
     unsafe fn add_row_sums<const D: usize>(
         p: &Ptrs<D>,
         r_acc: &mut __m512d,
         ov_acc: &mut [__m512d; D],
+        rows: __mmask8,
         j: usize,
         x: __m512d,
     ) {
-        *r_acc = _mm512_add_pd(*r_acc, x);
+        *r_acc = _mm512_mask_add_pd(*r_acc, rows, *r_acc, x);
         for c in 0..D {
             let v = _mm512_set1_pd(*p.vm[c].add(j));
-            ov_acc[c] = _mm512_add_pd(ov_acc[c], _mm512_mul_pd(x, v));
+            ov_acc[c] = _mm512_mask3_fmadd_pd(x, v, ov_acc[c], rows);
         }
     }
 
-    /// The rows `base..base + 8` (within `mask`) against every column.
+    /// The rows `base..base + 8` (within `mask`) against the columns: all of
+    /// them, or for `SYM` the columns `j ≥ base` and in the block's own
+    /// eight columns only the rows `i ≤ j`. `ACC` is how the columns whose
+    /// chunk of rows here is whole meet their sums.
     #[inline(always)]
-    unsafe fn row_block<const D: usize, const NEED: bool, const ACC: u8>(
+    unsafe fn row_block<const D: usize, const NEED: bool, const SYM: bool, const ACC: u8>(
         p: &Ptrs<D>,
         mask: __mmask8,
         base: usize,
@@ -293,22 +308,42 @@ mod avx512 {
         }
         let mut r_acc = _mm512_setzero_pd();
         let mut ov_acc = [_mm512_setzero_pd(); D];
+        let mut j = 0;
+        if SYM {
+            // The block's own columns: row base + l against column base + l'
+            // for l ≤ l', the diagonal halved. Column base + l' has l' + 1
+            // rows here, a whole chunk only for l' = 7.
+            j = base;
+            while j < p.n && j < base + LANES {
+                let l = j - base;
+                let rows = mask & (((1_u32 << (l + 1)) - 1) as __mmask8);
+                let half = (1_u32 << l) as __mmask8;
+                let x = if l + 1 == LANES {
+                    omega_at::<D, ACC>(p, &f, &ba, &zk, mask, half, base, j)
+                } else {
+                    omega_at::<D, PARTIAL>(p, &f, &ba, &zk, mask, half, base, j)
+                };
+                if NEED {
+                    add_row_sums(p, &mut r_acc, &mut ov_acc, rows, j, x);
+                }
+                j += 1;
+            }
+        }
         // Two columns per pass (independent exponentials in flight), their
         // row sums added in column order.
-        let mut j = 0;
         while j + 2 <= p.n {
-            let x0 = omega_at::<D, ACC>(p, &f, &ba, &zk, mask, base, j);
-            let x1 = omega_at::<D, ACC>(p, &f, &ba, &zk, mask, base, j + 1);
+            let x0 = omega_at::<D, ACC>(p, &f, &ba, &zk, mask, 0, base, j);
+            let x1 = omega_at::<D, ACC>(p, &f, &ba, &zk, mask, 0, base, j + 1);
             if NEED {
-                add_row_sums(p, &mut r_acc, &mut ov_acc, j, x0);
-                add_row_sums(p, &mut r_acc, &mut ov_acc, j + 1, x1);
+                add_row_sums(p, &mut r_acc, &mut ov_acc, 0xff, j, x0);
+                add_row_sums(p, &mut r_acc, &mut ov_acc, 0xff, j + 1, x1);
             }
             j += 2;
         }
         if j < p.n {
-            let x0 = omega_at::<D, ACC>(p, &f, &ba, &zk, mask, base, j);
+            let x0 = omega_at::<D, ACC>(p, &f, &ba, &zk, mask, 0, base, j);
             if NEED {
-                add_row_sums(p, &mut r_acc, &mut ov_acc, j, x0);
+                add_row_sums(p, &mut r_acc, &mut ov_acc, 0xff, j, x0);
             }
         }
         if NEED {
@@ -321,31 +356,38 @@ mod avx512 {
 
     /// All row blocks, then the column sums and their total.
     #[inline(always)]
-    unsafe fn blocks<const D: usize, const NEED: bool>(p: &Ptrs<D>, cs: &mut [f64]) -> f64 {
+    unsafe fn blocks<const D: usize, const NEED: bool, const SYM: bool>(
+        p: &Ptrs<D>,
+        cs: &mut [f64],
+    ) -> f64 {
         let n = p.n;
         let full = n / LANES * LANES;
         let rest = n - full;
         let mut base = 0;
         while base < full {
             if base == 0 {
-                row_block::<D, NEED, FIRST>(p, 0xff, base);
+                row_block::<D, NEED, SYM, FIRST>(p, 0xff, base);
             } else {
-                row_block::<D, NEED, NEXT>(p, 0xff, base);
+                row_block::<D, NEED, SYM, NEXT>(p, 0xff, base);
             }
             base += LANES;
         }
         if rest > 0 {
             let tail = ((1_u32 << rest) - 1) as __mmask8;
-            row_block::<D, NEED, PARTIAL>(p, tail, full);
+            row_block::<D, NEED, SYM, PARTIAL>(p, tail, full);
         }
         let mut t = 0.0;
         for j in 0..n {
+            // Column j's rows: all n, or for SYM the j + 1 of the triangle;
+            // their whole chunks went through the accumulator, the rest to
+            // the tail.
+            let len = if SYM { j + 1 } else { n };
             let mut a = [0.0; LANES];
-            if full > 0 {
+            if len >= LANES {
                 _mm512_storeu_pd(a.as_mut_ptr(), _mm512_loadu_pd(p.acc.add(LANES * j)));
             }
             let mut cj = ((a[0] + a[4]) + (a[1] + a[5])) + ((a[2] + a[6]) + (a[3] + a[7]));
-            for l in 0..rest {
+            for l in 0..len % LANES {
                 cj += *p.tails.add(LANES * j + l);
             }
             t += cj;
@@ -370,6 +412,7 @@ mod avx512 {
             beta_a,
             beta_b,
             ik,
+            sym,
             need,
             r,
             cs,
@@ -413,10 +456,11 @@ mod avx512 {
                 ptrs.ov[k] = ov.col_as_slice_mut(k).as_mut_ptr();
             }
         }
-        if need {
-            blocks::<D, true>(&ptrs, cs)
-        } else {
-            blocks::<D, false>(&ptrs, cs)
+        match (need, sym) {
+            (true, false) => blocks::<D, true, false>(&ptrs, cs),
+            (false, false) => blocks::<D, false, false>(&ptrs, cs),
+            (true, true) => blocks::<D, true, true>(&ptrs, cs),
+            (false, true) => blocks::<D, false, true>(&ptrs, cs),
         }
     }
 
@@ -452,16 +496,19 @@ pub(crate) mod tests {
         pub(crate) static GENERAL_LOOP_ONLY: Cell<bool> = const { Cell::new(false) };
     }
 
-    /// The general loop's operations, scalar, in its order.
+    /// The general loop's operations, scalar, in its order: column `j`
+    /// over its rows (all, or `i ≤ j` with the diagonal halved for `sym`),
+    /// `r` and `Ω V` accumulated as the columns come.
     fn reference(p: &OmegaColumns<'_>) -> (f64, Vec<f64>, Vec<f64>, Mat<f64>) {
         let n = p.fi.len();
         let d = p.zk.ncols();
-        let mut omega = Mat::<f64>::zeros(n, n);
         let mut r = vec![0.0; n];
         let mut cs = vec![0.0; n];
+        let mut ov = Mat::<f64>::zeros(n, d);
         let mut t = 0.0;
         for j in 0..n {
-            let mut col: Vec<f64> = p.fi.iter().map(|f| f + p.gj[j]).collect();
+            let len = if p.sym { j + 1 } else { n };
+            let mut col: Vec<f64> = p.fi[..len].iter().map(|f| f + p.gj[j]).collect();
             for k in 0..d {
                 for (i, c) in col.iter_mut().enumerate() {
                     *c = p.zk[(i, k)].mul_add(p.zeta[(j, k)], *c);
@@ -474,20 +521,19 @@ pub(crate) mod tests {
                     Some(_) => p.beta_a[i] * p.beta_b[j] - k,
                     None => p.beta_a[i] * p.beta_b[j],
                 };
-                omega[(i, j)] = *c;
+            }
+            if p.sym {
+                col[j] *= 0.5;
+            }
+            for (i, c) in col.iter().enumerate() {
                 r[i] += *c;
+                for k in 0..d {
+                    ov[(i, k)] = c.mul_add(p.vm[(j, k)], ov[(i, k)]);
+                }
             }
             let cj = sum_lanes(&col);
             cs[j] = cj;
             t += cj;
-        }
-        let mut ov = Mat::<f64>::zeros(n, d);
-        for c in 0..d {
-            for j in 0..n {
-                for i in 0..n {
-                    ov[(i, c)] += omega[(i, j)] * p.vm[(j, c)];
-                }
-            }
         }
         (t, r, cs, ov)
     }
@@ -505,9 +551,9 @@ pub(crate) mod tests {
             state ^= state << 17;
             (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
         };
-        for n in [1, 3, 7, 8, 9, 16, 23, 75] {
+        for n in [1, 3, 7, 8, 9, 15, 16, 17, 23, 75, 130] {
             for d in [1, 2, 3, 8] {
-                for diag in [false, true] {
+                for (diag, sym) in [(false, false), (true, false), (false, true), (true, true)] {
                     for need in [false, true] {
                         // Exponents around -5 ± 4, a few far outside exp's
                         // range and a NaN, to reach every branch of exp8.
@@ -538,6 +584,7 @@ pub(crate) mod tests {
                             beta_a: &beta_a,
                             beta_b: &beta_b,
                             ik: diag.then(|| ik.as_ref()),
+                            sym,
                             need,
                             r: &mut r,
                             cs: &mut cs,
@@ -546,7 +593,8 @@ pub(crate) mod tests {
                         };
                         let (t0, r0, cs0, ov0) = reference(&p);
                         let t = omega_columns(p).expect("AVX-512 kernel");
-                        let case = format!("n {n}, D {d}, diagonal {diag}, need {need}");
+                        let case =
+                            format!("n {n}, D {d}, K⁻¹ {diag}, symmetric {sym}, need {need}");
                         assert_eq!(t.to_bits(), t0.to_bits(), "{case}: {t} vs {t0}");
                         if need {
                             for i in 0..n {
@@ -587,6 +635,7 @@ pub(crate) mod tests {
             beta_a: &fi,
             beta_b: &fi,
             ik: None,
+            sym: false,
             need: true,
             r: &mut r,
             cs: &mut cs,
@@ -606,6 +655,7 @@ pub(crate) mod tests {
             beta_a: &fi,
             beta_b: &fi,
             ik: None,
+            sym: true,
             need: false,
             r: &mut r,
             cs: &mut cs,
