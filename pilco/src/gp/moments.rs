@@ -915,6 +915,50 @@ impl Kernel for MomentMatch<'_, '_> {
     }
 }
 
+/// The columns one entry of `Z2` reads (all of length n).
+struct Z2Cols<'a> {
+    r: &'a [f64],
+    c: &'a [f64],
+    uk: &'a [f64],
+    ul: &'a [f64],
+    vk: &'a [f64],
+    vl: &'a [f64],
+    ok: &'a [f64],
+    ol: &'a [f64],
+    cross: f64,
+}
+
+/// `Z2_kl = Σ_i r_i u_ik u_il + c_i v_ik v_il + cross (u_ik (ΩV)_il +
+/// (ΩV)_ik u_il)`, in `sum_lanes`' eight accumulators.
+#[inline(always)]
+fn z2_entry(z: Z2Cols<'_>) -> f64 {
+    let n = z.r.len();
+    let (r, c, uk, ul) = (z.r, &z.c[..n], &z.uk[..n], &z.ul[..n]);
+    let (vk, vl, ok, ol) = (&z.vk[..n], &z.vl[..n], &z.ok[..n], &z.ol[..n]);
+    sum8(n, |i| {
+        r[i] * uk[i] * ul[i] + c[i] * vk[i] * vl[i] + z.cross * (uk[i] * ol[i] + ok[i] * ul[i])
+    })
+}
+
+/// `Σ_{i < n} term(i)` in `sum_lanes`' eight accumulators and order.
+#[inline(always)]
+fn sum8(n: usize, term: impl Fn(usize) -> f64) -> f64 {
+    let mut acc = [0.0_f64; 8];
+    let full = n / 8 * 8;
+    let mut i = 0;
+    while i < full {
+        for (l, a) in acc.iter_mut().enumerate() {
+            *a += term(i + l);
+        }
+        i += 8;
+    }
+    let mut s = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
+    for i in full..n {
+        s += term(i);
+    }
+    s
+}
+
 /// Scratch buffers of the pair pass (one set per thread).
 struct PairScratch {
     u: Mat<f64>,
@@ -1155,12 +1199,15 @@ fn pair_pass(
         .try_as_col_major()
         .ok_or_else(|| GpError::Dimension("centred inputs must be column-major".into()))?;
     for c in 0..d {
+        // (ca[c] read once: the stores through `u` could alias ca's buffer
+        // as far as the compiler knows, which kept this loop scalar.)
         let z = zcols.col(c).as_slice();
+        let (cac, cbc) = (ca[c], cb[c]);
         for (ui, zi) in u.col_as_slice_mut(c).iter_mut().zip(z) {
-            *ui = ca[c] * zi;
+            *ui = cac * zi;
         }
         for (vi, zi) in vm.col_as_slice_mut(c).iter_mut().zip(z) {
-            *vi = cb[c] * zi;
+            *vi = cbc * zi;
         }
     }
     mm(up, u.as_ref(), pab.as_ref());
@@ -1379,47 +1426,56 @@ fn pair_pass(
         let cs = &cs_buf[..];
         m1 = pool::vec_zeros(d);
         for c in 0..d {
-            let (uc, vcol) = (u.col_as_slice(c), vm.col_as_slice(c));
-            let mut s = 0.0;
-            for (((ui, ri), vi), ci) in uc.iter().zip(r).zip(vcol).zip(cs) {
-                s += ui * ri + vi * ci;
-            }
-            m1[c] = s;
+            let (uc, vcol) = (&u.col_as_slice(c)[..n], &vm.col_as_slice(c)[..n]);
+            let (r, cs) = (&r[..n], &cs[..n]);
+            m1[c] = sum8(n, |i| uc[i] * r[i] + vcol[i] * cs[i]);
         }
-        // Z2 = Uᵀ diag(r) U + Vᵀ diag(c) V + Uᵀ Ω V + (Uᵀ Ω V)ᵀ
-        for c in 0..d {
-            for ((o, ri), ui) in ur
-                .col_as_slice_mut(c)
-                .iter_mut()
-                .zip(r)
-                .zip(u.col_as_slice(c))
-            {
-                *o = ri * ui;
-            }
-            for ((o, ci), vi) in vc
-                .col_as_slice_mut(c)
-                .iter_mut()
-                .zip(cs)
-                .zip(vm.col_as_slice(c))
-            {
-                *o = ci * vi;
-            }
-        }
-        if !by_column {
-            mm(ov, omega.as_ref(), vm.as_ref());
-        }
-        mm(z2, u.transpose(), ur.as_ref());
-        mm_acc(z2, vm.transpose(), vc.as_ref(), 1.0);
-        if sym {
-            // U = V and Ω = T + Tᵀ: Uᵀ Ω V = M + Mᵀ with M = Uᵀ (T V)
-            // (`ov` holds T V), so Uᵀ Ω V + (Uᵀ Ω V)ᵀ = 2 (M + Mᵀ).
-            mm(pz, u.transpose(), ov.as_ref());
-            for c in 0..d {
-                for r in 0..d {
-                    z2[(r, c)] += 2.0 * (pz[(r, c)] + pz[(c, r)]);
+        // Z2 = Uᵀ diag(r) U + Vᵀ diag(c) V + Uᵀ Ω V + (Uᵀ Ω V)ᵀ, symmetric.
+        if by_column {
+            // Each entry k ≤ l in one pass over the rows (D² short dot
+            // products per term would be latency-bound at this size). For
+            // a pair (a, a), U = V and Ω = T + Tᵀ with `ov` = T V, so
+            // Uᵀ Ω V = M + Mᵀ, M = Uᵀ (T V): the cross terms count twice.
+            let cross = if sym { 2.0 } else { 1.0 };
+            for l in 0..d {
+                for k in 0..=l {
+                    let v = z2_entry(Z2Cols {
+                        r,
+                        c: cs,
+                        uk: u.col_as_slice(k),
+                        ul: u.col_as_slice(l),
+                        vk: vm.col_as_slice(k),
+                        vl: vm.col_as_slice(l),
+                        ok: ov.col_as_slice(k),
+                        ol: ov.col_as_slice(l),
+                        cross,
+                    });
+                    z2[(k, l)] = v;
+                    z2[(l, k)] = v;
                 }
             }
         } else {
+            for c in 0..d {
+                for ((o, ri), ui) in ur
+                    .col_as_slice_mut(c)
+                    .iter_mut()
+                    .zip(r)
+                    .zip(u.col_as_slice(c))
+                {
+                    *o = ri * ui;
+                }
+                for ((o, ci), vi) in vc
+                    .col_as_slice_mut(c)
+                    .iter_mut()
+                    .zip(cs)
+                    .zip(vm.col_as_slice(c))
+                {
+                    *o = ci * vi;
+                }
+            }
+            mm(ov, omega.as_ref(), vm.as_ref());
+            mm(z2, u.transpose(), ur.as_ref());
+            mm_acc(z2, vm.transpose(), vc.as_ref(), 1.0);
             mm_acc(z2, u.transpose(), ov.as_ref(), 1.0);
             mm_acc(z2, ov.transpose(), u.as_ref(), 1.0);
         }

@@ -312,19 +312,32 @@ mod avx512 {
         if SYM {
             // The block's own columns: row base + l against column base + l'
             // for l ≤ l', the diagonal halved. Column base + l' has l' + 1
-            // rows here, a whole chunk only for l' = 7.
+            // rows here, a whole chunk only for l' = 7. Two columns per
+            // pass, as below.
+            let rows_of = |l: usize| mask & (((1_u32 << (l + 1)) - 1) as __mmask8);
+            let half_of = |l: usize| (1_u32 << l) as __mmask8;
             j = base;
-            while j < p.n && j < base + LANES {
+            let end = p.n.min(base + LANES);
+            while j + 2 <= end {
                 let l = j - base;
-                let rows = mask & (((1_u32 << (l + 1)) - 1) as __mmask8);
-                let half = (1_u32 << l) as __mmask8;
-                let x = if l + 1 == LANES {
-                    omega_at::<D, ACC>(p, &f, &ba, &zk, mask, half, base, j)
+                let x0 = omega_at::<D, PARTIAL>(p, &f, &ba, &zk, mask, half_of(l), base, j);
+                let x1 = if l + 2 == LANES {
+                    omega_at::<D, ACC>(p, &f, &ba, &zk, mask, half_of(l + 1), base, j + 1)
                 } else {
-                    omega_at::<D, PARTIAL>(p, &f, &ba, &zk, mask, half, base, j)
+                    omega_at::<D, PARTIAL>(p, &f, &ba, &zk, mask, half_of(l + 1), base, j + 1)
                 };
                 if NEED {
-                    add_row_sums(p, &mut r_acc, &mut ov_acc, rows, j, x);
+                    add_row_sums(p, &mut r_acc, &mut ov_acc, rows_of(l), j, x0);
+                    add_row_sums(p, &mut r_acc, &mut ov_acc, rows_of(l + 1), j + 1, x1);
+                }
+                j += 2;
+            }
+            if j < end {
+                // Only in a partial last block (LANES is even): l + 1 < LANES.
+                let l = j - base;
+                let x0 = omega_at::<D, PARTIAL>(p, &f, &ba, &zk, mask, half_of(l), base, j);
+                if NEED {
+                    add_row_sums(p, &mut r_acc, &mut ov_acc, rows_of(l), j, x0);
                 }
                 j += 1;
             }
@@ -376,8 +389,53 @@ mod avx512 {
             let tail = ((1_u32 << rest) - 1) as __mmask8;
             row_block::<D, NEED, SYM, PARTIAL>(p, tail, full);
         }
+        // Each column's sum: its accumulator's lanes combined as sum_lanes
+        // does, then its tail's rows in order. Eight columns at a time, one
+        // column per lane (gathered across the columns' vectors), then the
+        // last n mod 8 columns one by one.
         let mut t = 0.0;
-        for j in 0..n {
+        let mut sums = [0.0; LANES];
+        let cols = _mm512_setr_epi64(0, 8, 16, 24, 32, 40, 48, 56);
+        let zero = _mm512_setzero_pd();
+        let mut j0 = 0;
+        while j0 + LANES <= n {
+            // Columns with a whole chunk (len ≥ 8), and with a tail row l.
+            // For SYM column j0 + c has len j0 + c + 1, so a tail of c + 1
+            // rows for c < 7 and none for c = 7.
+            let whole: __mmask8 = if SYM && j0 == 0 { 0x80 } else { 0xff };
+            let a = p.acc.add(LANES * j0);
+            let mut v = [zero; LANES];
+            for (k, vk) in v.iter_mut().enumerate() {
+                *vk = _mm512_mask_i64gather_pd::<8>(zero, whole, cols, a.add(k));
+            }
+            let mut sum = _mm512_add_pd(
+                _mm512_add_pd(_mm512_add_pd(v[0], v[4]), _mm512_add_pd(v[1], v[5])),
+                _mm512_add_pd(_mm512_add_pd(v[2], v[6]), _mm512_add_pd(v[3], v[7])),
+            );
+            for l in 0..LANES - 1 {
+                let with_row: __mmask8 = if SYM {
+                    ((0x7f_u32 >> l) << l) as __mmask8
+                } else if l < rest {
+                    0xff
+                } else {
+                    0
+                };
+                if with_row != 0 {
+                    let tl = p.tails.add(LANES * j0 + l);
+                    let u = _mm512_mask_i64gather_pd::<8>(zero, with_row, cols, tl);
+                    sum = _mm512_mask_add_pd(sum, with_row, sum, u);
+                }
+            }
+            _mm512_storeu_pd(sums.as_mut_ptr(), sum);
+            for (c, cj) in sums.iter().enumerate() {
+                t += cj;
+                if NEED {
+                    cs[j0 + c] = *cj;
+                }
+            }
+            j0 += LANES;
+        }
+        for j in j0..n {
             // Column j's rows: all n, or for SYM the j + 1 of the triangle;
             // their whole chunks went through the accumulator, the rest to
             // the tail.
@@ -595,16 +653,27 @@ pub(crate) mod tests {
                         let t = omega_columns(p).expect("AVX-512 kernel");
                         let case =
                             format!("n {n}, D {d}, K⁻¹ {diag}, symmetric {sym}, need {need}");
-                        assert_eq!(t.to_bits(), t0.to_bits(), "{case}: {t} vs {t0}");
+                        // The same bits, or both NaN: which NaN a sum of
+                        // two NaNs gives depends on the operand order,
+                        // which Rust leaves to the compiler.
+                        let same =
+                            |a: f64, b: f64| a.to_bits() == b.to_bits() || a.is_nan() && b.is_nan();
+                        assert!(same(t, t0), "{case}: {t} vs {t0}");
                         if need {
                             for i in 0..n {
-                                assert_eq!(r[i].to_bits(), r0[i].to_bits(), "{case}: r[{i}]");
-                                assert_eq!(cs[i].to_bits(), cs0[i].to_bits(), "{case}: cs[{i}]");
+                                assert!(same(r[i], r0[i]), "{case}: r[{i}] {} vs {}", r[i], r0[i]);
+                                assert!(
+                                    same(cs[i], cs0[i]),
+                                    "{case}: cs[{i}] {} vs {}",
+                                    cs[i],
+                                    cs0[i]
+                                );
                                 for c in 0..d {
-                                    assert_eq!(
-                                        ov[(i, c)].to_bits(),
-                                        ov0[(i, c)].to_bits(),
-                                        "{case}: ov[({i}, {c})]"
+                                    assert!(
+                                        same(ov[(i, c)], ov0[(i, c)]),
+                                        "{case}: ov[({i}, {c})] {} vs {}",
+                                        ov[(i, c)],
+                                        ov0[(i, c)]
                                     );
                                 }
                             }
