@@ -543,6 +543,44 @@ fn axpy_product(
             }
             p += 4;
         }
+        // The last k mod 4 columns in one pass too (k = D = 3 is common).
+        if k - p == 3 {
+            if let (Some(l0), Some(l1), Some(l2)) = (
+                lhs.col(p).try_as_col_major(),
+                lhs.col(p + 1).try_as_col_major(),
+                lhs.col(p + 2).try_as_col_major(),
+            ) {
+                let (b0, b1, b2) = (
+                    alpha * rhs[(p, j)],
+                    alpha * rhs[(p + 1, j)],
+                    alpha * rhs[(p + 2, j)],
+                );
+                let (l0, l1, l2) = (l0.as_slice(), l1.as_slice(), l2.as_slice());
+                for (((x, a0), a1), a2) in dcol.iter_mut().zip(l0).zip(l1).zip(l2) {
+                    let mut v = *x;
+                    v += a0 * b0;
+                    v += a1 * b1;
+                    v += a2 * b2;
+                    *x = v;
+                }
+                p = k;
+            }
+        } else if k - p == 2 {
+            if let (Some(l0), Some(l1)) = (
+                lhs.col(p).try_as_col_major(),
+                lhs.col(p + 1).try_as_col_major(),
+            ) {
+                let (b0, b1) = (alpha * rhs[(p, j)], alpha * rhs[(p + 1, j)]);
+                let (l0, l1) = (l0.as_slice(), l1.as_slice());
+                for ((x, a0), a1) in dcol.iter_mut().zip(l0).zip(l1) {
+                    let mut v = *x;
+                    v += a0 * b0;
+                    v += a1 * b1;
+                    *x = v;
+                }
+                p = k;
+            }
+        }
         for p in p..k {
             let b = alpha * rhs[(p, j)];
             let Some(lcol) = lhs.col(p).try_as_col_major() else {

@@ -929,34 +929,19 @@ struct Z2Cols<'a> {
 }
 
 /// `Z2_kl = Σ_i r_i u_ik u_il + c_i v_ik v_il + cross (u_ik (ΩV)_il +
-/// (ΩV)_ik u_il)`, in `sum_lanes`' eight accumulators.
+/// (ΩV)_ik u_il)`: the terms into `tmp`, then [`sum_lanes`] (two loops
+/// the compiler vectorises).
 #[inline(always)]
-fn z2_entry(z: Z2Cols<'_>) -> f64 {
+fn z2_entry(z: Z2Cols<'_>, tmp: &mut [f64]) -> f64 {
     let n = z.r.len();
     let (r, c, uk, ul) = (z.r, &z.c[..n], &z.uk[..n], &z.ul[..n]);
     let (vk, vl, ok, ol) = (&z.vk[..n], &z.vl[..n], &z.ok[..n], &z.ol[..n]);
-    sum8(n, |i| {
-        r[i] * uk[i] * ul[i] + c[i] * vk[i] * vl[i] + z.cross * (uk[i] * ol[i] + ok[i] * ul[i])
-    })
-}
-
-/// `Σ_{i < n} term(i)` in `sum_lanes`' eight accumulators and order.
-#[inline(always)]
-fn sum8(n: usize, term: impl Fn(usize) -> f64) -> f64 {
-    let mut acc = [0.0_f64; 8];
-    let full = n / 8 * 8;
-    let mut i = 0;
-    while i < full {
-        for (l, a) in acc.iter_mut().enumerate() {
-            *a += term(i + l);
-        }
-        i += 8;
+    let tmp = &mut tmp[..n];
+    for i in 0..n {
+        tmp[i] =
+            r[i] * uk[i] * ul[i] + c[i] * vk[i] * vl[i] + z.cross * (uk[i] * ol[i] + ok[i] * ul[i]);
     }
-    let mut s = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
-    for i in full..n {
-        s += term(i);
-    }
-    s
+    sum_lanes(tmp)
 }
 
 /// Scratch buffers of the pair pass (one set per thread).
@@ -993,6 +978,8 @@ struct PairScratch {
     pz: Mat<f64>,
     /// Scratch of `crate::simd::omega` (`D <= FUSED_D`).
     lanes: Vec<f64>,
+    /// The terms of one sum (n).
+    tmp: Vec<f64>,
 }
 
 impl PairScratch {
@@ -1026,6 +1013,7 @@ impl PairScratch {
             z2: Mat::zeros(d, d),
             pz: Mat::zeros(d, d),
             lanes: vec![0.0; if d <= FUSED_D { scratch_len(n) } else { 0 }],
+            tmp: vec![0.0; n],
         }
     }
 }
@@ -1174,6 +1162,7 @@ fn pair_pass(
         z2,
         pz,
         lanes: omega_lanes,
+        tmp,
     } = scr;
     for c in 0..d {
         let ila = 1.0 / oa.lengthscales_sq[c];
@@ -1428,7 +1417,11 @@ fn pair_pass(
         for c in 0..d {
             let (uc, vcol) = (&u.col_as_slice(c)[..n], &vm.col_as_slice(c)[..n]);
             let (r, cs) = (&r[..n], &cs[..n]);
-            m1[c] = sum8(n, |i| uc[i] * r[i] + vcol[i] * cs[i]);
+            let tmp = &mut tmp[..n];
+            for i in 0..n {
+                tmp[i] = uc[i] * r[i] + vcol[i] * cs[i];
+            }
+            m1[c] = sum_lanes(tmp);
         }
         // Z2 = Uᵀ diag(r) U + Vᵀ diag(c) V + Uᵀ Ω V + (Uᵀ Ω V)ᵀ, symmetric.
         if by_column {
@@ -1439,17 +1432,20 @@ fn pair_pass(
             let cross = if sym { 2.0 } else { 1.0 };
             for l in 0..d {
                 for k in 0..=l {
-                    let v = z2_entry(Z2Cols {
-                        r,
-                        c: cs,
-                        uk: u.col_as_slice(k),
-                        ul: u.col_as_slice(l),
-                        vk: vm.col_as_slice(k),
-                        vl: vm.col_as_slice(l),
-                        ok: ov.col_as_slice(k),
-                        ol: ov.col_as_slice(l),
-                        cross,
-                    });
+                    let v = z2_entry(
+                        Z2Cols {
+                            r,
+                            c: cs,
+                            uk: u.col_as_slice(k),
+                            ul: u.col_as_slice(l),
+                            vk: vm.col_as_slice(k),
+                            vl: vm.col_as_slice(l),
+                            ok: ov.col_as_slice(k),
+                            ol: ov.col_as_slice(l),
+                            cross,
+                        },
+                        tmp,
+                    );
                     z2[(k, l)] = v;
                     z2[(l, k)] = v;
                 }
