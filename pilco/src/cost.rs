@@ -31,7 +31,6 @@
 //! PILCO (which keeps the unclamped derivatives), its derivatives are then 0
 //! too, the derivatives of the function actually returned.
 
-use faer::linalg::solvers::Solve;
 use faer::{Col, ColRef, Mat, MatRef, Side};
 
 /// Variances below this are reported as zero (as PILCO does), with zero
@@ -550,20 +549,25 @@ fn bump(
     w: MatRef<'_, f64>,
 ) -> Result<Bump, CostError> {
     let d = m.nrows();
-    let mut a = s * w;
-    for i in 0..d {
-        a[(i, i)] += 1.0;
+    // A = I + S W, column-major, then its LU factors in place.
+    let mut a = vec![0.0; d * d];
+    for j in 0..d {
+        for i in 0..d {
+            a[i + j * d] = (0..d).map(|k| s[(i, k)] * w[(k, j)]).sum::<f64>();
+        }
+        a[j + j * d] += 1.0;
     }
-    let determinant = a.determinant();
+    let mut perm: Vec<usize> = (0..d).collect();
+    let determinant = lu_in_place(&mut a, d, &mut perm);
     if !(determinant.is_finite() && determinant > 0.0) {
         return Err(CostError::IndefiniteInput { determinant });
     }
     // iSpW = W A^-1 solves A^T iSpW^T = W^T = W; symmetric in exact
     // arithmetic, so symmetrise away the rounding.
-    let isw_t = a.partial_piv_lu().solve_transpose(w);
+    let isw_t = lu_solve_transpose(&a, d, &perm, w);
     let isw = Mat::from_fn(d, d, |i, j| 0.5 * (isw_t[(i, j)] + isw_t[(j, i)]));
     let r = Col::from_fn(d, |i| m[i] - z[i]);
-    let b = &isw * &r;
+    let b = Col::from_fn(d, |i| (0..d).map(|j| isw[(i, j)] * r[j]).sum::<f64>());
     let quad: f64 = (0..d).map(|i| r[i] * b[i]).sum();
     let q = (-0.5 * quad).exp() / determinant.sqrt();
     if !q.is_finite() {
@@ -575,6 +579,71 @@ fn bump(
         dq_ds: Mat::from_fn(d, d, |i, j| 0.5 * q * (b[i] * b[j] - isw[(i, j)])),
         b,
         isw,
+    })
+}
+
+/// LU factorisation with partial pivoting of the `d x d` column-major `a`
+/// in place (`P A = L U`, `L` unit lower, `perm[i]` the row of `A` in row
+/// `i` of `P A`); returns `det A`. The cost's matrices are a few states
+/// across: a plain loop, without the allocations of a library call.
+fn lu_in_place(a: &mut [f64], d: usize, perm: &mut [usize]) -> f64 {
+    let mut det = 1.0;
+    for k in 0..d {
+        let mut p = k;
+        for i in k + 1..d {
+            if a[i + k * d].abs() > a[p + k * d].abs() {
+                p = i;
+            }
+        }
+        if p != k {
+            for j in 0..d {
+                a.swap(k + j * d, p + j * d);
+            }
+            perm.swap(k, p);
+            det = -det;
+        }
+        let pivot = a[k + k * d];
+        det *= pivot;
+        if pivot == 0.0 {
+            return det;
+        }
+        for i in k + 1..d {
+            a[i + k * d] /= pivot;
+        }
+        for j in k + 1..d {
+            let akj = a[k + j * d];
+            for i in k + 1..d {
+                a[i + j * d] -= a[i + k * d] * akj;
+            }
+        }
+    }
+    det
+}
+
+/// `X` with `Aᵀ X = W`, from [`lu_in_place`]'s factors of `A`:
+/// `Aᵀ = Uᵀ Lᵀ P`, so `Uᵀ V = W`, `Lᵀ Y = V` and `X = Pᵀ Y`.
+fn lu_solve_transpose(lu: &[f64], d: usize, perm: &[usize], w: MatRef<'_, f64>) -> Mat<f64> {
+    let mut y = Mat::<f64>::zeros(d, w.ncols());
+    for c in 0..w.ncols() {
+        let col = y.col_as_slice_mut(c);
+        for k in 0..d {
+            let mut v = w[(k, c)];
+            for i in 0..k {
+                v -= lu[i + k * d] * col[i];
+            }
+            col[k] = v / lu[k + k * d];
+        }
+        for k in (0..d).rev() {
+            let mut v = col[k];
+            for i in k + 1..d {
+                v -= lu[i + k * d] * col[i];
+            }
+            col[k] = v;
+        }
+    }
+    Mat::from_fn(d, w.ncols(), |i, c| {
+        let row = perm.iter().position(|&p| p == i).unwrap_or(i);
+        y[(row, c)]
     })
 }
 
@@ -708,4 +777,67 @@ fn checked_weight(w: Mat<f64>) -> Result<Mat<f64>, CostError> {
         return Err(CostError::NotPositiveSemidefinite { min_eigenvalue });
     }
     Ok(w)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use faer::linalg::solvers::Solve;
+
+    /// The hand LU against faer's: the determinant and the solve of
+    /// `Aᵀ X = W` agree to rounding (both are partial-pivoting LU; on these
+    /// seeded, moderately conditioned matrices 1e-12 for the determinant
+    /// and 1e-10 of the largest entry for the solve are far above it), on
+    /// matrices that need row exchanges; a singular one gives 0.
+    #[test]
+    fn small_lu_matches_faer() {
+        let mut state = 0x1234_5678_9abc_def1_u64;
+        let mut unif = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        };
+        for d in [1, 2, 3, 5, 9] {
+            for trial in 0..20 {
+                // Small diagonal: pivoting is needed.
+                let a = Mat::from_fn(d, d, |i, j| {
+                    unif() + if i == j { 0.05 * trial as f64 } else { 0.0 }
+                });
+                let w = Mat::from_fn(d, d + 1, |_, _| unif());
+                let mut lu = vec![0.0; d * d];
+                for j in 0..d {
+                    for i in 0..d {
+                        lu[i + j * d] = a[(i, j)];
+                    }
+                }
+                let mut perm: Vec<usize> = (0..d).collect();
+                let det = lu_in_place(&mut lu, d, &mut perm);
+                let det_ref = a.determinant();
+                assert!(
+                    (det - det_ref).abs() <= 1e-12 * det_ref.abs().max(1e-3),
+                    "d {d}: det {det} vs {det_ref}"
+                );
+                let x = lu_solve_transpose(&lu, d, &perm, w.as_ref());
+                let x_ref = a.partial_piv_lu().solve_transpose(&w);
+                let scale = (0..d)
+                    .flat_map(|i| (0..d + 1).map(move |c| (i, c)))
+                    .fold(0.0_f64, |m, (i, c)| m.max(x_ref[(i, c)].abs()));
+                for i in 0..d {
+                    for c in 0..d + 1 {
+                        assert!(
+                            (x[(i, c)] - x_ref[(i, c)]).abs() <= 1e-10 * scale,
+                            "d {d}, trial {trial}: X[{i},{c}] {} vs {}",
+                            x[(i, c)],
+                            x_ref[(i, c)]
+                        );
+                    }
+                }
+            }
+        }
+        let singular = [1.0, 2.0, 2.0, 4.0];
+        let mut lu = singular.to_vec();
+        let mut perm = vec![0, 1];
+        assert_eq!(lu_in_place(&mut lu, 2, &mut perm), 0.0);
+    }
 }

@@ -1479,40 +1479,48 @@ fn pair_pass(
         y = pool::zeros(d, d);
         mm(&mut y, pz.as_ref(), pab.as_ref());
         if want_cache {
+            let params = want_params.then(|| {
+                Box::new(pair_params(PairInputs {
+                    omega: omega.as_ref(),
+                    zeta,
+                    u: u.as_ref(),
+                    v: vm.as_ref(),
+                    sigma,
+                    pab: pab.as_ref(),
+                    r,
+                    cs,
+                    lab,
+                    ca,
+                    cb,
+                    inv_sum,
+                    lsq_a: oa.lengthscales_sq,
+                    lsq_b: ob.lengthscales_sq,
+                    t,
+                    qb: qb_buf,
+                    qta: qta_buf,
+                }))
+            });
+            let mut pm1 = pool::vec_zeros(d);
+            for (l, v) in pm1.iter_mut().enumerate() {
+                *v = (0..d).map(|c| pab[(l, c)] * m1[c]).sum();
+            }
+            // P and Y move into the cache unless the derivatives below
+            // still need them.
+            let keep = |m: &mut Mat<f64>| {
+                if derivs {
+                    pool::copy(m.as_ref())
+                } else {
+                    std::mem::replace(m, Mat::zeros(0, 0))
+                }
+            };
             cached = Some(CachedPair {
                 a,
                 b: bidx,
-                p: pool::copy(pab.as_ref()),
+                p: keep(&mut pab),
                 t,
-                pm1: {
-                    let mut pm1 = pool::vec_zeros(d);
-                    for (l, v) in pm1.iter_mut().enumerate() {
-                        *v = (0..d).map(|c| pab[(l, c)] * m1[c]).sum();
-                    }
-                    pm1
-                },
-                y: pool::copy(y.as_ref()),
-                params: want_params.then(|| {
-                    Box::new(pair_params(PairInputs {
-                        omega: omega.as_ref(),
-                        zeta,
-                        u: u.as_ref(),
-                        v: vm.as_ref(),
-                        sigma,
-                        pab: pab.as_ref(),
-                        r,
-                        cs,
-                        lab,
-                        ca,
-                        cb,
-                        inv_sum,
-                        lsq_a: oa.lengthscales_sq,
-                        lsq_b: ob.lengthscales_sq,
-                        t,
-                        qb: qb_buf,
-                        qta: qta_buf,
-                    }))
-                }),
+                pm1,
+                y: keep(&mut y),
+                params,
             });
         }
     }
@@ -1735,10 +1743,14 @@ fn moment_match_body(
         // `Iterator::sum` of floats starts.
         let mut vsum = [-0.0; FUSED_D];
         if d <= FUSED_D {
-            for i in 0..n {
-                let wi = w[i];
-                for c in 0..d {
-                    vsum[c] += h[(i, c)] * wi;
+            let mut hc: [&[f64]; FUSED_D] = [&[]; FUSED_D];
+            for (c, col) in hc.iter_mut().enumerate().take(d) {
+                *col = &h.col_as_slice(c)[..n];
+            }
+            let hc = &hc[..d];
+            for (i, wi) in w.iter().enumerate() {
+                for (s, col) in vsum.iter_mut().zip(hc) {
+                    *s += col[i] * wi;
                 }
             }
             vt.copy_from_slice(&vsum[..d]);
