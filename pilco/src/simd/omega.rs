@@ -145,28 +145,39 @@ mod avx512 {
         (t, p)
     }
 
+    /// 709 log2(e) < 1022.9: n ≤ 1023 below this.
+    const SAFE_MAX: f64 = 709.0;
+
+    /// The lanes in [EXP_MIN_ARG, SAFE_MAX] (the usual case: moment
+    /// matching's exponents are at most log σ_f² and rarely below -700),
+    /// where the clamp is the identity and the scaling cannot overflow
+    /// (n ≤ 1023), so the selects of exp_scale would all keep p 2^n.
+    #[inline(always)]
+    unsafe fn in_range8(x: __m512d) -> __mmask8 {
+        _mm512_cmp_pd_mask::<_CMP_GE_OQ>(x, _mm512_set1_pd(EXP_MIN_ARG))
+            & _mm512_cmp_pd_mask::<_CMP_LE_OQ>(x, _mm512_set1_pd(SAFE_MAX))
+    }
+
+    /// [`exp8`] for `x` with every lane in range ([`in_range8`]).
+    #[inline(always)]
+    unsafe fn exp8_in_range(x: __m512d) -> __m512d {
+        let (t, p) = reduce8(x);
+        // n + 1023 = bits(t) - bits(SHIFT) + 1023, in one wrapping add.
+        let biased = _mm512_add_epi64(
+            _mm512_castpd_si512(t),
+            _mm512_set1_epi64(1023_i64.wrapping_sub(EXP_SHIFT.to_bits() as i64)),
+        );
+        let scale = _mm512_castsi512_pd(_mm512_slli_epi64::<52>(biased));
+        _mm512_mul_pd(p, scale)
+    }
+
     /// [`crate::linalg::exp_fma`], eight lanes: the same clamp, reduction,
     /// degree-12 Horner chain and scaling, and the same results for
     /// underflow, overflow and NaN.
     #[inline(always)]
     unsafe fn exp8(x: __m512d) -> __m512d {
-        // 709 log2(e) < 1022.9: n ≤ 1023 below this.
-        const SAFE_MAX: f64 = 709.0;
-        // Every lane in [EXP_MIN_ARG, SAFE_MAX] (the usual case: moment
-        // matching's exponents are at most log σ_f² and rarely below -700):
-        // the clamp is the identity and the scaling below cannot overflow
-        // (n ≤ 1023), so the selects of exp_scale would all keep p 2^n.
-        let in_range = _mm512_cmp_pd_mask::<_CMP_GE_OQ>(x, _mm512_set1_pd(EXP_MIN_ARG))
-            & _mm512_cmp_pd_mask::<_CMP_LE_OQ>(x, _mm512_set1_pd(SAFE_MAX));
-        if in_range == 0xff {
-            let (t, p) = reduce8(x);
-            // n + 1023 = bits(t) - bits(SHIFT) + 1023, in one wrapping add.
-            let biased = _mm512_add_epi64(
-                _mm512_castpd_si512(t),
-                _mm512_set1_epi64(1023_i64.wrapping_sub(EXP_SHIFT.to_bits() as i64)),
-            );
-            let scale = _mm512_castsi512_pd(_mm512_slli_epi64::<52>(biased));
-            return _mm512_mul_pd(p, scale);
+        if in_range8(x) == 0xff {
+            return exp8_in_range(x);
         }
         // clamp: for a NaN x the lanes below are garbage, replaced by x at
         // the end as exp_fma does.
@@ -251,12 +262,38 @@ mod avx512 {
         base: usize,
         j: usize,
     ) -> __m512d {
+        let q = exp8(exponent_at(p, f, zk, j));
+        weigh_at::<D, ACC>(p, ba, mask, half, base, j, q)
+    }
+
+    /// The exponent `f_i + g_j + Σ_k Zk_ik ζ_jk` of column `j`.
+    #[inline(always)]
+    unsafe fn exponent_at<const D: usize>(
+        p: &Ptrs<D>,
+        f: &__m512d,
+        zk: &[__m512d; D],
+        j: usize,
+    ) -> __m512d {
         let mut x = _mm512_add_pd(*f, _mm512_set1_pd(*p.gj.add(j)));
         for k in 0..D {
             let z = *p.zeta[k].offset(j as isize * p.zeta_rs);
             x = _mm512_fmadd_pd(zk[k], _mm512_set1_pd(z), x);
         }
-        let q = exp8(x);
+        x
+    }
+
+    /// `ω = Q (β_a β_bj - K⁻¹_j)` of column `j` from its `Q`, halved in lane
+    /// `half`, stored to the column's sum.
+    #[inline(always)]
+    unsafe fn weigh_at<const D: usize, const ACC: u8>(
+        p: &Ptrs<D>,
+        ba: &__m512d,
+        mask: __mmask8,
+        half: __mmask8,
+        base: usize,
+        j: usize,
+        q: __m512d,
+    ) -> __m512d {
         let w = _mm512_mul_pd(*ba, _mm512_set1_pd(*p.bb.add(j)));
         let w = _mm512_sub_pd(w, ld(mask, p.ik.offset(j as isize * p.ik_cs), base));
         let x = _mm512_mul_pd(q, w);
@@ -342,8 +379,34 @@ mod avx512 {
                 j += 1;
             }
         }
-        // Two columns per pass (independent exponentials in flight), their
-        // row sums added in column order.
+        // Four columns per pass (independent exponentials in flight, one
+        // range test for the four), their row sums added in column order.
+        while j + 4 <= p.n {
+            let x = [
+                exponent_at(p, &f, &zk, j),
+                exponent_at(p, &f, &zk, j + 1),
+                exponent_at(p, &f, &zk, j + 2),
+                exponent_at(p, &f, &zk, j + 3),
+            ];
+            let all = in_range8(x[0]) & in_range8(x[1]) & in_range8(x[2]) & in_range8(x[3]);
+            let q = if all == 0xff {
+                [
+                    exp8_in_range(x[0]),
+                    exp8_in_range(x[1]),
+                    exp8_in_range(x[2]),
+                    exp8_in_range(x[3]),
+                ]
+            } else {
+                [exp8(x[0]), exp8(x[1]), exp8(x[2]), exp8(x[3])]
+            };
+            for (c, qc) in q.into_iter().enumerate() {
+                let w = weigh_at::<D, ACC>(p, &ba, mask, 0, base, j + c, qc);
+                if NEED {
+                    add_row_sums(p, &mut r_acc, &mut ov_acc, 0xff, j + c, w);
+                }
+            }
+            j += 4;
+        }
         while j + 2 <= p.n {
             let x0 = omega_at::<D, ACC>(p, &f, &ba, &zk, mask, 0, base, j);
             let x1 = omega_at::<D, ACC>(p, &f, &ba, &zk, mask, 0, base, j + 1);
