@@ -1693,8 +1693,19 @@ fn moment_match_body(
 
     // ζ = X - mu.
     for c in 0..d {
-        for i in 0..n {
-            zeta[(i, c)] = x[(i, c)] - mu[c];
+        let muc = mu[c];
+        let zc = zeta.col_as_slice_mut(c);
+        match x.col(c).try_as_col_major() {
+            Some(xc) => {
+                for (z, xv) in zc.iter_mut().zip(xc.as_slice()) {
+                    *z = xv - muc;
+                }
+            }
+            None => {
+                for (i, z) in zc.iter_mut().enumerate() {
+                    *z = x[(i, c)] - muc;
+                }
+            }
         }
     }
     let zeta = &*zeta;
@@ -1741,19 +1752,23 @@ fn moment_match_body(
         // Ṽ_c = Σ_i h_ic w_i, each sum in order over i, the D sums
         // interleaved (independent chains of additions); from -0.0, where
         // `Iterator::sum` of floats starts.
-        let mut vsum = [-0.0; FUSED_D];
-        if d <= FUSED_D {
-            let mut hc: [&[f64]; FUSED_D] = [&[]; FUSED_D];
-            for (c, col) in hc.iter_mut().enumerate().take(d) {
-                *col = &h.col_as_slice(c)[..n];
-            }
-            let hc = &hc[..d];
-            for (i, wi) in w.iter().enumerate() {
-                for (s, col) in vsum.iter_mut().zip(hc) {
-                    *s += col[i] * wi;
+        // Ṽ and (need) Z as sums of the columns of `w ∘ H` (sum_lanes:
+        // eight accumulators, vectorised), Z's entries k ≤ l mirrored; the
+        // same sums whether or not `w ∘ H` is kept, so that values with and
+        // without derivatives agree to the bit.
+        let by_lanes = d <= FUSED_D;
+        if by_lanes {
+            for c in 0..d {
+                let col = if need {
+                    wh.col_as_slice_mut(c)
+                } else {
+                    &mut pair_scr.tmp[..n]
+                };
+                for ((o, wv), hv) in col.iter_mut().zip(&w).zip(h.col_as_slice(c)) {
+                    *o = wv * hv;
                 }
+                vt[c] = sum_lanes(col);
             }
-            vt.copy_from_slice(&vsum[..d]);
         } else {
             for c in 0..d {
                 let col = h.col_as_slice(c);
@@ -1761,19 +1776,35 @@ fn moment_match_body(
             }
         }
         let (z, t3) = if need {
-            for c in 0..d {
-                for ((o, wv), hv) in wh
-                    .col_as_slice_mut(c)
-                    .iter_mut()
-                    .zip(&w)
-                    .zip(h.col_as_slice(c))
-                {
-                    *o = wv * hv;
-                }
-            }
             let mut z = pool::zeros(d, d);
-            mm(&mut z, h.transpose(), wh.as_ref());
-            crate::linalg::symmetrise(&mut z);
+            if by_lanes {
+                let tmp = &mut pair_scr.tmp[..n];
+                for l in 0..d {
+                    let hl = &h.col_as_slice(l)[..n];
+                    for k in 0..=l {
+                        let whk = &wh.col_as_slice(k)[..n];
+                        for i in 0..n {
+                            tmp[i] = whk[i] * hl[i];
+                        }
+                        let v = sum_lanes(tmp);
+                        z[(k, l)] = v;
+                        z[(l, k)] = v;
+                    }
+                }
+            } else {
+                for c in 0..d {
+                    for ((o, wv), hv) in wh
+                        .col_as_slice_mut(c)
+                        .iter_mut()
+                        .zip(&w)
+                        .zip(h.col_as_slice(c))
+                    {
+                        *o = wv * hv;
+                    }
+                }
+                mm(&mut z, h.transpose(), wh.as_ref());
+                crate::linalg::symmetrise(&mut z);
+            }
             let t3 = if derivs {
                 // Y[i, (k, l)] = w_i η_ik η_il; T3 = Hᵀ Y.
                 let y = Mat::from_fn(n, d * d, |i, kl| {
