@@ -349,12 +349,44 @@ mod avx512 {
         if SYM {
             // The block's own columns: row base + l against column base + l'
             // for l ≤ l', the diagonal halved. Column base + l' has l' + 1
-            // rows here, a whole chunk only for l' = 7. Two columns per
-            // pass, as below.
+            // rows here, a whole chunk only for l' = 7. Four columns per
+            // pass as below, then two and one at the end of a partial block.
             let rows_of = |l: usize| mask & (((1_u32 << (l + 1)) - 1) as __mmask8);
             let half_of = |l: usize| (1_u32 << l) as __mmask8;
             j = base;
             let end = p.n.min(base + LANES);
+            while j + 4 <= end {
+                let l = j - base;
+                let x = [
+                    exponent_at(p, &f, &zk, j),
+                    exponent_at(p, &f, &zk, j + 1),
+                    exponent_at(p, &f, &zk, j + 2),
+                    exponent_at(p, &f, &zk, j + 3),
+                ];
+                let all = in_range8(x[0]) & in_range8(x[1]) & in_range8(x[2]) & in_range8(x[3]);
+                let q = if all == 0xff {
+                    [
+                        exp8_in_range(x[0]),
+                        exp8_in_range(x[1]),
+                        exp8_in_range(x[2]),
+                        exp8_in_range(x[3]),
+                    ]
+                } else {
+                    [exp8(x[0]), exp8(x[1]), exp8(x[2]), exp8(x[3])]
+                };
+                for (c, qc) in q.into_iter().enumerate() {
+                    let lc = l + c;
+                    let w = if lc + 1 == LANES {
+                        weigh_at::<D, ACC>(p, &ba, mask, half_of(lc), base, j + c, qc)
+                    } else {
+                        weigh_at::<D, PARTIAL>(p, &ba, mask, half_of(lc), base, j + c, qc)
+                    };
+                    if NEED {
+                        add_row_sums(p, &mut r_acc, &mut ov_acc, rows_of(lc), j + c, w);
+                    }
+                }
+                j += 4;
+            }
             while j + 2 <= end {
                 let l = j - base;
                 let x0 = omega_at::<D, PARTIAL>(p, &f, &ba, &zk, mask, half_of(l), base, j);
