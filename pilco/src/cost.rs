@@ -641,10 +641,14 @@ fn lu_solve_transpose(lu: &[f64], d: usize, perm: &[usize], w: MatRef<'_, f64>) 
             col[k] = v;
         }
     }
-    Mat::from_fn(d, w.ncols(), |i, c| {
-        let row = perm.iter().position(|&p| p == i).unwrap_or(i);
-        y[(row, c)]
-    })
+    // Row i of P A is row perm[i] of A: X[perm[i], :] = Y[i, :].
+    let mut x = Mat::<f64>::zeros(d, w.ncols());
+    for (i, &pi) in perm.iter().enumerate() {
+        for c in 0..w.ncols() {
+            x[(pi, c)] = y[(i, c)];
+        }
+    }
+    x
 }
 
 /// `E[e_1(x) e_2(x)]` for two saturating costs' bumps: one bump of the

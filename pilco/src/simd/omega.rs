@@ -282,6 +282,35 @@ mod avx512 {
         x
     }
 
+    /// `Q` of columns `j..j + 4`: their exponents, one range test for the
+    /// four, then the exponentials (independent, in flight together).
+    #[inline(always)]
+    unsafe fn q4<const D: usize>(
+        p: &Ptrs<D>,
+        f: &__m512d,
+        zk: &[__m512d; D],
+        j: usize,
+    ) -> [__m512d; 4] {
+        let x = [
+            exponent_at(p, f, zk, j),
+            exponent_at(p, f, zk, j + 1),
+            exponent_at(p, f, zk, j + 2),
+            exponent_at(p, f, zk, j + 3),
+        ];
+        // (No closures here: they would not inherit the caller's target
+        // features, and the intrinsics in them would become calls.)
+        if in_range8(x[0]) & in_range8(x[1]) & in_range8(x[2]) & in_range8(x[3]) == 0xff {
+            [
+                exp8_in_range(x[0]),
+                exp8_in_range(x[1]),
+                exp8_in_range(x[2]),
+                exp8_in_range(x[3]),
+            ]
+        } else {
+            [exp8(x[0]), exp8(x[1]), exp8(x[2]), exp8(x[3])]
+        }
+    }
+
     /// `ω = Q (β_a β_bj - K⁻¹_j)` of column `j` from its `Q`, halved in lane
     /// `half`, stored to the column's sum.
     #[inline(always)]
@@ -357,23 +386,7 @@ mod avx512 {
             let end = p.n.min(base + LANES);
             while j + 4 <= end {
                 let l = j - base;
-                let x = [
-                    exponent_at(p, &f, &zk, j),
-                    exponent_at(p, &f, &zk, j + 1),
-                    exponent_at(p, &f, &zk, j + 2),
-                    exponent_at(p, &f, &zk, j + 3),
-                ];
-                let all = in_range8(x[0]) & in_range8(x[1]) & in_range8(x[2]) & in_range8(x[3]);
-                let q = if all == 0xff {
-                    [
-                        exp8_in_range(x[0]),
-                        exp8_in_range(x[1]),
-                        exp8_in_range(x[2]),
-                        exp8_in_range(x[3]),
-                    ]
-                } else {
-                    [exp8(x[0]), exp8(x[1]), exp8(x[2]), exp8(x[3])]
-                };
+                let q = q4(p, &f, &zk, j);
                 for (c, qc) in q.into_iter().enumerate() {
                     let lc = l + c;
                     let w = if lc + 1 == LANES {
@@ -414,23 +427,7 @@ mod avx512 {
         // Four columns per pass (independent exponentials in flight, one
         // range test for the four), their row sums added in column order.
         while j + 4 <= p.n {
-            let x = [
-                exponent_at(p, &f, &zk, j),
-                exponent_at(p, &f, &zk, j + 1),
-                exponent_at(p, &f, &zk, j + 2),
-                exponent_at(p, &f, &zk, j + 3),
-            ];
-            let all = in_range8(x[0]) & in_range8(x[1]) & in_range8(x[2]) & in_range8(x[3]);
-            let q = if all == 0xff {
-                [
-                    exp8_in_range(x[0]),
-                    exp8_in_range(x[1]),
-                    exp8_in_range(x[2]),
-                    exp8_in_range(x[3]),
-                ]
-            } else {
-                [exp8(x[0]), exp8(x[1]), exp8(x[2]), exp8(x[3])]
-            };
+            let q = q4(p, &f, &zk, j);
             for (c, qc) in q.into_iter().enumerate() {
                 let w = weigh_at::<D, ACC>(p, &ba, mask, 0, base, j + c, qc);
                 if NEED {
