@@ -77,6 +77,24 @@ fn build() -> Result<PathBuf, String> {
             "-p",
             "recorder",
         ]);
+    // `cargo test` gives this process the package's own variables
+    // (CARGO_MANIFEST_DIR, CARGO_PKG_*, ...). Build scripts that watch one
+    // of them (ring's watches CARGO_MANIFEST_DIR) would see it change from
+    // the outer build's unset, rerun, and rebuild everything above them
+    // (zenoh's TLS stack: ~45 s in debug) on every test run.
+    for (key, _) in std::env::vars_os() {
+        let Some(key) = key.to_str() else { continue };
+        if key.starts_with("CARGO_MANIFEST_")
+            || key.starts_with("CARGO_PKG_")
+            || key.starts_with("CARGO_BIN_")
+            || matches!(
+                key,
+                "CARGO_CRATE_NAME" | "CARGO_PRIMARY_PACKAGE" | "CARGO_TARGET_TMPDIR" | "OUT_DIR"
+            )
+        {
+            cmd.env_remove(key);
+        }
+    }
     if let Ok(extra) = std::env::var("E2E_CARGO_ARGS") {
         cmd.args(extra.split_whitespace());
     }

@@ -130,9 +130,14 @@ const SLACK: Duration = Duration::from_millis(400);
 #[tokio::test(flavor = "multi_thread")]
 async fn a_recorder_killed_mid_run_loses_at_most_its_open_chunk() {
     let tmp = temp_dir();
-    // Default optimisation settings: the learning iteration after episode 1
-    // takes seconds, and the kill lands in it.
-    let experiment = e2e_tests::valve_experiment(tmp.path(), "killed", &[("learn_episodes", "2")]);
+    // 20 restarts make the learning iteration after episode 1 take seconds
+    // (3.5 s here; the default 3 take about 0.7 s, too close to the kill
+    // 0.6 s after that episode), so the kill lands in it.
+    let experiment = e2e_tests::valve_experiment(
+        tmp.path(),
+        "killed",
+        &[("learn_episodes", "2"), ("restarts", "20")],
+    );
     let out = temp_dir();
     let run = unique_run("killed");
     let port = free_port();

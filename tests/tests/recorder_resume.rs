@@ -9,13 +9,14 @@ mod recorder_support;
 
 use e2e_tests::{
     assert_success, bin, finish, free_port, lab_run, read_json, run_dir, temp_dir, unique_run,
-    RUN_WAIT,
+    EVENT_WAIT, RUN_WAIT,
 };
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
 use recorder_support::*;
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
+use std::time::Duration;
 use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::process::Command;
 
@@ -50,8 +51,14 @@ fn copy_dir(from: &Path, to: &Path) {
     }
 }
 
-/// Runs lab until it has printed episode `after`, then SIGKILLs it and
-/// every child (nothing is shut down cleanly); returns the run directory.
+/// Runs lab until it has printed episode `after` and the recorder has put
+/// `after` whole episodes on disk, then SIGKILLs lab and every child
+/// (nothing is shut down cleanly); returns the run directory.
+///
+/// The second condition is waited for, not assumed: the recorder closes a
+/// chunk at most `--flush-ms` (100 ms) after it opened, and a small valve
+/// run's episodes come about 100 ms apart, so when lab prints episode
+/// `after` the previous episode's chunk may still be open.
 async fn killed_run(experiment: &Path, out: &Path, after: u32) -> PathBuf {
     let mut cmd = lab_run(experiment, out, &unique_run("resume"), free_port());
     cmd.args(["--seed", "4"]);
@@ -70,8 +77,27 @@ async fn killed_run(experiment: &Path, out: &Path, after: u32) -> PathBuf {
     .await
     .expect("lab printed the episode in time");
     assert!(seen, "lab ended before episode {after}");
+    let log = run_dir(out).join("log.mcap");
+    let on_disk = tokio::time::timeout(EVENT_WAIT, async {
+        loop {
+            // The writer is mid-chunk: read up to its cut; a read that
+            // fails (a header half written, say) is retried.
+            if let Ok(run) = learner::offline::read_run(&log, true) {
+                if run.episodes.len() >= after as usize {
+                    return run.episodes.len();
+                }
+            }
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    })
+    .await
+    .unwrap_or_else(|_| panic!("{after} episodes were not on disk in {EVENT_WAIT:?}"));
     let children = children_of(lab_pid);
-    assert_eq!(children.len(), 4, "{children:?}");
+    assert_eq!(
+        children.len(),
+        4,
+        "the run ended while {on_disk} episodes were on disk: {children:?}"
+    );
     kill(Pid::from_raw(lab_pid as i32), Signal::SIGKILL).unwrap();
     for (pid, _) in &children {
         let _ = kill(Pid::from_raw(*pid), Signal::SIGKILL);
