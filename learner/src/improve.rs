@@ -16,7 +16,8 @@
 //!   iterations warm-start from the previous policy, as PILCO does.
 //!   `restarts` adds runs from fresh random controllers (and
 //!   `first_restarts` more where there is no previous policy); the lowest
-//!   `J` wins.
+//!   `J` wins. A start whose policy search fails is skipped with a warning
+//!   (and counted in the status); the iteration fails only if all do.
 //!
 //! Everything is seeded by the caller, and the maths gives the same bits
 //! for any `threads` count, so the same data and seeds give bit-identical
@@ -545,8 +546,21 @@ pub fn improve(
     }
     let mut best: Option<(RunOutcome, LearnedController)> = None;
     let mut evals = 0;
+    // A start whose policy search fails (a degenerate warm start whose
+    // propagated variance rounds negative, say) is skipped: the other
+    // starts still count. The iteration fails only if every start does.
+    let total = starts.len();
+    let mut failed: Vec<(usize, SearchFailure)> = Vec::new();
     for (start, controller) in starts.into_iter().enumerate() {
-        let (out, controller) = optimise_any(config, &model, controller, start, progress)?;
+        let (out, controller) = match optimise_any(config, &model, controller, start, progress) {
+            Ok(done) => done,
+            Err(ImproveError::Search(e)) => {
+                tracing::warn!(start, of = total, error = %e, "optimisation start failed; skipped");
+                failed.push((start, e));
+                continue;
+            }
+            Err(e) => return Err(e),
+        };
         evals += out.evals;
         tracing::debug!(start, j = out.j, status = %out.status, "optimisation run done");
         if best.as_ref().is_none_or(|(b, _)| out.j < b.j) {
@@ -554,7 +568,18 @@ pub fn improve(
         }
     }
     let Some((out, controller)) = best else {
-        unreachable_empty()?
+        return match failed.into_iter().next() {
+            Some((_, e)) => Err(ImproveError::Search(e)),
+            None => unreachable_empty(),
+        };
+    };
+    let status = match failed.as_slice() {
+        [] => out.status,
+        [(start, e), ..] => format!(
+            "{}; {} of {total} starts failed (start {start}: {e})",
+            out.status,
+            failed.len()
+        ),
     };
     Ok(Improvement {
         controller,
@@ -566,7 +591,7 @@ pub fn improve(
         optimise_secs: t1.elapsed().as_secs_f64(),
         evals,
         iterations: out.iterations,
-        status: out.status,
+        status,
         predicted_means: out.means,
     })
 }
@@ -715,6 +740,48 @@ mod tests {
         assert_eq!(warm0.predicted_j.to_bits(), warm2.predicted_j.to_bits());
         assert_eq!(warm0.evals, warm2.evals);
         assert_eq!(warm0.controller.to_params(), warm2.controller.to_params());
+    }
+
+    #[test]
+    fn a_failing_start_is_skipped_and_the_other_starts_count() {
+        let (mut config, data) = small_valve_problem();
+        let mut quiet = |_: Progress| {};
+        let plain = improve(&config, &data, None, 1, 2, &mut quiet).unwrap();
+        // A warm start whose pseudo targets are 1e160: β is finite, but
+        // βᵀQβ overflows, so J cannot be evaluated at the start.
+        let LearnedController::Rbf(mut bad) = plain.controller.clone() else {
+            panic!("the valve experiment uses an RBF controller")
+        };
+        let mut p = bad.params();
+        let targets = bad.inner().num_centres() * bad.action_dim();
+        let len = p.len();
+        for v in &mut p[len - targets..] {
+            *v = 1e160;
+        }
+        bad.set_params(&p).unwrap();
+        let bad = LearnedController::Rbf(bad);
+
+        // Alone it fails the iteration, with the search's reason ...
+        config.restarts = 0;
+        let err = improve(&config, &data, Some(&bad), 1, 3, &mut quiet).unwrap_err();
+        assert!(matches!(err, ImproveError::Search(_)), "{err}");
+        // ... with a random restart beside it, the restart's run is kept.
+        config.restarts = 1;
+        let out = improve(&config, &data, Some(&bad), 1, 3, &mut quiet).unwrap();
+        assert!(out.predicted_j.is_finite());
+        assert!(
+            out.status.contains("1 of 2 starts failed (start 0: "),
+            "{}",
+            out.status
+        );
+        // That restart is the first random controller of the policy seed,
+        // the one a first iteration starts from: the same run, to the bit.
+        config.restarts = 0;
+        config.first_restarts = 0;
+        let alone = improve(&config, &data, None, 1, 3, &mut quiet).unwrap();
+        assert_eq!(out.predicted_j.to_bits(), alone.predicted_j.to_bits());
+        assert_eq!(out.controller.to_params(), alone.controller.to_params());
+        assert_eq!(out.evals, alone.evals);
     }
 
     #[test]
