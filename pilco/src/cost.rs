@@ -795,13 +795,9 @@ mod tests {
     /// matrices that need row exchanges; a singular one gives 0.
     #[test]
     fn small_lu_matches_faer() {
-        let mut state = 0x1234_5678_9abc_def1_u64;
-        let mut unif = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
-        };
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x1234_5678_9abc_def1_u64);
+        let mut unif = move || rng.gen_range(-1.0_f64..1.0);
         for d in [1, 2, 3, 5, 9] {
             for trial in 0..20 {
                 // Small diagonal: pivoting is needed.

@@ -2170,13 +2170,9 @@ mod kernel_tests {
     /// unlike [`model`]'s 17 levels per input.
     fn distinct_model(n: usize, d: usize, e: usize) -> (GpModel, Vec<f64>, Mat<f64>) {
         let (gp, mu, sigma) = model(n, d, e);
-        let mut state = 0x2545_f491_4f6c_dd1d_u64;
-        let mut unif = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
-        };
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x2545_f491_4f6c_dd1d_u64);
+        let mut unif = move || rng.gen_range(-1.0_f64..1.0);
         let x = Mat::from_fn(n, d, |_, _| unif());
         let y = Mat::from_fn(n, e, |i, o| {
             (x[(i, o % d)] + 0.3 * x[(i, (o + 1) % d)]).sin()
@@ -2212,8 +2208,8 @@ mod kernel_tests {
     /// sum of terms up to `κ = Σ|Ω_ij| / max|S|` times larger than itself
     /// (10⁴ to 10⁷ here: small noise, large `β` and `K⁻¹`), so two
     /// roundings of it differ by up to about `ε κ` of its size, and the
-    /// derivatives, made of the same sums, likewise. Measured: 0.02 to 0.08
-    /// of `ε κ` for every output; a slip in the symmetric algebra (a factor
+    /// derivatives, made of the same sums, likewise. Measured: at most 0.09
+    /// of `ε κ` over the outputs; a slip in the symmetric algebra (a factor
     /// 2, a missed diagonal) is of the order of `S` itself.
     #[test]
     fn symmetric_pairs_match_the_whole_omega() {

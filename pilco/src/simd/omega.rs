@@ -694,13 +694,9 @@ pub(crate) mod tests {
             eprintln!("no AVX-512 here (or capped by PILCO_SIMD): kernel not run");
             return;
         }
-        let mut state = 0x9e37_79b9_7f4a_7c15_u64;
-        let mut unif = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-        };
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x9e37_79b9_7f4a_7c15_u64);
+        let mut unif = move || rng.gen_range(-0.5_f64..0.5);
         for n in [1, 3, 7, 8, 9, 15, 16, 17, 23, 75, 130] {
             for d in [1, 2, 3, 8] {
                 for (diag, sym) in [(false, false), (true, false), (false, true), (true, true)] {
