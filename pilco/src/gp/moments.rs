@@ -295,6 +295,22 @@ thread_local! {
     /// against it.
     #[cfg(test)]
     static FULL_OMEGA_ONLY: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+    /// Set by tests to keep a mean-only model's `S = Σ Ω - m mᵀ` as it
+    /// comes, to measure what [`mean_only_cov`] gains.
+    #[cfg(test)]
+    static STABLE_COV_OFF: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+#[inline(always)]
+fn stable_cov_off() -> bool {
+    #[cfg(test)]
+    {
+        STABLE_COV_OFF.with(|c| c.get())
+    }
+    #[cfg(not(test))]
+    {
+        false
+    }
 }
 
 #[inline(always)]
@@ -325,6 +341,10 @@ struct OutputMean {
     z: Mat<f64>,
     /// `Σ_i w_i η_i ⊗ η_i ⊗ η_i` as D x D², derivatives only.
     t3: Mat<f64>,
+    /// Mean-only models: `log q_i` and `w_i = β_i q_i` (n), for the
+    /// cancellation-free covariance ([`mean_only_cov`]); empty otherwise.
+    lq: Vec<f64>,
+    w: Vec<f64>,
 }
 
 /// Moment matching of `parts` at `x ~ N(mu, sigma)`.
@@ -1100,6 +1120,51 @@ struct PairCtx<'c, 'a> {
     full: bool,
 }
 
+/// `Cov[g_a, g_b]` of a mean-only model without the cancellation of
+/// `Σ_ij β_ai β_bj Q_ij - m_a m_b`: with `w_i = β_i q_i` and
+/// `Q_ij = q_ai q_bj exp(δ_ij)`,
+///
+/// `S_ab = Σ_ij w_ai w_bj expm1(δ_ij)`, `δ_ij = L_ij - log q_ai - log q_bj`,
+///
+/// `L_ij = f_i + g_j + (Zk ζᵀ)_ij` the exponent of `Q_ij`. Each term is
+/// then of the size of the covariance it contributes rather than of
+/// `|w_ai w_bj|`: smaller by `|δ_ij|`, which is about `(spread / ℓ)²` when
+/// the length scales are long. (A rounding error common to all `δ_ij`, in
+/// the log-determinant terms, changes `S_ab` by that error times `Σ Ω`,
+/// which is harmless.) Sums over `i` in order, then over `j` in order.
+fn mean_only_cov(
+    oa: &OutputMean,
+    ob: &OutputMean,
+    fi: &[f64],
+    gj: &[f64],
+    zk: &Mat<f64>,
+    zeta: MatRef<'_, f64>,
+) -> f64 {
+    let (n, d) = (zeta.nrows(), zeta.ncols());
+    let mut s = 0.0;
+    for j in 0..n {
+        let wbj = ob.w[j];
+        if wbj == 0.0 {
+            continue;
+        }
+        let gl = gj[j] - ob.lq[j];
+        let mut col = 0.0;
+        for i in 0..n {
+            let wai = oa.w[i];
+            if wai == 0.0 {
+                continue;
+            }
+            let mut cross = 0.0;
+            for k in 0..d {
+                cross += zk[(i, k)] * zeta[(j, k)];
+            }
+            col += wai * ((fi[i] - oa.lq[i]) + gl + cross).exp_m1();
+        }
+        s += wbj * col;
+    }
+    s
+}
+
 /// One output pair's results.
 struct PairOut {
     a: usize,
@@ -1401,6 +1466,18 @@ fn pair_pass(
     let mut s_ab = t - ma * mb;
     if diag {
         s_ab += oa.signal_var;
+    }
+    if !full && !stable_cov_off() {
+        // `Σ Ω - m_a m_b` rounds with an error of order `ε Σ_ij |Ω_ij|`,
+        // bounded by `ε B` with `B = σ_a² σ_b² |β_a|₁ |β_b|₁` (each
+        // `Q_ij ≤ σ_a² σ_b²`). Where that could exceed 1e-10 of the result
+        // (large β of both signs: an RBF policy with long length scales),
+        // the covariance is summed in the cancellation-free form instead.
+        let l1 = |b: &[f64]| b.iter().map(|v| v.abs()).sum::<f64>();
+        let bound = oa.signal_var * ob.signal_var * l1(oa.beta) * l1(ob.beta);
+        if f64::EPSILON * bound > 1e-10 * s_ab.abs() {
+            s_ab = mean_only_cov(&outs[a], &outs[bidx], fi, gj, zk, zeta);
+        }
     }
 
     let mut cached = None;
@@ -1739,6 +1816,10 @@ fn moment_match_body(
         }
         // q_i = exp(log c - quad_i / 2) in a loop of its own (it vectorises),
         // then w = β ∘ q and its sum m in order.
+        let mut lq = Vec::new();
+        if !full {
+            lq.extend(w.iter().map(|q| log_c - 0.5 * q));
+        }
         for q in w.iter_mut() {
             *q = exp_fast(log_c - 0.5 * *q);
         }
@@ -1837,7 +1918,16 @@ fn moment_match_body(
                 },
             });
         }
-        outs.push(OutputMean { p, m, vt, z, t3 });
+        let w_kept = if full { Vec::new() } else { w.clone() };
+        outs.push(OutputMean {
+            p,
+            m,
+            vt,
+            z,
+            t3,
+            lq,
+            w: w_kept,
+        });
     }
 
     // ---- Covariance pass over output pairs ------------------------------
@@ -2245,6 +2335,144 @@ mod kernel_tests {
                 assert!(
                     err <= f64::EPSILON * kappa * scale,
                     "n {n}, D {d}, E {e}, output {i}: {err:e} of {scale:e}, kappa {kappa:e}"
+                );
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod mean_only_tests {
+    use super::STABLE_COV_OFF;
+    use crate::controller::rbf::{NOISE_STD, S_REGULARISER};
+    use crate::controller::{Controller, RbfController};
+    use faer::Mat;
+
+    /// Policy v3 of a valve run (seed 1), as logged: ten centres, β up to
+    /// 4e5 of both signs, length scales e^6.0 ≈ 400 and e^8.07 ≈ 3200
+    /// against centres spread over ≈ 50, so its kernel matrix is all but
+    /// rank one.
+    const CENTRES: [[f64; 2]; 10] = [
+        [20.09315242756476, -9.151217914507514],
+        [4.062305299396859, 19.219866519849532],
+        [-7.653889337499564, -33.67498754079539],
+        [-10.08327141995296, -25.351743227100375],
+        [7.258808875627231, 18.427602772584613],
+        [-0.4680961229379087, -32.2402958533449],
+        [2.9381437280567813, 26.406331947728436],
+        [7.543855736884383, 7.24337100292535],
+        [18.55106940475055, 26.680559198036004],
+        [12.303412610537368, 47.67653727021701],
+    ];
+    const BETA: [f64; 10] = [
+        -101438.4809602894,
+        -67069.18046271971,
+        89872.57113975169,
+        10544.090321898475,
+        -61707.970723357976,
+        36631.741957361344,
+        200953.9600960312,
+        -360458.450083202,
+        412254.35209507047,
+        -159388.6205786344,
+    ];
+    const LOG_LS: [f64; 2] = [5.999282478624195, 8.072368492094744];
+
+    fn degenerate_policy() -> RbfController {
+        let ls = LOG_LS.map(f64::exp);
+        let nc = CENTRES.len();
+        // Targets y = (K + σ_n² I) β, so that the network's β is (up to the
+        // solve's rounding) the logged one.
+        let k = |i: usize, j: usize| {
+            let q: f64 = (0..2)
+                .map(|c| ((CENTRES[i][c] - CENTRES[j][c]) / ls[c]).powi(2))
+                .sum();
+            (-0.5 * q).exp() + if i == j { NOISE_STD * NOISE_STD } else { 0.0 }
+        };
+        let y: Vec<f64> = (0..nc)
+            .map(|i| (0..nc).map(|j| k(i, j) * BETA[j]).sum())
+            .collect();
+        let mut p = vec![LOG_LS[0], LOG_LS[1], 0.0, NOISE_STD.ln()];
+        for c in 0..2 {
+            p.extend(CENTRES.iter().map(|x| x[c]));
+        }
+        p.extend(&y);
+        RbfController::from_params(2, 1, nc, &p).unwrap()
+    }
+
+    /// `Var[π(x)]`, `x ~ N(mu, diag(sd²))`, by the trapezoid rule on
+    /// ±12 sd with steps of sd / 8 in each dimension, using the network's
+    /// own β. The integrand is analytic and Gaussian-weighted, for which the
+    /// rule's error falls like exp(-2π² / h²) (h = 1/8 in units of sd:
+    /// below 1e-300), and the cut at 12 sd leaves e^-72 of the mass; what
+    /// remains is evaluating π, whose terms (≤ 4e5) round to ≈ 1e-10 at
+    /// each node, which moves the variance by ≈ 1e-10 sd(π) at most. Two
+    /// passes (mean, then squared deviations).
+    fn quadrature_variance(rbf: &RbfController, mu: [f64; 2], sd: [f64; 2]) -> f64 {
+        let beta = rbf.model().beta(0).unwrap().to_vec();
+        let centres = rbf.centres();
+        let ls = rbf.log_lengthscales();
+        let ls = [ls[(0, 0)].exp(), ls[(0, 1)].exp()];
+        let f = |x: [f64; 2]| -> f64 {
+            (0..beta.len())
+                .map(|i| {
+                    let q: f64 = (0..2)
+                        .map(|c| ((x[c] - centres[(i, c)]) / ls[c]).powi(2))
+                        .sum();
+                    beta[i] * (-0.5 * q).exp()
+                })
+                .sum()
+        };
+        let steps = 96_i32;
+        let h = 12.0 / f64::from(steps);
+        let mut nodes = Vec::new();
+        for a in -steps..=steps {
+            for b in -steps..=steps {
+                let (ua, ub) = (f64::from(a) * h, f64::from(b) * h);
+                let w = (-0.5 * (ua * ua + ub * ub)).exp();
+                nodes.push((w, f([mu[0] + sd[0] * ua, mu[1] + sd[1] * ub])));
+            }
+        }
+        let total: f64 = nodes.iter().map(|n| n.0).sum();
+        let mean = nodes.iter().map(|n| n.0 * n.1).sum::<f64>() / total;
+        nodes
+            .iter()
+            .map(|n| n.0 * (n.1 - mean).powi(2))
+            .sum::<f64>()
+            / total
+    }
+
+    /// The cancellation-free covariance against quadrature, and what it
+    /// replaced. Measured relative errors: 1.9e-10 to 7.1e-9 (at the
+    /// tightest inputs that is ≈ 5e-12 absolute, the quadrature's own
+    /// level), against 2e-6 to 0.10 for `Σ Ω - m²` as it comes, whose
+    /// rounding (≈ ε |β|₁² ≈ 5e-4) is of the size of the variance itself
+    /// where the input is tight. The bound, 1e-7, leaves a margin of 14.
+    #[test]
+    fn a_degenerate_rbf_policy_keeps_its_variance() {
+        let rbf = degenerate_policy();
+        for (mu, sd, plain_off) in [
+            ([90.0, 0.0], [0.2, 1.0], true),
+            ([90.0, 0.0], [2.0, 10.0], false),
+            ([60.0, 20.0], [5.0, 30.0], false),
+            ([10.0, 0.0], [0.2, 1.0], true),
+        ] {
+            let s = Mat::from_fn(2, 2, |i, j| if i == j { sd[i] * sd[i] } else { 0.0 });
+            let truth = quadrature_variance(&rbf, mu, sd) + S_REGULARISER;
+            let stable = rbf.moments(&mu, s.as_ref(), false).unwrap().cov[(0, 0)];
+            STABLE_COV_OFF.with(|c| c.set(true));
+            let plain = rbf.moments(&mu, s.as_ref(), false).unwrap().cov[(0, 0)];
+            STABLE_COV_OFF.with(|c| c.set(false));
+            let rel = |v: f64| ((v - truth) / truth).abs();
+            assert!(
+                rel(stable) < 1e-7,
+                "mu {mu:?}, sd {sd:?}: {stable:e} vs {truth:e}"
+            );
+            // The test sees the difference: the plain form is far off here.
+            if plain_off {
+                assert!(
+                    rel(plain) > 1e-3,
+                    "mu {mu:?}, sd {sd:?}: plain {plain:e} vs {truth:e}"
                 );
             }
         }
