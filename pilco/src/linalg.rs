@@ -781,6 +781,47 @@ pub fn exp_fma(x: f64) -> f64 {
     exp_scale(x, t, EXP_SHIFT, p)
 }
 
+/// `expm1(x) = eˣ - 1`, accurate near 0 (within three ulp of libm's
+/// `exp_m1` where measured), written, like [`exp_fast`], so that loops over
+/// it vectorise: for `|x| < 0.7` the Taylor series `x Σ_{k≤16} xᵏ/(k+1)!`
+/// (truncation below 1e-19 relative), beyond it `exp_fast(x) - 1`, which
+/// has little cancellation there (`|eˣ - 1|` is at least 0.5).
+#[inline(always)]
+pub fn expm1_fast(x: f64) -> f64 {
+    let mut p = EXPM1_POLY[0];
+    for &c in &EXPM1_POLY[1..] {
+        p = p * x + c;
+    }
+    let small = x * p;
+    let large = exp_fast(x) - 1.0;
+    if x.abs() < 0.7 {
+        small
+    } else {
+        large
+    }
+}
+
+/// `1/(k+1)!` for k = 16 down to 0, for [`expm1_fast`]'s Horner rule.
+const EXPM1_POLY: [f64; 17] = [
+    1.0 / 355_687_428_096_000.0,
+    1.0 / 20_922_789_888_000.0,
+    1.0 / 1_307_674_368_000.0,
+    1.0 / 87_178_291_200.0,
+    1.0 / 6_227_020_800.0,
+    1.0 / 479_001_600.0,
+    1.0 / 39_916_800.0,
+    1.0 / 3_628_800.0,
+    1.0 / 362_880.0,
+    1.0 / 40_320.0,
+    1.0 / 5_040.0,
+    1.0 / 720.0,
+    1.0 / 120.0,
+    1.0 / 24.0,
+    1.0 / 6.0,
+    0.5,
+    1.0,
+];
+
 /// Replace every entry of `xs` by its exponential ([`exp_fast`]).
 #[inline]
 pub fn exp_slice(xs: &mut [f64]) {
@@ -810,6 +851,36 @@ mod exp_tests {
         for v in [-1e-300, 0.0, 1e-300, 1e-12, -1e-12, 1.0, -1.0] {
             assert!((exp_fast(v) - v.exp()).abs() <= 2.0 * f64::EPSILON * v.exp());
         }
+    }
+
+    #[test]
+    fn expm1_fast_is_within_three_ulp_of_libm() {
+        let mut worst = 0.0_f64;
+        let mut check = |v: f64| {
+            let (a, b) = (super::expm1_fast(v), v.exp_m1());
+            worst = worst.max((a - b).abs() / (f64::EPSILON * b.abs()));
+        };
+        // Near 0 (both sides of the switch at 0.7) on a fine grid, tiny
+        // arguments, and the whole range of exp.
+        let mut x = -1.5;
+        while x < 1.5 {
+            check(x);
+            x += 0.000_731;
+        }
+        for k in 1..300 {
+            check(10f64.powi(-k));
+            check(-(10f64.powi(-k)));
+        }
+        let mut x = -708.0;
+        while x < 709.0 {
+            check(x + 0.123_456_789);
+            x += 0.731;
+        }
+        assert!(worst <= 3.0, "worst error {worst} ulp");
+        assert_eq!(super::expm1_fast(0.0), 0.0);
+        assert_eq!(super::expm1_fast(-800.0), -1.0);
+        assert_eq!(super::expm1_fast(710.0), f64::INFINITY);
+        assert!(super::expm1_fast(f64::NAN).is_nan());
     }
 
     #[test]

@@ -41,7 +41,8 @@ use crate::simd::{dispatch, Kernel};
 
 use super::{GpError, GpModel};
 use crate::linalg::{
-    exp_fast, exp_fma, matmul_small, spd_inverse_logdet_into, symmetrise_cov_columns, vec_index,
+    exp_fast, exp_fma, expm1_fast, matmul_small, spd_inverse_logdet_into, symmetrise_cov_columns,
+    vec_index,
 };
 
 /// A Gaussian input `N(mean, cov)`.
@@ -1131,7 +1132,9 @@ struct PairCtx<'c, 'a> {
 /// `|w_ai w_bj|`: smaller by `|δ_ij|`, which is about `(spread / ℓ)²` when
 /// the length scales are long. (A rounding error common to all `δ_ij`, in
 /// the log-determinant terms, changes `S_ab` by that error times `Σ Ω`,
-/// which is harmless.) Sums over `i` in order, then over `j` in order.
+/// which is harmless.) `expm1` by [`expm1_fast`]; each column's sum by
+/// [`sum_lanes`], the columns in order: the same bits at every vector width.
+#[inline(always)]
 fn mean_only_cov(
     oa: &OutputMean,
     ob: &OutputMean,
@@ -1139,28 +1142,35 @@ fn mean_only_cov(
     gj: &[f64],
     zk: &Mat<f64>,
     zeta: MatRef<'_, f64>,
+    tmp: &mut [f64],
 ) -> f64 {
     let (n, d) = (zeta.nrows(), zeta.ncols());
+    let (wa, lqa, fi) = (&oa.w[..n], &oa.lq[..n], &fi[..n]);
+    let t = &mut tmp[..n];
     let mut s = 0.0;
     for j in 0..n {
         let wbj = ob.w[j];
         if wbj == 0.0 {
             continue;
         }
+        // δ_ij for this column: the row and column parts, then the cross
+        // term over k in order, then w_ai expm1(δ_ij) (0 where w_ai is: q_ai
+        // underflowed, and δ_ij may be huge).
         let gl = gj[j] - ob.lq[j];
-        let mut col = 0.0;
-        for i in 0..n {
-            let wai = oa.w[i];
-            if wai == 0.0 {
-                continue;
-            }
-            let mut cross = 0.0;
-            for k in 0..d {
-                cross += zk[(i, k)] * zeta[(j, k)];
-            }
-            col += wai * ((fi[i] - oa.lq[i]) + gl + cross).exp_m1();
+        for ((ti, f), l) in t.iter_mut().zip(fi).zip(lqa) {
+            *ti = (f - l) + gl;
         }
-        s += wbj * col;
+        for k in 0..d {
+            let z = zeta[(j, k)];
+            for (ti, c) in t.iter_mut().zip(&zk.col_as_slice(k)[..n]) {
+                *ti += c * z;
+            }
+        }
+        for (ti, w) in t.iter_mut().zip(wa) {
+            let e = expm1_fast(*ti);
+            *ti = if *w == 0.0 { 0.0 } else { w * e };
+        }
+        s += wbj * sum_lanes(t);
     }
     s
 }
@@ -1476,7 +1486,7 @@ fn pair_pass(
         let l1 = |b: &[f64]| b.iter().map(|v| v.abs()).sum::<f64>();
         let bound = oa.signal_var * ob.signal_var * l1(oa.beta) * l1(ob.beta);
         if f64::EPSILON * bound > 1e-10 * s_ab.abs() {
-            s_ab = mean_only_cov(&outs[a], &outs[bidx], fi, gj, zk, zeta);
+            s_ab = mean_only_cov(&outs[a], &outs[bidx], fi, gj, zk, zeta, tmp);
         }
     }
 
@@ -2443,7 +2453,7 @@ mod mean_only_tests {
     }
 
     /// The cancellation-free covariance against quadrature, and what it
-    /// replaced. Measured relative errors: 1.9e-10 to 7.1e-9 (at the
+    /// replaced. Measured relative errors: 3.0e-10 to 7.1e-9 (at the
     /// tightest inputs that is ≈ 5e-12 absolute, the quadrature's own
     /// level), against 2e-6 to 0.10 for `Σ Ω - m²` as it comes, whose
     /// rounding (≈ ε |β|₁² ≈ 5e-4) is of the size of the variance itself
