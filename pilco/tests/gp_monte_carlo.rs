@@ -98,8 +98,13 @@ fn batch_predict(model: &GpModel, xs: &Mat<f64>) -> (Mat<f64>, Mat<f64>) {
         for j in 0..n {
             let nj: f64 = (0..d).map(|c| x[(j, c)] * xl[(j, c)]).sum();
             let col = kx.col_as_slice_mut(j);
+            // pilco's exp_fast (within 2.2 ulp of libm, tested in linalg),
+            // not libm's: right after faer's matrix product the upper vector
+            // registers are left dirty, and on some hosts each libm exp call
+            // then pays an SSE/AVX state transition (measured 240 ns a call
+            // instead of 10; this file took 160 s instead of a few).
             for s in 0..bn {
-                col[s] = (ln_sf2 + col[s] - 0.5 * ns[s] - 0.5 * nj).exp();
+                col[s] = pilco::linalg::exp_fast(ln_sf2 + col[s] - 0.5 * ns[s] - 0.5 * nj);
             }
         }
         // kᵀ(K+σ²I)⁻¹k = |L⁻¹ k|² with one triangular solve for the batch.
