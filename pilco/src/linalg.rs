@@ -702,9 +702,15 @@ pub(crate) const EXP_LN2_HI: f64 = 6.931_471_803_691_238e-1;
 pub(crate) const EXP_LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
 /// 1.5 * 2^52: adding it rounds to an integer held in the low mantissa bits.
 pub(crate) const EXP_SHIFT: f64 = 6_755_399_441_055_744.0;
-/// The Taylor polynomial of `exp` of degree 12 on |r| <= ln2/2 (truncation
-/// < 2e-16 relative), highest coefficient first, for Horner's rule.
-pub(crate) const EXP_POLY: [f64; 13] = [
+/// `1/k!` for k = 17 down to 0: the Taylor coefficients of `exp`
+/// (degree 12, [`EXP_POLY`]) and of `expm1(x) / x` (degree 16,
+/// [`EXPM1_POLY`]), highest first, for Horner's rule.
+const INV_FACTORIALS: [f64; 18] = [
+    1.0 / 355_687_428_096_000.0,
+    1.0 / 20_922_789_888_000.0,
+    1.0 / 1_307_674_368_000.0,
+    1.0 / 87_178_291_200.0,
+    1.0 / 6_227_020_800.0,
     1.0 / 479_001_600.0,
     1.0 / 39_916_800.0,
     1.0 / 3_628_800.0,
@@ -719,6 +725,21 @@ pub(crate) const EXP_POLY: [f64; 13] = [
     1.0,
     1.0,
 ];
+
+/// `N` consecutive entries of [`INV_FACTORIALS`] from `start`.
+const fn inv_factorials<const N: usize>(start: usize) -> [f64; N] {
+    let mut out = [0.0; N];
+    let mut i = 0;
+    while i < N {
+        out[i] = INV_FACTORIALS[start + i];
+        i += 1;
+    }
+    out
+}
+
+/// The Taylor polynomial of `exp` of degree 12 on |r| <= ln2/2 (truncation
+/// < 2e-16 relative), `1/12!` down to `1/0!`.
+pub(crate) const EXP_POLY: [f64; 13] = inv_factorials(5);
 
 /// `exp(x)` to within two ulp of the correctly rounded result, written so
 /// that loops over it vectorise (no libm call, no branch on the hot path).
@@ -801,26 +822,9 @@ pub fn expm1_fast(x: f64) -> f64 {
     }
 }
 
-/// `1/(k+1)!` for k = 16 down to 0, for [`expm1_fast`]'s Horner rule.
-const EXPM1_POLY: [f64; 17] = [
-    1.0 / 355_687_428_096_000.0,
-    1.0 / 20_922_789_888_000.0,
-    1.0 / 1_307_674_368_000.0,
-    1.0 / 87_178_291_200.0,
-    1.0 / 6_227_020_800.0,
-    1.0 / 479_001_600.0,
-    1.0 / 39_916_800.0,
-    1.0 / 3_628_800.0,
-    1.0 / 362_880.0,
-    1.0 / 40_320.0,
-    1.0 / 5_040.0,
-    1.0 / 720.0,
-    1.0 / 120.0,
-    1.0 / 24.0,
-    1.0 / 6.0,
-    0.5,
-    1.0,
-];
+/// `1/(k+1)!` for k = 16 down to 0 (`1/17!` to `1/1!`), for
+/// [`expm1_fast`]'s Horner rule.
+const EXPM1_POLY: [f64; 17] = inv_factorials(0);
 
 /// Replace every entry of `xs` by its exponential ([`exp_fast`]).
 #[inline]

@@ -98,7 +98,7 @@ fn batch_predict(model: &GpModel, xs: &Mat<f64>) -> (Mat<f64>, Mat<f64>) {
         for j in 0..n {
             let nj: f64 = (0..d).map(|c| x[(j, c)] * xl[(j, c)]).sum();
             let col = kx.col_as_slice_mut(j);
-            // pilco's exp_fast (within 2.2 ulp of libm, tested in linalg),
+            // pilco's exp_fast (within two ulp of libm, tested in linalg),
             // not libm's: right after faer's matrix product the upper vector
             // registers are left dirty, and on some hosts each libm exp call
             // then pays an SSE/AVX state transition (measured 240 ns a call
