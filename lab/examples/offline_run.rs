@@ -1,8 +1,9 @@
 //! An experiment's whole learning protocol in one process, without Zenoh:
-//! the same experiment file and overrides as `lab run`, the same seeds,
-//! the policy runner's episode policy, the learner's iteration, and the
-//! plant behind the same [`bus::Plant`] trait, stepped in-line as the
-//! plant node does in lockstep. For tuning an experiment quickly (two runs
+//! the same experiment file and overrides as `lab run`, the learner's own
+//! protocol engine ([`learner::protocol::Protocol`]: the same episodes,
+//! seeds, iterations and failure rule), the policy runner's episode
+//! policy, and the plant behind the same [`bus::Plant`] trait, stepped
+//! in-line as the plant node does in lockstep. For tuning an experiment quickly (two runs
 //! fit on two cores) and for profiling the learner; `lab run` is the
 //! product.
 //!
@@ -16,12 +17,11 @@
 //! writes `rollouts.json` (and `then-rollouts.json`) as `lab` does.
 
 use anyhow::{bail, Context, Result};
-use bus::{ActionBounds, ControllerParams, EpisodeMode, Plant, PolicyMsg, RolloutMsg};
+use bus::{EpisodeMode, Plant, PolicyMsg, RolloutMsg};
 use lab::resolve::{find_experiment, resolve, Overrides, PlantConfig};
 use learner::offline::controller_from_policy;
-use learner::{
-    derive_seed, improve, Dataset, Experiment, LearnConfig, LearnedController, MeanChoice, SeedUse,
-};
+use learner::protocol::{EpisodePlan, Prepared, Protocol, Step};
+use learner::{Controller, Dataset, Experiment, MeanChoice};
 use policy_runner::policy::EpisodePolicy;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -45,15 +45,13 @@ fn rollout(
     plant: &mut dyn Plant,
     cost: &bus::CostFn,
     policy: &PolicyMsg,
-    mode: EpisodeMode,
-    horizon: u32,
-    seed: u64,
+    plan: &EpisodePlan,
 ) -> Result<RolloutMsg> {
     let bounds = plant.action_bounds();
-    let p = EpisodePolicy::new(policy, mode, seed)?;
-    let mut states = vec![plant.reset(seed)?];
+    let p = EpisodePolicy::new(policy, plan.mode, plan.seed)?;
+    let mut states = vec![plant.reset(plan.seed)?];
     let mut actions = Vec::new();
-    for step in 0..horizon {
+    for step in 0..plan.horizon {
         let x = states.last().cloned().unwrap_or_default();
         let u = bounds.clip(&p.action(step, &x)?);
         let out = plant.step(&u)?;
@@ -77,86 +75,68 @@ struct Phase<'a> {
     plant: &'a PlantConfig,
 }
 
-/// Runs `exp`'s episodes from `data` and `previous`; returns the rollouts
-/// and the last policy.
+/// Runs `exp`'s episodes from `data` and `previous` through the protocol
+/// engine; returns the rollouts, the last policy and the dataset.
 fn run_phase(
     phase: &Phase<'_>,
-    data: &mut Dataset,
-    mut previous: Option<LearnedController>,
-) -> Result<(Vec<RolloutMsg>, Option<PolicyMsg>)> {
+    data: Dataset,
+    previous: Option<Controller>,
+) -> Result<(Vec<RolloutMsg>, Option<PolicyMsg>, Dataset)> {
     let exp = phase.exp;
-    let config = LearnConfig::from_experiment(exp)?;
     let (mut plant, cost) = plant(phase.plant)?;
-    let random = PolicyMsg {
-        version: 0,
-        controller: ControllerParams::Random {
-            bounds: ActionBounds::symmetric(&exp.task.action_max),
-        },
-        u_max: exp.task.action_max.clone(),
+    let start = Prepared {
+        dataset: data,
+        warm_start: previous,
+        episode_offset: 0,
     };
-    let report = |index: u32, r: &RolloutMsg| {
-        let score = phase.plant.success(&r.states);
-        println!(
-            "{} episode {index}: cost {:.3}, score {:?}",
-            exp.name,
-            r.cost,
-            score.map(|(ok, s)| (ok, (s * 100.0).round() / 100.0))
-        );
-    };
-    // One episode as the plant node runs it, scored, added to the data.
-    let mut episode = |policy: &PolicyMsg,
-                       mode: EpisodeMode,
-                       index: u32,
-                       data: &mut Dataset,
-                       rollouts: &mut Vec<RolloutMsg>|
-     -> Result<()> {
-        let seed = derive_seed(exp.seed, SeedUse::Episode, u64::from(index));
-        let horizon = exp.protocol.horizon_of(mode);
-        let r = rollout(plant.as_mut(), &cost, policy, mode, horizon, seed)?;
-        report(index, &r);
-        data.add_rollout(&r)?;
-        rollouts.push(r);
-        Ok(())
-    };
+    let mut protocol = Protocol::new(exp, start)?;
     let mut rollouts = Vec::new();
     let mut last = None;
-    let mut index = 0u32;
-    for _ in 0..exp.protocol.random_episodes {
-        episode(&random, EpisodeMode::Random, index, data, &mut rollouts)?;
-        index += 1;
+    loop {
+        match protocol.next_step() {
+            Step::Done => break,
+            Step::Episode(plan) => {
+                let policy = protocol
+                    .policy(plan.policy_version)
+                    .context("the protocol's policy is missing")?
+                    .clone();
+                let r = rollout(plant.as_mut(), &cost, &policy, &plan)?;
+                let score = phase.plant.success(&r.states);
+                println!(
+                    "{} episode {}: cost {:.3}, score {:?}",
+                    exp.name,
+                    plan.index,
+                    r.cost,
+                    score.map(|(ok, s)| (ok, (s * 100.0).round() / 100.0))
+                );
+                rollouts.push(r.clone());
+                protocol.record(&plan, r)?;
+                if plan.mode == EpisodeMode::Policy {
+                    last = Some(policy);
+                }
+            }
+            Step::Learn(it) => {
+                let result = it.run(&mut |_| {});
+                let done = protocol.complete(&it, result)?;
+                let imp = done.improvement;
+                println!(
+                    "{} iteration {}: nlml {:.2}, J {:.3} -> {:.3} ({}, {} line searches, {} evals), train {:.1} s, optimise {:.1} s",
+                    exp.name,
+                    it.iteration,
+                    imp.nlml,
+                    imp.initial_j,
+                    imp.predicted_j,
+                    imp.status,
+                    imp.iterations,
+                    imp.evals,
+                    imp.train_secs,
+                    imp.optimise_secs,
+                );
+            }
+        }
     }
-    for iteration in 0..exp.protocol.learn_episodes {
-        let imp = improve(
-            &config,
-            data,
-            previous.as_ref(),
-            derive_seed(exp.seed, SeedUse::Train, u64::from(iteration)),
-            derive_seed(exp.seed, SeedUse::Policy, u64::from(iteration)),
-            &mut |_| {},
-        )?;
-        println!(
-            "{} iteration {iteration}: nlml {:.2}, J {:.3} -> {:.3} ({}, {} line searches, {} evals), train {:.1} s, optimise {:.1} s",
-            exp.name,
-            imp.nlml,
-            imp.initial_j,
-            imp.predicted_j,
-            imp.status,
-            imp.iterations,
-            imp.evals,
-            imp.train_secs,
-            imp.optimise_secs,
-        );
-        let policy = PolicyMsg {
-            version: u64::from(iteration) + 1,
-            controller: imp.controller.to_params(),
-            u_max: exp.task.action_max.clone(),
-        };
-        episode(&policy, EpisodeMode::Policy, index, data, &mut rollouts)?;
-        previous = Some(imp.controller);
-        last = Some(policy);
-        index += 1;
-    }
-    Ok((rollouts, last))
+    let (_, data) = protocol.finish();
+    Ok((rollouts, last, data))
 }
 
 fn write(out: &Option<PathBuf>, file: &str, rollouts: &[RolloutMsg]) -> Result<()> {
@@ -196,12 +176,12 @@ fn main() -> Result<()> {
     let t_run = Instant::now();
     let first = resolve(&find_experiment(&name)?, &overrides)?;
     let exp = &first.experiment;
-    let mut data = Dataset::new(exp.state_dim(), exp.action_dim());
+    let data = Dataset::new(exp.state_dim(), exp.action_dim());
     let phase = Phase {
         exp,
         plant: &first.plant,
     };
-    let (rollouts, last) = run_phase(&phase, &mut data, None)?;
+    let (rollouts, last, data) = run_phase(&phase, data, None)?;
     write(&out, "rollouts.json", &rollouts)?;
     println!("{} wall {:.1} s", exp.name, t_run.elapsed().as_secs_f64());
     if let Some(then) = then {
@@ -217,7 +197,7 @@ fn main() -> Result<()> {
             exp: &exp2,
             plant: &second.plant,
         };
-        let (rollouts2, _) = run_phase(&phase, &mut data, warm)?;
+        let (rollouts2, _, _) = run_phase(&phase, data, warm)?;
         write(&out, "then-rollouts.json", &rollouts2)?;
         println!("{} wall {:.1} s", exp2.name, t_then.elapsed().as_secs_f64());
     }

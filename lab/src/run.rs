@@ -24,20 +24,21 @@
 
 use crate::children::{describe, ChildSpec, Children, SpawnError};
 use crate::resolve::{find_experiment, resolve, resolve_with, Overrides, ResolveError, Resolved};
-use crate::results::{self, EpisodeSummary, LearnTimings, ResultsError, Summary};
+use crate::results::{self, EpisodeSummary, ResultsError, Summary};
 use bus::{
-    declare_alive, open_session, wait_for_alive, BusError, Dims, EpisodeRequest, NodeName, Phase,
+    declare_alive, open_session, wait_for_alive, BusError, Dims, EpisodeRequest, NodeName,
     PolicyMsg, RolloutMsg, RunKeys, StatusMsg, TypedSubscriber, ZenohArgs, ZenohMode,
 };
 use indicatif::{ProgressBar, ProgressStyle};
-use std::collections::BTreeMap;
 use std::ffi::OsString;
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use thiserror::Error;
 
+mod monitor;
 mod recording;
+use monitor::{episode_line, Monitor};
 pub use recording::{resume_config, LOG_FILE, RECORDER};
 
 /// Node names of the processes `lab` starts.
@@ -213,164 +214,6 @@ fn bin_dir(opts: &RunOptions) -> Result<PathBuf, LabError> {
         .map_or_else(|| PathBuf::from("."), Path::to_path_buf))
 }
 
-/// Everything `lab` learns about the run from the bus.
-#[derive(Debug, Default)]
-struct Monitor {
-    /// The latest request: (wire episode, policy version, mode, when).
-    request: Option<(EpisodeRequest, Instant)>,
-    /// Requests whose rollout has not arrived, by wire episode. A rollout
-    /// and the next request reach `lab` on different paths, so the next
-    /// request may be seen first; a re-issued request (same seed and
-    /// policy) supersedes the earlier one.
-    pending: BTreeMap<u64, (EpisodeRequest, Instant)>,
-    /// Rollouts seen before their request (both may be waiting when `lab`
-    /// looks), by wire episode; matched when the request arrives.
-    early: BTreeMap<u64, RolloutMsg>,
-    last_rollout_at: Option<Instant>,
-    rollouts: Vec<RolloutMsg>,
-    episodes: Vec<EpisodeSummary>,
-    policies: Vec<PolicyMsg>,
-    learn: BTreeMap<u32, LearnTimings>,
-    learn_wall: BTreeMap<u32, f64>,
-    learner_done: bool,
-    last_status: Option<StatusMsg>,
-}
-
-impl Monitor {
-    fn next_index(&self) -> u32 {
-        u32::try_from(self.rollouts.len()).unwrap_or(u32::MAX)
-    }
-
-    fn on_request(&mut self, request: EpisodeRequest) {
-        self.pending.retain(|_, (r, _)| {
-            !(r.seed == request.seed
-                && r.policy_version == request.policy_version
-                && r.mode == request.mode)
-        });
-        // Requests still waiting for their rollouts come before this one.
-        let ahead = u32::try_from(self.pending.len()).unwrap_or(u32::MAX);
-        let index = self.next_index().saturating_add(ahead);
-        if let Some(at) = self.last_rollout_at {
-            self.learn_wall
-                .entry(index)
-                .or_insert(at.elapsed().as_secs_f64());
-        }
-        let now = Instant::now();
-        let wire = request.episode;
-        self.pending.insert(wire, (request.clone(), now));
-        self.request = Some((request, now));
-    }
-
-    /// A rollout that arrived before its request, now that the request is
-    /// here; `None` if there is none.
-    fn take_early(&mut self, wire: u64) -> Option<RolloutMsg> {
-        self.early.remove(&wire)
-    }
-
-    /// Accepts the rollout of a pending request; returns its summary.
-    fn on_rollout(&mut self, rollout: RolloutMsg, resolved: &Resolved) -> Option<&EpisodeSummary> {
-        let Some((request, at)) = self.pending.get(&rollout.episode).cloned() else {
-            let newest = self.request.as_ref().map(|(r, _)| r.episode);
-            if newest.is_none_or(|n| rollout.episode > n) {
-                // Its request has not been seen yet: keep it (a few at most).
-                tracing::debug!(episode = rollout.episode, "rollout before its request");
-                self.early.insert(rollout.episode, rollout);
-                while self.early.len() > 16 {
-                    self.early.pop_first();
-                }
-            } else {
-                tracing::warn!(
-                    episode = rollout.episode,
-                    "rollout of a superseded or unknown request ignored"
-                );
-            }
-            return None;
-        };
-        if rollout.policy_version != request.policy_version {
-            tracing::warn!(
-                episode = rollout.episode,
-                policy_version = rollout.policy_version,
-                expected = request.policy_version,
-                "rollout with another policy version than its request ignored"
-            );
-            return None;
-        }
-        self.pending.remove(&rollout.episode);
-        let index = self.next_index();
-        let transitions = rollout.actions_applied.len();
-        let total = self.episodes.last().map_or(0, |e| e.total_transitions) + transitions;
-        let success = resolved.plant.success(&rollout.states);
-        let mut learn = self.learn.get(&index).cloned();
-        if let Some(wall) = self.learn_wall.get(&index) {
-            learn.get_or_insert_with(LearnTimings::default).wall_secs = Some(*wall);
-        }
-        if request.mode == bus::EpisodeMode::Random {
-            learn = None;
-        }
-        self.episodes.push(EpisodeSummary {
-            index,
-            mode: request.mode,
-            policy_version: request.policy_version,
-            wire_episode: rollout.episode,
-            cost: rollout.cost,
-            success: success.map(|s| s.0),
-            success_score: success.map(|s| s.1),
-            transitions,
-            total_transitions: total,
-            late_steps: rollout.late_steps,
-            rollout_secs: at.elapsed().as_secs_f64(),
-            learn,
-        });
-        self.rollouts.push(rollout);
-        self.last_rollout_at = Some(Instant::now());
-        self.episodes.last()
-    }
-
-    fn on_status(&mut self, status: StatusMsg) {
-        if status.node == LEARNER {
-            if status.phase == Phase::Done {
-                self.learner_done = true;
-            }
-            if let (Some(episode), false) = (status.episode, status.timings.is_empty()) {
-                let index = u32::try_from(episode).unwrap_or(u32::MAX);
-                let t = self.learn.entry(index).or_default();
-                for timing in &status.timings {
-                    match timing.label.as_str() {
-                        "train" => t.train_secs = Some(timing.secs),
-                        "optimise" => t.optimise_secs = Some(timing.secs),
-                        _ => {}
-                    }
-                }
-                t.predicted_j = status.predicted_j;
-                t.nlml = status.nlml;
-            }
-        }
-        self.last_status = Some(status);
-    }
-
-    fn progress_message(&self) -> String {
-        let mut parts = Vec::new();
-        if let Some(s) = &self.last_status {
-            if s.node == LEARNER {
-                let phase = format!("{:?}", s.phase).to_lowercase();
-                parts.push(phase);
-                if s.phase == Phase::Optimising {
-                    if let Some(it) = s.iteration {
-                        parts.push(format!("eval {it}"));
-                    }
-                    if let Some(j) = s.predicted_j {
-                        parts.push(format!("J {j:.3}"));
-                    }
-                }
-            }
-        }
-        if let Some(e) = self.episodes.last() {
-            parts.push(format!("last cost {:.3}", e.cost));
-        }
-        parts.join(" · ")
-    }
-}
-
 struct Bus {
     episodes: TypedSubscriber<EpisodeRequest>,
     rollouts: TypedSubscriber<RolloutMsg>,
@@ -380,8 +223,13 @@ struct Bus {
 
 /// The path plot of the episode just received (Robotino); a plot that
 /// cannot be drawn is logged, never fatal.
-fn plot_last_paths(dir: &Path, resolved: &Resolved, monitor: &Monitor) {
-    let (Some(e), Some(r)) = (monitor.episodes.last(), monitor.rollouts.last()) else {
+fn plot_paths(dir: &Path, resolved: &Resolved, monitor: &Monitor, e: &EpisodeSummary) {
+    let Some(r) = monitor
+        .episodes
+        .iter()
+        .position(|x| x.index == e.index)
+        .and_then(|at| monitor.rollouts.get(at))
+    else {
         return;
     };
     match results::write_episode_paths(dir, &resolved.plant, e.index, &r.states) {
@@ -389,26 +237,6 @@ fn plot_last_paths(dir: &Path, resolved: &Resolved, monitor: &Monitor) {
         Ok(None) => {}
         Err(err) => tracing::warn!(episode = e.index, reason = %err, "no path plot"),
     }
-}
-
-fn episode_line(e: &EpisodeSummary, unit: &str) -> String {
-    let success = match e.success {
-        Some(true) => "success",
-        Some(false) => "no success",
-        None => "",
-    };
-    let score = e
-        .success_score
-        .map(|s| format!(" (final error {s:.2}{unit})"))
-        .unwrap_or_default();
-    let mode = match e.mode {
-        bus::EpisodeMode::Random => "random",
-        bus::EpisodeMode::Policy => "policy",
-    };
-    format!(
-        "episode {} ({mode}, policy v{}): cost {:.3}, {success}{score}, {} transitions",
-        e.index, e.policy_version, e.cost, e.total_transitions
-    )
 }
 
 async fn shutdown_signal() {
@@ -699,11 +527,16 @@ async fn follow(
         ),
     );
 
-    let mut monitor = Monitor::default();
+    let mut monitor = Monitor::new(resolved);
     if let Some(r) = resume {
         recording::seed_monitor(&mut monitor, r, resolved);
-        bar.set_position(monitor.rollouts.len() as u64);
+        bar.set_position(monitor.done() as u64);
     }
+    let show = |bar: &ProgressBar, monitor: &Monitor, e: &EpisodeSummary| {
+        bar.set_position(monitor.done() as u64);
+        say(bar, episode_line(e, resolved.plant.score_unit()));
+        plot_paths(dir, resolved, monitor, e);
+    };
     let outcome: Result<(), LabError> = loop {
         let done_without_learner =
             !learner_spawned && monitor.learner_done && monitor.rollouts.len() as u64 >= total;
@@ -723,29 +556,17 @@ async fn follow(
                 }
             },
             request = bus.episodes.recv_valid() => if let Some(r) = request {
-                let wire = r.episode;
-                monitor.on_request(r);
-                if let Some(early) = monitor.take_early(wire) {
-                    if let Some(e) = monitor.on_rollout(early, resolved) {
-                        let line = episode_line(e, resolved.plant.score_unit());
-                        bar.set_position(monitor.rollouts.len() as u64);
-                        say(&bar, line);
-                        plot_last_paths(dir, resolved, &monitor);
-                    }
+                if let Some(e) = monitor.on_request(r, resolved).cloned() {
+                    show(&bar, &monitor, &e);
                 }
             },
             rollout = bus.rollouts.recv_valid() => if let Some(r) = rollout {
-                if let Some(e) = monitor.on_rollout(r, resolved) {
-                    let line = episode_line(e, resolved.plant.score_unit());
-                    bar.set_position(monitor.rollouts.len() as u64);
-                    say(&bar, line);
-                    plot_last_paths(dir, resolved, &monitor);
+                if let Some(e) = monitor.on_rollout(r, resolved).cloned() {
+                    show(&bar, &monitor, &e);
                 }
             },
             policy = bus.policies.recv_valid() => if let Some(p) = policy {
-                if monitor.policies.last().is_none_or(|l| p.version > l.version) {
-                    monitor.policies.push(p);
-                }
+                monitor.on_policy(p);
             },
             status = bus.statuses.recv_valid() => if let Some(s) = status {
                 monitor.on_status(s);
@@ -761,10 +582,8 @@ async fn follow(
         while (monitor.rollouts.len() as u64) < total {
             match tokio::time::timeout_at(deadline, bus.rollouts.recv_valid()).await {
                 Ok(Some(r)) => {
-                    if let Some(e) = monitor.on_rollout(r, resolved) {
-                        let line = episode_line(e, resolved.plant.score_unit());
-                        say(&bar, line);
-                        plot_last_paths(dir, resolved, &monitor);
+                    if let Some(e) = monitor.on_rollout(r, resolved).cloned() {
+                        show(&bar, &monitor, &e);
                     }
                 }
                 Ok(None) | Err(_) => break,
@@ -808,62 +627,4 @@ async fn follow(
         dir: dir.to_owned(),
         summary,
     })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::resolve::resolve;
-
-    fn request(wire: u64, seed: u64) -> EpisodeRequest {
-        EpisodeRequest {
-            episode: wire,
-            policy_version: 0,
-            horizon: 2,
-            mode: bus::EpisodeMode::Random,
-            seed,
-        }
-    }
-
-    fn rollout(wire: u64, cost: f64) -> RolloutMsg {
-        RolloutMsg {
-            episode: wire,
-            policy_version: 0,
-            states: vec![vec![10.0, 0.0]; 3],
-            actions_applied: vec![vec![0.0]; 2],
-            late_steps: 0,
-            step_costs: vec![cost / 3.0; 3],
-            cost,
-        }
-    }
-
-    #[test]
-    fn monitor_matches_rollouts_to_requests_whatever_the_order() {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../experiments/valve.toml");
-        let resolved = resolve(&path, &Overrides::default()).unwrap();
-        let mut m = Monitor::default();
-        // In order.
-        m.on_request(request(0, 100));
-        assert!(m.on_rollout(rollout(0, 1.0), &resolved).is_some());
-        // The next request seen before the rollout of the one before.
-        m.on_request(request(1, 101));
-        m.on_request(request(2, 102));
-        assert!(m.on_rollout(rollout(1, 2.0), &resolved).is_some());
-        // A rollout seen before its request.
-        assert!(m.on_rollout(rollout(3, 4.0), &resolved).is_none());
-        m.on_request(request(3, 103));
-        let early = m.take_early(3).unwrap();
-        assert!(m.on_rollout(rollout(2, 3.0), &resolved).is_some());
-        assert!(m.on_rollout(early, &resolved).is_some());
-        // A re-issued request (same seed) supersedes the old wire number.
-        m.on_request(request(4, 104));
-        m.on_request(request(5, 104));
-        assert!(m.on_rollout(rollout(4, 9.0), &resolved).is_none());
-        assert!(m.on_rollout(rollout(5, 5.0), &resolved).is_some());
-        let costs: Vec<f64> = m.episodes.iter().map(|e| e.cost).collect();
-        assert_eq!(costs, [1.0, 2.0, 3.0, 4.0, 5.0]);
-        let indices: Vec<u32> = m.episodes.iter().map(|e| e.index).collect();
-        assert_eq!(indices, [0, 1, 2, 3, 4]);
-        assert!(m.pending.is_empty() && m.early.is_empty());
-    }
 }

@@ -60,6 +60,19 @@ impl Dataset {
 
     /// Adds the `H` transitions of a rollout (all or none).
     pub fn add_rollout(&mut self, rollout: &RolloutMsg) -> Result<usize, DatasetError> {
+        self.check_rollout(rollout)?;
+        for (t, u) in rollout.actions_applied.iter().enumerate() {
+            let mut row = rollout.states[t].clone();
+            row.extend_from_slice(u);
+            self.inputs.push(row);
+            self.targets.push(rollout.states[t + 1].clone());
+        }
+        Ok(rollout.actions_applied.len())
+    }
+
+    /// Whether [`Dataset::add_rollout`] would take `rollout` (its shape and
+    /// dimensions), without adding it.
+    pub fn check_rollout(&self, rollout: &RolloutMsg) -> Result<(), DatasetError> {
         let (d, f) = (self.state_dim, self.action_dim);
         let episode = rollout.episode;
         if rollout.states.len() != rollout.actions_applied.len() + 1 {
@@ -91,13 +104,7 @@ impl Dataset {
                 });
             }
         }
-        for (t, u) in rollout.actions_applied.iter().enumerate() {
-            let mut row = rollout.states[t].clone();
-            row.extend_from_slice(u);
-            self.inputs.push(row);
-            self.targets.push(rollout.states[t + 1].clone());
-        }
-        Ok(rollout.actions_applied.len())
+        Ok(())
     }
 
     /// Number of transitions.

@@ -25,15 +25,17 @@
 
 use crate::dataset::Dataset;
 use crate::experiment::{ControllerChoice, CostSpec, Experiment};
-use bus::ControllerParams;
 use faer::{Col, Mat};
-use pilco::controller::{Controller, ControllerError, LinearController, RbfController, Squashed};
+use pilco::controller::{
+    Controller as PilcoController, ControllerError, LinearController, RbfController, Squashed,
+};
 use pilco::cost::{Cost, CostError, CostMoments, SaturatingCost, SaturatingSum};
 use pilco::gp::train::{train, TrainOptions};
 use pilco::gp::GpModel;
 use pilco::gp::{GaussianInput, GpError, MeanKind};
 use pilco::optim::{minimize, Objective, OptimOptions};
 use pilco::propagate::{AugmentedCost, PropagateError};
+use policy_wire::Controller;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -216,64 +218,6 @@ impl Cost for LearnCost {
     }
 }
 
-/// A squashed controller the learner optimises.
-#[derive(Debug, Clone)]
-pub enum LearnedController {
-    /// RBF network.
-    Rbf(Squashed<RbfController>),
-    /// Linear controller.
-    Linear(Squashed<LinearController>),
-}
-
-impl LearnedController {
-    /// The parameters on the wire: RBF weights `w_e = β_e` of the network
-    /// (see `bus::ControllerParams::Rbf`), linear `W`, `b`.
-    pub fn to_params(&self) -> ControllerParams {
-        let rows = |m: &Mat<f64>| -> Vec<Vec<f64>> {
-            (0..m.nrows())
-                .map(|i| (0..m.ncols()).map(|j| m[(i, j)]).collect())
-                .collect()
-        };
-        match self {
-            LearnedController::Rbf(c) => {
-                let rbf = c.inner();
-                let nc = rbf.num_centres();
-                let f = rbf.action_dim();
-                let betas: Vec<Vec<f64>> = (0..f)
-                    .map(|a| {
-                        rbf.model()
-                            .beta(a)
-                            .map(<[f64]>::to_vec)
-                            .unwrap_or_else(|| vec![0.0; nc])
-                    })
-                    .collect();
-                ControllerParams::Rbf {
-                    centres: rows(rbf.centres()),
-                    weights: (0..nc)
-                        .map(|i| (0..f).map(|a| betas[a][i]).collect())
-                        .collect(),
-                    log_lengthscales: rows(&rbf.log_lengthscales()),
-                }
-            }
-            LearnedController::Linear(c) => {
-                let lin = c.inner();
-                ControllerParams::Linear {
-                    w: rows(lin.weights()),
-                    b: lin.bias().to_vec(),
-                }
-            }
-        }
-    }
-
-    /// The squashed action at a deterministic state.
-    pub fn action(&self, x: &[f64]) -> Result<Vec<f64>, ControllerError> {
-        match self {
-            LearnedController::Rbf(c) => c.action(x),
-            LearnedController::Linear(c) => c.action(x),
-        }
-    }
-}
-
 /// What the caller hears while an iteration runs.
 #[derive(Debug, Clone, Copy, PartialEq)]
 #[non_exhaustive]
@@ -300,7 +244,7 @@ pub enum Progress {
 #[derive(Debug, Clone)]
 pub struct Improvement {
     /// The optimised controller.
-    pub controller: LearnedController,
+    pub controller: Controller,
     /// Predicted `J` at the optimum.
     pub predicted_j: f64,
     /// Predicted `J` of the starting controller of the winning run.
@@ -326,7 +270,7 @@ pub struct Improvement {
 impl Improvement {
     /// The record of an iteration that failed with `reason` and kept
     /// `controller` (the previous policy): no prediction, no timings.
-    pub fn kept(controller: LearnedController, transitions: usize, reason: &ImproveError) -> Self {
+    pub fn kept(controller: Controller, transitions: usize, reason: &ImproveError) -> Self {
         Improvement {
             controller,
             predicted_j: f64::NAN,
@@ -347,7 +291,7 @@ fn random_controller(
     config: &LearnConfig,
     data: &Dataset,
     rng: &mut ChaCha8Rng,
-) -> Result<LearnedController, ImproveError> {
+) -> Result<Controller, ImproveError> {
     let d = data.state_dim();
     let f = config.u_max.len();
     match config.controller {
@@ -375,10 +319,7 @@ fn random_controller(
                 .unwrap_or_else(|| data.state_std());
             let log_ls = Mat::from_fn(f, d, |_, j| ls[j].ln());
             let rbf = RbfController::new(centres, targets, log_ls)?;
-            Ok(LearnedController::Rbf(Squashed::new(
-                rbf,
-                config.u_max.clone(),
-            )?))
+            Ok(Controller::Rbf(Squashed::new(rbf, config.u_max.clone())?))
         }
         ControllerChoice::Linear => {
             let std = data.state_std();
@@ -387,7 +328,7 @@ fn random_controller(
                 config.init_target_std * z / std[j]
             });
             let lin = LinearController::new(w, vec![0.0; f])?;
-            Ok(LearnedController::Linear(Squashed::new(
+            Ok(Controller::Linear(Squashed::new(
                 lin,
                 config.u_max.clone(),
             )?))
@@ -396,7 +337,7 @@ fn random_controller(
 }
 
 /// `J` and `∇J` of a [`Search`], reporting each evaluation.
-struct Reporting<'a, 'b, C: Controller> {
+struct Reporting<'a, 'b, C: PilcoController> {
     search: &'a mut Search<'b, C>,
     start: usize,
     evals: usize,
@@ -414,7 +355,7 @@ impl std::fmt::Display for SearchFailure {
     }
 }
 
-impl<C: Controller> Objective for Reporting<'_, '_, C> {
+impl<C: PilcoController> Objective for Reporting<'_, '_, C> {
     type Error = SearchFailure;
     fn dim(&self) -> usize {
         self.search.num_params()
@@ -445,7 +386,7 @@ struct RunOutcome {
     means: Vec<Vec<f64>>,
 }
 
-fn optimise_one<C: Controller>(
+fn optimise_one<C: PilcoController>(
     config: &LearnConfig,
     model: &GpModel,
     controller: C,
@@ -486,20 +427,20 @@ fn optimise_one<C: Controller>(
 fn optimise_any(
     config: &LearnConfig,
     model: &GpModel,
-    controller: LearnedController,
+    controller: Controller,
     start: usize,
     progress: &mut dyn FnMut(Progress),
-) -> Result<(RunOutcome, LearnedController), ImproveError> {
+) -> Result<(RunOutcome, Controller), ImproveError> {
     match controller {
-        LearnedController::Rbf(c) => {
+        Controller::Rbf(c) => {
             let (out, mut c) = optimise_one(config, model, c, start, progress)?;
             c.set_params(&out.theta)?;
-            Ok((out, LearnedController::Rbf(c)))
+            Ok((out, Controller::Rbf(c)))
         }
-        LearnedController::Linear(c) => {
+        Controller::Linear(c) => {
             let (out, mut c) = optimise_one(config, model, c, start, progress)?;
             c.set_params(&out.theta)?;
-            Ok((out, LearnedController::Linear(c)))
+            Ok((out, Controller::Linear(c)))
         }
     }
 }
@@ -511,7 +452,7 @@ fn optimise_any(
 pub fn improve(
     config: &LearnConfig,
     data: &Dataset,
-    previous: Option<&LearnedController>,
+    previous: Option<&Controller>,
     train_seed: u64,
     policy_seed: u64,
     progress: &mut dyn FnMut(Progress),
@@ -544,7 +485,7 @@ pub fn improve(
     for _ in 0..extra {
         starts.push(random_controller(config, data, &mut rng)?);
     }
-    let mut best: Option<(RunOutcome, LearnedController)> = None;
+    let mut best: Option<(RunOutcome, Controller)> = None;
     let mut evals = 0;
     // A start whose policy search fails (a degenerate warm start whose
     // propagated variance rounds negative, say) is skipped: the other
@@ -749,7 +690,7 @@ mod tests {
         let plain = improve(&config, &data, None, 1, 2, &mut quiet).unwrap();
         // A warm start whose pseudo targets are 1e160: β is finite, but
         // βᵀQβ overflows, so J cannot be evaluated at the start.
-        let LearnedController::Rbf(mut bad) = plain.controller.clone() else {
+        let Controller::Rbf(mut bad) = plain.controller.clone() else {
             panic!("the valve experiment uses an RBF controller")
         };
         let mut p = bad.params();
@@ -759,7 +700,7 @@ mod tests {
             *v = 1e160;
         }
         bad.set_params(&p).unwrap();
-        let bad = LearnedController::Rbf(bad);
+        let bad = Controller::Rbf(bad);
 
         // Alone it fails the iteration, with the search's reason ...
         config.restarts = 0;

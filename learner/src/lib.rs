@@ -7,6 +7,9 @@
 //!   (GP training, policy search), seeded and deterministic.
 //! * [`node`]: the protocol on the bus (episode requests, rollouts, policy
 //!   publication and queryable, status).
+//! * [`protocol`]: the episode protocol, transport-free (which episode
+//!   comes next, which rollout answers which request, what a failed
+//!   iteration does, each policy message); every driver below uses it.
 //! * [`offline`]: a recorded run read back from its MCAP log, re-learned
 //!   without a plant, or preloaded to resume it or start from it.
 //!
@@ -18,8 +21,11 @@ pub mod experiment;
 pub mod improve;
 pub mod node;
 pub mod offline;
+pub mod protocol;
 
 pub use dataset::Dataset;
 pub use experiment::{derive_seed, Experiment, ExperimentError, MeanChoice, SeedUse};
-pub use improve::{improve, Improvement, LearnConfig, LearnedController, Progress};
+pub use improve::{improve, Improvement, LearnConfig, Progress};
 pub use node::{EpisodeRecord, LearnerError, LearnerNode, NodeConfig, Outcome};
+pub use policy_wire::Controller;
+pub use protocol::{Prepared, Protocol, Schedule};

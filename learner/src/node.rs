@@ -20,18 +20,19 @@
 //! Progress goes to `pilco/<run>/status/<node>` ([`StatusMsg`]: phase,
 //! episode index, optimiser evaluations, predicted `J`, nlml, timings).
 
-use crate::dataset::Dataset;
-use crate::experiment::{derive_seed, Experiment, SeedUse};
-use crate::improve::{improve, Improvement, LearnConfig, LearnedController, Progress};
+use crate::experiment::Experiment;
+use crate::improve::{ImproveError, Improvement, LearnConfig, Progress};
+use crate::protocol::{
+    EpisodePlan, Iteration, Paired, Pairing, Prepared, Protocol, ProtocolError, Step,
+};
 use bus::zenoh::bytes::Encoding;
 use bus::zenoh::liveliness::LivelinessToken;
 use bus::zenoh::query::Queryable;
 use bus::zenoh::sample::SampleKind;
 use bus::zenoh::{Session, Wait};
 use bus::{
-    declare_alive, encode, ActionBounds, BusError, Channel, ControllerParams, Dims, EpisodeMode,
-    EpisodeRequest, NodeName, Phase, PolicyMsg, RolloutMsg, RunKeys, StatusMsg, Timing,
-    TypedPublisher, TypedSubscriber, WireFormat,
+    declare_alive, encode, BusError, Channel, Dims, EpisodeRequest, NodeName, Phase, PolicyMsg,
+    RolloutMsg, RunKeys, StatusMsg, Timing, TypedPublisher, TypedSubscriber, WireFormat,
 };
 use std::collections::BTreeSet;
 use std::fmt;
@@ -55,6 +56,9 @@ pub enum LearnerError {
         #[source]
         source: crate::improve::ImproveError,
     },
+    /// The protocol engine refused a step.
+    #[error(transparent)]
+    Protocol(ProtocolError),
     /// No rollout arrived in time.
     #[error("no rollout for episode {index} (wire episode {wire}) within {waited:?}; nodes gone: {gone}")]
     EpisodeTimeout {
@@ -111,27 +115,7 @@ impl NodeConfig {
     }
 }
 
-/// One finished episode.
-#[derive(Debug, Clone, PartialEq)]
-pub struct EpisodeRecord {
-    /// Episode index (0-based, random episodes first).
-    pub index: u32,
-    /// Random or policy.
-    pub mode: EpisodeMode,
-    /// The rollout as the plant reported it.
-    pub rollout: RolloutMsg,
-}
-
-/// What a finished protocol leaves.
-#[derive(Debug, Clone)]
-pub struct Outcome {
-    /// Every episode in order.
-    pub episodes: Vec<EpisodeRecord>,
-    /// Every published policy, version 0 first.
-    pub policies: Vec<PolicyMsg>,
-    /// Every learning iteration's summary.
-    pub improvements: Vec<Improvement>,
-}
+pub use crate::protocol::{EpisodeRecord, Outcome};
 
 type SharedPolicy = Arc<Mutex<Option<PolicyMsg>>>;
 
@@ -141,7 +125,6 @@ pub struct LearnerNode {
     keys: RunKeys,
     config: NodeConfig,
     exp: Experiment,
-    learn: LearnConfig,
     dims: Dims,
     episodes: TypedPublisher<EpisodeRequest>,
     policies: TypedPublisher<PolicyMsg>,
@@ -187,7 +170,8 @@ impl LearnerNode {
         config: NodeConfig,
         exp: Experiment,
     ) -> Result<Self, LearnerError> {
-        let learn = LearnConfig::from_experiment(&exp).map_err(|source| LearnerError::Improve {
+        // Refuse bad learning settings before anything is declared.
+        LearnConfig::from_experiment(&exp).map_err(|source| LearnerError::Improve {
             iteration: 0,
             source,
         })?;
@@ -232,7 +216,6 @@ impl LearnerNode {
             keys,
             config,
             exp,
-            learn,
             dims,
             episodes,
             policies,
@@ -255,17 +238,16 @@ impl LearnerNode {
 
     /// Runs the whole protocol.
     pub async fn run(&mut self) -> Result<Outcome, LearnerError> {
-        let fresh = crate::offline::Prepared::fresh(&self.exp);
+        let fresh = Prepared::fresh(&self.exp);
         self.run_prepared(fresh).await
     }
 
     /// [`LearnerNode::run`] from earlier data ([`crate::offline::Preload`]):
     /// the dataset starts with its transitions, the protocol at its episode
     /// offset, and the first learning iteration warm-starts from its policy.
-    pub async fn run_prepared(
-        &mut self,
-        start: crate::offline::Prepared,
-    ) -> Result<Outcome, LearnerError> {
+    /// The protocol itself is [`crate::protocol::Protocol`]'s; this node
+    /// carries its steps over the bus.
+    pub async fn run_prepared(&mut self, start: Prepared) -> Result<Outcome, LearnerError> {
         let mut waiting = vec![
             self.config.plant_node.clone(),
             self.config.runner_node.clone(),
@@ -275,88 +257,57 @@ impl LearnerNode {
             .await;
         self.wait_alive(&waiting).await?;
 
-        let exp = self.exp.clone();
-        let mut outcome = Outcome {
-            episodes: Vec::new(),
-            policies: Vec::new(),
-            improvements: Vec::new(),
-        };
-        let crate::offline::Prepared {
-            dataset: mut data,
-            warm_start,
-            episode_offset,
-        } = start;
-        self.next_wire = self.next_wire.max(u64::from(episode_offset));
-        let random = PolicyMsg {
-            version: 0,
-            controller: ControllerParams::Random {
-                bounds: ActionBounds::symmetric(&exp.task.action_max),
-            },
-            u_max: exp.task.action_max.clone(),
-        };
-        self.publish_policy(&random).await?;
-        outcome.policies.push(random);
-
-        let mut index = episode_offset;
-        while index < exp.protocol.random_episodes {
-            let record = self
-                .run_episode(index, EpisodeMode::Random, 0, &mut data)
-                .await?;
-            outcome.episodes.push(record);
-            index += 1;
-        }
-        let mut previous: Option<LearnedController> = warm_start;
-        for iteration in
-            index.saturating_sub(exp.protocol.random_episodes)..exp.protocol.learn_episodes
-        {
-            let improvement = match self.learn(iteration, index, &data, previous.clone()).await {
-                Ok(improvement) => improvement,
-                // A failed iteration (the GP does not train, the
-                // optimisation cannot evaluate) keeps the previous policy,
-                // as PILCO MATLAB does, so the run goes on with more data.
-                Err(LearnerError::Improve { iteration, source }) if previous.is_some() => {
-                    let kept = previous.clone().ok_or(LearnerError::Closed)?;
-                    tracing::error!(iteration, reason = %source,
-                        "learning iteration failed; the previous policy is kept");
-                    self.report(
-                        Phase::Optimising,
-                        Some(index),
-                        None,
-                        &format!("iteration {iteration} failed ({source}); previous policy kept"),
-                    )
-                    .await;
-                    Improvement::kept(kept, data.len(), &source)
-                }
-                Err(err) => return Err(err),
-            };
-            let version = u64::from(iteration) + 1;
-            let policy = PolicyMsg {
-                version,
-                controller: improvement.controller.to_params(),
-                u_max: exp.task.action_max.clone(),
-            };
+        self.next_wire = self.next_wire.max(u64::from(start.episode_offset));
+        let mut protocol = Protocol::new(&self.exp, start).map_err(engine_err)?;
+        for policy in protocol.policies().to_vec() {
             self.publish_policy(&policy).await?;
-            tracing::info!(
-                version,
-                predicted_j = improvement.predicted_j,
-                nlml = improvement.nlml,
-                train_secs = improvement.train_secs,
-                optimise_secs = improvement.optimise_secs,
-                status = %improvement.status,
-                "policy published"
-            );
-            outcome.policies.push(policy);
-            previous = Some(improvement.controller.clone());
-            let record = self
-                .run_episode(index, EpisodeMode::Policy, version, &mut data)
-                .await?;
-            outcome.episodes.push(record);
-            outcome.improvements.push(improvement);
-            index += 1;
+        }
+        loop {
+            match protocol.next_step() {
+                Step::Done => break,
+                Step::Episode(plan) => {
+                    let rollout = self.run_episode(&plan, &protocol).await?;
+                    let cost = rollout.cost;
+                    protocol.record(&plan, rollout).map_err(engine_err)?;
+                    tracing::info!(
+                        index = plan.index,
+                        cost,
+                        transitions = protocol.data().len(),
+                        "rollout received"
+                    );
+                }
+                Step::Learn(iteration) => {
+                    let result = self.learn(&iteration).await?;
+                    let done = protocol.complete(&iteration, result).map_err(engine_err)?;
+                    if let Some(source) = &done.failure {
+                        self.report(
+                            Phase::Optimising,
+                            Some(iteration.index),
+                            None,
+                            &format!(
+                                "iteration {} failed ({source}); previous policy kept",
+                                iteration.iteration
+                            ),
+                        )
+                        .await;
+                    }
+                    let (policy, improvement) = (done.policy.clone(), done.improvement);
+                    tracing::info!(
+                        version = policy.version,
+                        predicted_j = improvement.predicted_j,
+                        nlml = improvement.nlml,
+                        train_secs = improvement.train_secs,
+                        optimise_secs = improvement.optimise_secs,
+                        status = %improvement.status,
+                        "policy published"
+                    );
+                    self.publish_policy(&policy).await?;
+                }
+            }
         }
         self.report(Phase::Done, None, None, "all episodes done")
             .await;
-        Ok(outcome)
+        Ok(protocol.finish().0)
     }
 
     /// Waits until every node of `nodes` has a liveliness token, on the
@@ -455,36 +406,41 @@ impl LearnerNode {
         }
     }
 
-    async fn request(&mut self, request: &mut EpisodeRequest) -> Result<(), LearnerError> {
+    /// Publishes `request` under the next wire number and pairs by it;
+    /// returns a rollout that already answers it (one that came early).
+    async fn request(
+        &mut self,
+        request: &mut EpisodeRequest,
+        pairing: &mut Pairing,
+    ) -> Result<Option<RolloutMsg>, LearnerError> {
         request.episode = self.next_wire;
         self.next_wire += 1;
+        let early = pairing.on_request(request.clone());
         self.episodes.put(request).await?;
-        Ok(())
+        Ok(early.map(|(_, rollout)| rollout))
     }
 
+    /// Runs episode `plan` over the bus: requests it, re-issues it when a
+    /// participant restarts, and returns the rollout that answers it
+    /// ([`crate::protocol::answers`]) and fits the dataset.
     async fn run_episode(
         &mut self,
-        index: u32,
-        mode: EpisodeMode,
-        policy_version: u64,
-        data: &mut Dataset,
-    ) -> Result<EpisodeRecord, LearnerError> {
-        let horizon = self.exp.protocol.horizon_of(mode);
-        let mut request = EpisodeRequest {
-            episode: 0,
-            policy_version,
-            horizon,
-            mode,
-            seed: derive_seed(self.exp.seed, SeedUse::Episode, u64::from(index)),
-        };
+        plan: &EpisodePlan,
+        protocol: &Protocol,
+    ) -> Result<RolloutMsg, LearnerError> {
+        let index = plan.index;
+        let mut request = plan.request(0);
+        let mut pairing = Pairing::default();
         self.drain_liveliness();
-        self.request(&mut request).await?;
+        if let Some(rollout) = self.request(&mut request, &mut pairing).await? {
+            return Ok(rollout);
+        }
         self.report(Phase::Rollout, Some(index), None, "").await;
         tracing::info!(
             index,
             wire = request.episode,
-            ?mode,
-            policy_version,
+            mode = ?plan.mode,
+            policy_version = plan.policy_version,
             "episode requested"
         );
         let deadline = tokio::time::Instant::now() + self.config.episode_timeout;
@@ -493,26 +449,21 @@ impl LearnerNode {
             tokio::select! {
                 rollout = self.rollouts.recv_valid() => {
                     let Some(rollout) = rollout else { return Err(LearnerError::Closed) };
-                    if rollout.episode != request.episode {
-                        tracing::warn!(key = %rollout_key, episode = rollout.episode,
-                            waiting_for = request.episode, "rollout of another episode ignored");
-                        continue;
-                    }
-                    if rollout.policy_version != policy_version
-                        || rollout.states.len() != horizon as usize + 1
-                    {
-                        tracing::error!(key = %rollout_key, episode = rollout.episode,
-                            policy_version = rollout.policy_version, states = rollout.states.len(),
-                            reason = "rollout does not match its request (policy version or horizon)",
-                            "rejected message");
-                        continue;
-                    }
-                    if let Err(err) = data.add_rollout(&rollout) {
+                    if let Err(err) = protocol.check(&rollout) {
                         tracing::error!(key = %rollout_key, reason = %err, "rejected message");
                         continue;
                     }
-                    tracing::info!(index, cost = rollout.cost, transitions = data.len(), "rollout received");
-                    return Ok(EpisodeRecord { index, mode, rollout });
+                    match pairing.on_rollout(rollout) {
+                        Paired::Answered { rollout, .. } => return Ok(rollout),
+                        Paired::Mismatch { reason } => {
+                            tracing::error!(key = %rollout_key, episode = request.episode,
+                                reason, "rejected message");
+                        }
+                        _ => {
+                            tracing::warn!(key = %rollout_key, waiting_for = request.episode,
+                                "rollout of another episode ignored");
+                        }
+                    }
                 }
                 sample = self.next_liveliness() => {
                     let Some(sample) = sample else { return Err(LearnerError::Closed) };
@@ -521,9 +472,12 @@ impl LearnerNode {
                     self.on_liveliness(&sample);
                     if sample.kind() == SampleKind::Put && self.is_participant(&sample) {
                         let old = request.episode;
-                        self.request(&mut request).await?;
+                        let early = self.request(&mut request, &mut pairing).await?;
                         tracing::warn!(index, old, new = request.episode,
                             "a participant restarted; episode re-issued");
+                        if let Some(rollout) = early {
+                            return Ok(rollout);
+                        }
                     }
                 }
                 () = tokio::time::sleep_until(deadline) => {
@@ -542,30 +496,21 @@ impl LearnerNode {
         }
     }
 
+    /// Runs `it` on a blocking thread, reporting its progress; the
+    /// iteration's own failure is returned for the protocol to judge.
     async fn learn(
         &mut self,
-        iteration: u32,
-        index: u32,
-        data: &Dataset,
-        previous: Option<LearnedController>,
-    ) -> Result<Improvement, LearnerError> {
+        it: &Iteration,
+    ) -> Result<Result<Improvement, ImproveError>, LearnerError> {
         let (tx, mut rx) = tokio::sync::mpsc::channel::<Progress>(64);
-        let config = self.learn.clone();
-        let data = data.clone();
-        let seed = self.exp.seed;
+        let job = it.clone();
+        let index = it.index;
         let handle = tokio::task::spawn_blocking(move || {
             let mut progress = |p: Progress| {
                 // Progress may be dropped; the result may not.
                 let _ = tx.try_send(p);
             };
-            improve(
-                &config,
-                &data,
-                previous.as_ref(),
-                derive_seed(seed, SeedUse::Train, u64::from(iteration)),
-                derive_seed(seed, SeedUse::Policy, u64::from(iteration)),
-                &mut progress,
-            )
+            job.run(&mut progress)
         });
         tokio::pin!(handle);
         let mut nlml = None;
@@ -598,31 +543,31 @@ impl LearnerNode {
                 },
             }
         };
-        let improvement = result
-            .map_err(|e| LearnerError::Join(e.to_string()))?
-            .map_err(|source| LearnerError::Improve { iteration, source })?;
-        let status = StatusMsg {
-            node: self.config.node.to_string(),
-            phase: Phase::Optimising,
-            episode: Some(u64::from(index)),
-            iteration: Some(u32::try_from(improvement.evals).unwrap_or(u32::MAX)),
-            predicted_j: Some(improvement.predicted_j).filter(|j| j.is_finite()),
-            nlml: Some(improvement.nlml).filter(|v| v.is_finite()),
-            elapsed_secs: self.started.elapsed().as_secs_f64(),
-            timings: vec![
-                Timing {
-                    label: "train".into(),
-                    secs: improvement.train_secs,
-                },
-                Timing {
-                    label: "optimise".into(),
-                    secs: improvement.optimise_secs,
-                },
-            ],
-            message: format!("optimised: {}", improvement.status),
-        };
-        self.put_status(&status).await;
-        Ok(improvement)
+        let result = result.map_err(|e| LearnerError::Join(e.to_string()))?;
+        if let Ok(improvement) = &result {
+            let status = StatusMsg {
+                node: self.config.node.to_string(),
+                phase: Phase::Optimising,
+                episode: Some(u64::from(index)),
+                iteration: Some(u32::try_from(improvement.evals).unwrap_or(u32::MAX)),
+                predicted_j: Some(improvement.predicted_j).filter(|j| j.is_finite()),
+                nlml: Some(improvement.nlml).filter(|v| v.is_finite()),
+                elapsed_secs: self.started.elapsed().as_secs_f64(),
+                timings: vec![
+                    Timing {
+                        label: "train".into(),
+                        secs: improvement.train_secs,
+                    },
+                    Timing {
+                        label: "optimise".into(),
+                        secs: improvement.optimise_secs,
+                    },
+                ],
+                message: format!("optimised: {}", improvement.status),
+            };
+            self.put_status(&status).await;
+        }
+        Ok(result)
     }
 
     async fn report(
@@ -661,5 +606,17 @@ impl LearnerNode {
     /// The dimensions messages are checked against.
     pub fn dims(&self) -> Dims {
         self.dims
+    }
+}
+
+/// A protocol error as the node reports it.
+fn engine_err(err: ProtocolError) -> LearnerError {
+    match err {
+        ProtocolError::Improve { iteration, source } => LearnerError::Improve { iteration, source },
+        ProtocolError::Config(source) => LearnerError::Improve {
+            iteration: 0,
+            source,
+        },
+        other => LearnerError::Protocol(other),
     }
 }

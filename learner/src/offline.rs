@@ -27,12 +27,15 @@
 //!
 //! # Re-learning
 //!
-//! [`relearn`] runs learning iteration `k` on the transitions of episodes
+//! [`relearn`] drives the learner's own protocol engine
+//! ([`crate::protocol::Protocol`]) with the logged rollouts in place of the
+//! plant: learning iteration `k` runs on the transitions of episodes
 //! `0 .. random_episodes + k`, warm-started from its own iteration `k - 1`,
-//! with the seeds the learner derives from the master seed (a failed
-//! iteration keeps the previous policy): the same computation as the live
-//! learner, so for a lockstep run it reproduces the
-//! logged policies bit for bit ([`Relearned::identical`]).
+//! with the seeds derived from the master seed (a failed iteration keeps
+//! the previous policy). It is the live learner's computation, so for a
+//! lockstep run it reproduces the logged policies bit for bit
+//! ([`Relearned::identical`]). Episodes are paired with their requests by
+//! the live rule too ([`crate::protocol::Pairing`]).
 //!
 //! # Preload: starting the protocol from earlier data
 //!
@@ -43,7 +46,7 @@
 //!     pub rollouts: Vec<RolloutMsg>,
 //!     /// Warm start of the first learning iteration (instead of a random
 //!     /// controller). None: random, as a fresh run.
-//!     pub warm_start: Option<LearnedController>,
+//!     pub warm_start: Option<Controller>,
 //!     /// Index of the first episode to run. Episodes index < random_episodes
 //!     /// are random; index = random_episodes + k is learning iteration k,
 //!     /// policy version k + 1. Resume: the number of completed episodes.
@@ -65,19 +68,17 @@
 //!
 //! A logged policy's parameters are not quite the optimiser's: the wire
 //! carries the RBF network's weights `β = (K + σ_n² I)⁻¹ y`, not its pseudo
-//! targets `y`. [`controller_from_policy`] rebuilds `y = (K + σ_n² I) β`,
-//! exact up to rounding (the network's outputs agree to ~1e-12), which is
-//! what a warm start needs; only [`Preload::resume_exact`] is bit for bit.
+//! targets `y`. [`controller_from_policy`] keeps `β` and rebuilds
+//! `y = (K + σ_n² I) β` by a product ([`policy_wire`]), exact up to rounding,
+//! which is what a warm start needs; only [`Preload::resume_exact`] is bit
+//! for bit.
 
 use crate::dataset::{Dataset, DatasetError};
-use crate::experiment::{derive_seed, Experiment, ExperimentError, SeedUse};
-use crate::improve::{
-    improve, ImproveError, Improvement, LearnConfig, LearnedController, Progress,
-};
-use bus::{ControllerParams, EpisodeMode, EpisodeRequest, PolicyMsg, RolloutMsg, StatusMsg};
-use faer::Mat;
-use pilco::controller::rbf::NOISE_STD;
-use pilco::controller::{LinearController, RbfController, Squashed};
+use crate::experiment::{Experiment, ExperimentError};
+use crate::improve::{ImproveError, Improvement, Progress};
+use crate::protocol::{Paired, Pairing, Protocol, ProtocolError, Schedule, Step};
+use bus::{EpisodeMode, EpisodeRequest, PolicyMsg, RolloutMsg, StatusMsg};
+use policy_wire::Controller;
 use recorder::read::LogFile;
 use recorder::record::{META_EXPERIMENT, META_RECORDING};
 use recorder::{AnyMessage, KnownType, RecordedChannel, RecorderError};
@@ -91,6 +92,8 @@ pub const RESUMED_FROM: &str = "resumed_from";
 /// Key of the `pilco.recording` metadata holding the episodes a resumed
 /// run's log starts after.
 pub const RESUMED_AT_EPISODE: &str = "resumed_at_episode";
+
+pub use crate::protocol::Prepared;
 
 /// Longest chain of resumed logs [`read_run`] follows.
 const MAX_SEGMENTS: usize = 64;
@@ -394,43 +397,32 @@ impl RunReader {
         // (hybrid logical clocks, updated on receipt), so the protocol is
         // read in publish order; the sort is stable, ties keep file order.
         decoded_all.sort_by_key(|(publish, _, _)| *publish);
-        // The latest request and whether it has been answered.
-        let mut latest: Option<(EpisodeRequest, u64, bool)> = None;
-        // Rollouts that fit no request yet (a sample without a Zenoh
-        // timestamp carries its receive time and may still come early).
-        let mut early: Vec<(RolloutMsg, u64)> = Vec::new();
-        let fits = |r: &RolloutMsg, request: &EpisodeRequest| {
-            r.episode == request.episode
-                && r.policy_version == request.policy_version
-                && r.states.len() == request.horizon as usize + 1
-        };
+        // The live learner's rule (crate::protocol): a rollout counts when
+        // it answers a pending request, once.
+        let mut pairing = Pairing::default();
+        // Receive times (ns) of the latest request and rollout of each wire
+        // episode.
+        let mut requested_at: BTreeMap<u64, u64> = BTreeMap::new();
+        let mut rolled_out_at: BTreeMap<u64, u64> = BTreeMap::new();
         for (_, at, decoded) in decoded_all {
             match decoded {
                 AnyMessage::EpisodeRequest(r) => {
-                    let answer = early.iter().position(|(e, _)| fits(e, &r));
-                    let answered = answer.is_some();
                     self.events.push((at, LoggedEvent::Request(r.clone())));
-                    if let Some(k) = answer {
-                        let (rollout, rolled_out_at) = early.swap_remove(k);
-                        self.push_episode(&r, at, rollout, rolled_out_at);
+                    requested_at.insert(r.episode, at);
+                    if let Some((request, rollout)) = pairing.on_request(r) {
+                        let rolled_out_at =
+                            rolled_out_at.get(&rollout.episode).copied().unwrap_or(at);
+                        self.push_episode(&request, at, rollout, rolled_out_at);
                     }
-                    // Only the newest request can still be answered.
-                    early.retain(|(e, _)| e.episode > r.episode);
-                    latest = Some((r, at, answered));
                 }
                 AnyMessage::RolloutMsg(r) => {
-                    match &mut latest {
-                        Some((request, requested_at, answered)) if fits(&r, request) => {
-                            if !*answered {
-                                *answered = true;
-                                let (request, requested_at) = (request.clone(), *requested_at);
-                                self.push_episode(&request, requested_at, r.clone(), at);
-                            }
-                        }
-                        Some((request, _, _)) if r.episode <= request.episode => {}
-                        _ => early.push((r.clone(), at)),
+                    self.events.push((at, LoggedEvent::Rollout(r.clone())));
+                    rolled_out_at.insert(r.episode, at);
+                    if let Paired::Answered { request, rollout } = pairing.on_rollout(r) {
+                        let requested_at =
+                            requested_at.get(&request.episode).copied().unwrap_or(at);
+                        self.push_episode(&request, requested_at, rollout, at);
                     }
-                    self.events.push((at, LoggedEvent::Rollout(r)));
                 }
                 AnyMessage::PolicyMsg(p) => {
                     self.policies.entry(p.version).or_insert_with(|| p.clone());
@@ -497,56 +489,14 @@ impl Relearned {
     /// (infinite if the shapes differ), if one was logged.
     pub fn max_abs_diff(&self) -> Option<f64> {
         let logged = self.logged.as_ref()?;
-        let (a, b) = (flat(&logged.controller), flat(&self.policy.controller));
-        if a.len() != b.len() {
-            return Some(f64::INFINITY);
-        }
-        Some(
-            a.iter()
-                .zip(&b)
-                .map(|(x, y)| (x - y).abs())
-                .fold(0.0, f64::max),
-        )
+        Some(policy_wire::max_abs_diff(
+            &logged.controller,
+            &self.policy.controller,
+        ))
     }
 }
 
-/// Whether two policies have bit-identical parameters and bounds.
-pub fn same_bits(a: &PolicyMsg, b: &PolicyMsg) -> bool {
-    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-    a.version == b.version
-        && bits(&a.u_max) == bits(&b.u_max)
-        && std::mem::discriminant(&a.controller) == std::mem::discriminant(&b.controller)
-        && shape(&a.controller) == shape(&b.controller)
-        && bits(&flat(&a.controller)) == bits(&flat(&b.controller))
-}
-
-fn shape(c: &ControllerParams) -> Vec<usize> {
-    let rows = |m: &[Vec<f64>]| m.iter().map(Vec::len).collect::<Vec<_>>();
-    match c {
-        ControllerParams::Rbf {
-            centres,
-            weights,
-            log_lengthscales,
-        } => [rows(centres), rows(weights), rows(log_lengthscales)].concat(),
-        ControllerParams::Linear { w, b } => [rows(w), vec![b.len()]].concat(),
-        ControllerParams::Random { bounds } => vec![bounds.lower.len(), bounds.upper.len()],
-    }
-}
-
-fn flat(c: &ControllerParams) -> Vec<f64> {
-    let cat = |m: &[Vec<f64>]| m.iter().flatten().copied().collect::<Vec<_>>();
-    match c {
-        ControllerParams::Rbf {
-            centres,
-            weights,
-            log_lengthscales,
-        } => [cat(centres), cat(weights), cat(log_lengthscales)].concat(),
-        ControllerParams::Linear { w, b } => [cat(w), b.clone()].concat(),
-        ControllerParams::Random { bounds } => {
-            [bounds.lower.clone(), bounds.upper.clone()].concat()
-        }
-    }
-}
+pub use policy_wire::same_bits;
 
 /// How many learning iterations the logged episodes allow: iteration `k`
 /// needs episodes `0 .. random_episodes + k`.
@@ -579,141 +529,70 @@ pub fn relearn(
             exp.protocol.learn_episodes
         )));
     }
-    let config = LearnConfig::from_experiment(exp).map_err(|source| OfflineError::Improve {
-        iteration: 0,
-        source,
-    })?;
-    let mut data = Dataset::new(exp.state_dim(), exp.action_dim());
-    let r = exp.protocol.random_episodes as usize;
-    for (index, e) in run.episodes.iter().take(r).enumerate() {
-        data.add_rollout(&e.rollout)
-            .map_err(|source| OfflineError::Dataset { index, source })?;
-    }
+    // The logged rollouts stand in for the plant, in order; their requests
+    // are not checked against `exp`'s schedule: `exp` may be another
+    // experiment, to compare its learning on the same data.
+    let mut protocol = Protocol::new(exp, Prepared::fresh(exp)).map_err(protocol_err)?;
     let mut out: Vec<Relearned> = Vec::new();
-    let mut previous: Option<LearnedController> = None;
-    for iteration in 0..n {
-        let mut hear = |p: Progress| progress(iteration, p);
-        let improvement = match improve(
-            &config,
-            &data,
-            previous.as_ref(),
-            derive_seed(exp.seed, SeedUse::Train, u64::from(iteration)),
-            derive_seed(exp.seed, SeedUse::Policy, u64::from(iteration)),
-            &mut hear,
-        ) {
-            Ok(improvement) => improvement,
-            // As the live learner does: a failed iteration keeps the
-            // previous policy.
-            Err(source) => match &previous {
-                Some(kept) => {
-                    tracing::warn!(iteration, reason = %source, "learning iteration failed; the previous policy is kept");
-                    Improvement::kept(kept.clone(), data.len(), &source)
+    loop {
+        match protocol.next_step() {
+            Step::Done => break,
+            Step::Episode(plan) => {
+                let Some(e) = run.episodes.get(plan.index as usize) else {
+                    break;
+                };
+                protocol
+                    .record(&plan, e.rollout.clone())
+                    .map_err(|err| match err {
+                        ProtocolError::Dataset(source) => OfflineError::Dataset {
+                            index: plan.index as usize,
+                            source,
+                        },
+                        other => protocol_err(other),
+                    })?;
+            }
+            Step::Learn(it) => {
+                if it.iteration >= n {
+                    break;
                 }
-                None => return Err(OfflineError::Improve { iteration, source }),
-            },
-        };
-        let version = u64::from(iteration) + 1;
-        let policy = PolicyMsg {
-            version,
-            controller: improvement.controller.to_params(),
-            u_max: exp.task.action_max.clone(),
-        };
-        previous = Some(improvement.controller.clone());
-        let index = r + iteration as usize;
-        if let Some(e) = run.episodes.get(index) {
-            if iteration + 1 < n {
-                data.add_rollout(&e.rollout)
-                    .map_err(|source| OfflineError::Dataset { index, source })?;
+                let iteration = it.iteration;
+                let result = it.run(&mut |p| progress(iteration, p));
+                let done = protocol.complete(&it, result).map_err(protocol_err)?;
+                out.push(Relearned {
+                    iteration,
+                    logged: run.policy(done.policy.version).cloned(),
+                    policy: done.policy.clone(),
+                    improvement: done.improvement.clone(),
+                });
             }
         }
-        out.push(Relearned {
-            iteration,
-            logged: run.policy(version).cloned(),
-            policy,
-            improvement,
-        });
     }
     Ok(out)
 }
 
-/// Rebuilds the squashed controller of a logged policy (see the module
-/// docs on how exact that is), squashed to `u_max`. `None` for the random
-/// policy, which has no parameters to start from.
+fn protocol_err(err: ProtocolError) -> OfflineError {
+    match err {
+        ProtocolError::Improve { iteration, source } => OfflineError::Improve { iteration, source },
+        ProtocolError::Config(source) => OfflineError::Improve {
+            iteration: 0,
+            source,
+        },
+        other => OfflineError::Preload(other.to_string()),
+    }
+}
+
+/// The squashed controller of a logged policy, squashed to `u_max`
+/// ([`Controller::from_params`]: the RBF weights kept exactly, the pseudo
+/// targets rebuilt by a product; see the module docs). `None` for the
+/// random policy, which has no parameters to start from.
 pub fn controller_from_policy(
     policy: &PolicyMsg,
     u_max: &[f64],
-) -> Result<Option<LearnedController>, OfflineError> {
-    let bad = |reason: String| OfflineError::Policy {
+) -> Result<Option<Controller>, OfflineError> {
+    Controller::from_params(&policy.controller, u_max).map_err(|e| OfflineError::Policy {
         version: policy.version,
-        reason,
-    };
-    let matrix = |name: &str, rows: &[Vec<f64>]| -> Result<Mat<f64>, OfflineError> {
-        let cols = rows.first().map_or(0, Vec::len);
-        if rows.is_empty() || cols == 0 || rows.iter().any(|r| r.len() != cols) {
-            return Err(bad(format!("{name} is not a non-empty rectangular matrix")));
-        }
-        if rows.iter().flatten().any(|x| !x.is_finite()) {
-            return Err(bad(format!("{name} holds a non-finite value")));
-        }
-        Ok(Mat::from_fn(rows.len(), cols, |i, j| rows[i][j]))
-    };
-    match &policy.controller {
-        ControllerParams::Random { .. } => Ok(None),
-        ControllerParams::Linear { w, b } => {
-            let w = matrix("w", w)?;
-            if w.nrows() != u_max.len() || b.len() != u_max.len() {
-                return Err(bad(format!(
-                    "{} actions, but the experiment has {}",
-                    w.nrows(),
-                    u_max.len()
-                )));
-            }
-            let lin = LinearController::new(w, b.clone()).map_err(|e| bad(e.to_string()))?;
-            let c = Squashed::new(lin, u_max.to_vec()).map_err(|e| bad(e.to_string()))?;
-            Ok(Some(LearnedController::Linear(c)))
-        }
-        ControllerParams::Rbf {
-            centres,
-            weights,
-            log_lengthscales,
-        } => {
-            let c = matrix("centres", centres)?;
-            let w = matrix("weights", weights)?;
-            let ls = matrix("log_lengthscales", log_lengthscales)?;
-            let (nc, d, f) = (c.nrows(), c.ncols(), w.ncols());
-            if w.nrows() != nc || ls.nrows() != f || ls.ncols() != d || f != u_max.len() {
-                return Err(bad(format!(
-                    "inconsistent shapes: centres {nc}x{d}, weights {}x{f}, log_lengthscales {}x{}, {} action bounds",
-                    w.nrows(),
-                    ls.nrows(),
-                    ls.ncols(),
-                    u_max.len()
-                )));
-            }
-            // y_a = (K_a + σ_n² I) β_a, K_a the SE kernel (σ_f = 1) with
-            // length scales exp(ls[a]) over the centres.
-            let noise_var = NOISE_STD * NOISE_STD;
-            let mut targets = Mat::<f64>::zeros(nc, f);
-            for a in 0..f {
-                let inv_lsq: Vec<f64> = (0..d).map(|j| 1.0 / (2.0 * ls[(a, j)]).exp()).collect();
-                for i in 0..nc {
-                    let mut y = noise_var * w[(i, a)];
-                    for k in 0..nc {
-                        let mut s = 0.0;
-                        for j in 0..d {
-                            let r = c[(i, j)] - c[(k, j)];
-                            s += r * r * inv_lsq[j];
-                        }
-                        y += (-0.5 * s).exp() * w[(k, a)];
-                    }
-                    targets[(i, a)] = y;
-                }
-            }
-            let rbf = RbfController::new(c, targets, ls).map_err(|e| bad(e.to_string()))?;
-            let sq = Squashed::new(rbf, u_max.to_vec()).map_err(|e| bad(e.to_string()))?;
-            Ok(Some(LearnedController::Rbf(sq)))
-        }
-    }
+        reason: e.to_string(),
+    })
 }
 
 /// Earlier data to start the protocol from; see the module docs.
@@ -722,31 +601,9 @@ pub struct Preload {
     /// Transitions to train on before the first episode, in order.
     pub rollouts: Vec<RolloutMsg>,
     /// Warm start of the first learning iteration; `None`: a random one.
-    pub warm_start: Option<LearnedController>,
+    pub warm_start: Option<Controller>,
     /// Index of the first episode to run.
     pub episode_offset: u32,
-}
-
-/// A checked [`Preload`]: what [`crate::LearnerNode::run_prepared`] starts from.
-#[derive(Debug, Clone)]
-pub struct Prepared {
-    /// The transitions so far.
-    pub dataset: Dataset,
-    /// Warm start of the first learning iteration.
-    pub warm_start: Option<LearnedController>,
-    /// Index of the first episode to run.
-    pub episode_offset: u32,
-}
-
-impl Prepared {
-    /// A fresh run: no data, episode 0.
-    pub fn fresh(exp: &Experiment) -> Self {
-        Prepared {
-            dataset: Dataset::new(exp.state_dim(), exp.action_dim()),
-            warm_start: None,
-            episode_offset: 0,
-        }
-    }
 }
 
 impl Preload {
@@ -847,10 +704,7 @@ impl Preload {
             )));
         }
         if let Some(w) = &self.warm_start {
-            let f = match w {
-                LearnedController::Rbf(c) => c.u_max().len(),
-                LearnedController::Linear(c) => c.u_max().len(),
-            };
+            let f = w.u_max().len();
             if f != exp.action_dim() {
                 return Err(OfflineError::Preload(format!(
                     "the starting policy has {f} actions, the experiment {}",
@@ -876,24 +730,11 @@ fn resume_point(run: &LoggedRun, exp: &Experiment) -> Result<(u32, Option<u64>),
             "the log already holds all {total} episodes: nothing to resume"
         )));
     }
-    let r = exp.protocol.random_episodes;
+    let schedule = Schedule::new(exp);
     for e in &run.episodes {
-        let expected_mode = if e.index < r {
-            EpisodeMode::Random
-        } else {
-            EpisodeMode::Policy
-        };
-        let expected_version = u64::from(e.index.saturating_sub(r)) + u64::from(e.index >= r);
-        let seed = derive_seed(exp.seed, SeedUse::Episode, u64::from(e.index));
-        if e.request.mode != expected_mode
-            || e.request.policy_version != expected_version
-            || e.request.seed != seed
-        {
-            return Err(OfflineError::Preload(format!(
-                "logged episode {} ({:?}, policy v{}, seed {}) is not episode {} of this experiment ({expected_mode:?}, policy v{expected_version}, seed {seed})",
-                e.index, e.request.mode, e.request.policy_version, e.request.seed, e.index
-            )));
-        }
+        schedule
+            .check(e.index, &e.request)
+            .map_err(OfflineError::Preload)?;
     }
     let version = run
         .episodes
@@ -906,6 +747,9 @@ fn resume_point(run: &LoggedRun, exp: &Experiment) -> Result<(u32, Option<u64>),
 #[cfg(test)]
 mod tests {
     use super::*;
+    use bus::ControllerParams;
+    use faer::Mat;
+    use pilco::controller::{RbfController, Squashed};
 
     #[test]
     fn rbf_policies_are_rebuilt_from_their_weights() {
@@ -913,14 +757,14 @@ mod tests {
         let targets = Mat::from_fn(4, 1, |i, _| (i as f64 * 1.3).sin());
         let ls = Mat::from_fn(1, 2, |_, j| 0.2 * j as f64);
         let rbf = RbfController::new(centres, targets.clone(), ls).unwrap();
-        let original = LearnedController::Rbf(Squashed::new(rbf, vec![2.0]).unwrap());
+        let original = Controller::Rbf(Squashed::new(rbf, vec![2.0]).unwrap());
         let msg = PolicyMsg {
             version: 3,
             controller: original.to_params(),
             u_max: vec![2.0],
         };
         let rebuilt = controller_from_policy(&msg, &[2.0]).unwrap().unwrap();
-        let LearnedController::Rbf(r) = &rebuilt else {
+        let Controller::Rbf(r) = &rebuilt else {
             panic!("not rbf")
         };
         for i in 0..4 {

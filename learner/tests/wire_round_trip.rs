@@ -8,13 +8,13 @@
 
 use bus::{EpisodeMode, PolicyMsg};
 use faer::Mat;
-use learner::LearnedController;
+use learner::Controller;
 use pilco::controller::{LinearController, RbfController, Squashed};
 use policy_runner::policy::EpisodePolicy;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-fn check(controller: &LearnedController, states: &[[f64; 2]], tol: f64) {
+fn check(controller: &Controller, states: &[[f64; 2]], tol: f64) {
     let msg = PolicyMsg {
         version: 3,
         controller: controller.to_params(),
@@ -45,7 +45,7 @@ fn rbf_and_linear_policies_survive_the_wire() {
     let targets = Mat::from_fn(nc, 1, |_, _| rng.gen_range(-1.5..1.5));
     let log_ls = Mat::from_fn(1, 2, |_, j| if j == 0 { 20f64.ln() } else { 60f64.ln() });
     let rbf = RbfController::new(centres, targets, log_ls).unwrap();
-    let rbf = LearnedController::Rbf(Squashed::new(rbf, vec![20.0]).unwrap());
+    let rbf = Controller::Rbf(Squashed::new(rbf, vec![20.0]).unwrap());
     let states: Vec<[f64; 2]> = (0..50)
         .map(|_| [rng.gen_range(0.0..100.0), rng.gen_range(-150.0..150.0)])
         .collect();
@@ -55,6 +55,6 @@ fn rbf_and_linear_policies_survive_the_wire() {
 
     let lin =
         LinearController::new(Mat::from_fn(1, 2, |_, j| [0.02, -0.01][j]), vec![-0.5]).unwrap();
-    let lin = LearnedController::Linear(Squashed::new(lin, vec![20.0]).unwrap());
+    let lin = Controller::Linear(Squashed::new(lin, vec![20.0]).unwrap());
     check(&lin, &states, 1e-12);
 }

@@ -11,20 +11,14 @@
 //!   observed state (no uncertainty), inside [`Squashed`], PILCO's sine
 //!   squashing to `[-u_max, u_max]`, `u = u_max (9 sin a + sin 3a) / 8`.
 //!
-//! The wire carries the RBF network as weights ([`ControllerParams`]):
-//! `a_e(x) = Σ_i w_ie exp(-½ Σ_d (x_d - c_id)² / ℓ_ed²)` with
-//! `ℓ_ed = exp(log_lengthscales[e][d])`. Pilco's network is PILCO's `congp`,
-//! whose weights are `β_e = (K_e + σ_n² I)^-1 y_e` for pseudo targets `y_e`;
-//! the runner rebuilds `y_e = (K_e + σ_n² I) w_e` ([`rbf_targets`]), and the
-//! learner publishes `w_e = β_e`. A unit test checks the result against the
-//! wire formula.
+//! The controller is built from the message by [`policy_wire::Controller`],
+//! the one conversion the learner uses too (the RBF network's weights are
+//! evaluated exactly as published). A unit test checks the result against
+//! the wire formula.
 
 use bus::{ActionBounds, ControllerParams, EpisodeMode, PolicyMsg};
-use faer::Mat;
-use pilco::controller::{
-    rbf, Controller, ControllerError, LinearController, RbfController, Squashed,
-};
-use pilco::gp::se_ard;
+use pilco::controller::ControllerError;
+use policy_wire::{Controller, WireError};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use thiserror::Error;
@@ -43,7 +37,16 @@ pub enum PolicyError {
         /// Length of the state received.
         found: usize,
     },
-    /// The controller could not be built or evaluated.
+    /// The message's parameters do not make a controller.
+    #[error("policy version {version}: {source}")]
+    Wire {
+        /// Policy version.
+        version: u64,
+        /// What is wrong with the parameters.
+        #[source]
+        source: WireError,
+    },
+    /// The controller could not be evaluated.
     #[error("controller of policy version {version}: {source}")]
     Controller {
         /// Policy version.
@@ -74,98 +77,10 @@ pub fn random_action_seed(episode_seed: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// Pseudo targets of PILCO's RBF network (`congp`) whose weights are `w`:
-/// the network is `π_a(x) = Σ_i β_ai k_a(x, c_i)` with
-/// `β_a = (K_a + σ_n² I)^-1 y_a`, so the targets of weights `β_a = w_a` are
-/// `y_a = (K_a + σ_n² I) w_a` (`σ_f = 1`, `σ_n = 0.01` fixed).
-pub fn rbf_targets(
-    centres: &[Vec<f64>],
-    weights: &[Vec<f64>],
-    log_lengthscales: &[Vec<f64>],
-) -> Mat<f64> {
-    let nc = centres.len();
-    let f = log_lengthscales.len();
-    let sf2 = rbf::SIGNAL_STD * rbf::SIGNAL_STD;
-    let sn2 = rbf::NOISE_STD * rbf::NOISE_STD;
-    let mut y = Mat::<f64>::zeros(nc, f);
-    for (a, log_ls) in log_lengthscales.iter().enumerate() {
-        let inv_lsq: Vec<f64> = log_ls.iter().map(|l| (-2.0 * l).exp()).collect();
-        for i in 0..nc {
-            let mut acc = sn2 * weights[i][a];
-            for j in 0..nc {
-                acc += se_ard(&centres[i], &centres[j], &inv_lsq, sf2) * weights[j][a];
-            }
-            y[(i, a)] = acc;
-        }
-    }
-    y
-}
-
-/// The (squashed) controller of wire parameters. Shapes must have been
-/// validated ([`bus::Message::validate`]).
-pub fn controller_from_params(
-    params: &ControllerParams,
-    u_max: &[f64],
-) -> Result<Option<WireController>, ControllerError> {
-    let rows = |m: &[Vec<f64>]| {
-        let cols = m.first().map_or(0, Vec::len);
-        Mat::from_fn(m.len(), cols, |i, j| m[i][j])
-    };
-    match params {
-        ControllerParams::Random { .. } => Ok(None),
-        ControllerParams::Rbf {
-            centres,
-            weights,
-            log_lengthscales,
-        } => {
-            let targets = rbf_targets(centres, weights, log_lengthscales);
-            let ctrl = RbfController::new(rows(centres), targets, rows(log_lengthscales))?;
-            Ok(Some(WireController::Rbf(Squashed::new(
-                ctrl,
-                u_max.to_vec(),
-            )?)))
-        }
-        ControllerParams::Linear { w, b } => {
-            let ctrl = LinearController::new(rows(w), b.clone())?;
-            Ok(Some(WireController::Linear(Squashed::new(
-                ctrl,
-                u_max.to_vec(),
-            )?)))
-        }
-    }
-}
-
-/// A squashed pilco controller built from wire parameters.
-#[derive(Debug, Clone)]
-pub enum WireController {
-    /// Squashed RBF network.
-    Rbf(Squashed<RbfController>),
-    /// Squashed linear controller.
-    Linear(Squashed<LinearController>),
-}
-
-impl WireController {
-    /// The action at a deterministic state.
-    pub fn action(&self, x: &[f64]) -> Result<Vec<f64>, ControllerError> {
-        match self {
-            WireController::Rbf(c) => c.action(x),
-            WireController::Linear(c) => c.action(x),
-        }
-    }
-
-    /// State dimension.
-    pub fn state_dim(&self) -> usize {
-        match self {
-            WireController::Rbf(c) => c.state_dim(),
-            WireController::Linear(c) => c.state_dim(),
-        }
-    }
-}
-
 #[derive(Debug, Clone)]
 enum Kind {
     Random { bounds: ActionBounds, seed: u64 },
-    Controller(Box<WireController>),
+    Controller(Box<Controller>),
 }
 
 /// The policy one episode runs with: built from a (validated) [`PolicyMsg`]
@@ -194,13 +109,13 @@ impl EpisodePolicy {
             (_, EpisodeMode::Random) => return Ok(random(ActionBounds::symmetric(&msg.u_max))),
             _ => {}
         }
-        match controller_from_params(&msg.controller, &msg.u_max) {
+        match Controller::from_policy(msg) {
             Ok(Some(ctrl)) => Ok(EpisodePolicy {
                 version,
                 kind: Kind::Controller(Box::new(ctrl)),
             }),
             Ok(None) => Ok(random(ActionBounds::symmetric(&msg.u_max))),
-            Err(source) => Err(PolicyError::Controller { version, source }),
+            Err(source) => Err(PolicyError::Wire { version, source }),
         }
     }
 

@@ -227,61 +227,30 @@ pub fn recorder_died(children: &Children, status: Option<std::process::ExitStatu
     );
 }
 
-/// Feeds the resumed run's logged episodes into `lab`'s monitor, so the
-/// progress and the summary start where the run stopped. Durations come
-/// from the log's receive times.
+/// Feeds the resumed run's logged episodes (paired by the protocol's rule
+/// when the log was read) into `lab`'s monitor, so the progress and the
+/// summary start where the run stopped. Durations come from the log's
+/// receive times.
 pub fn seed_monitor(monitor: &mut Monitor, resume: &Resume, resolved: &Resolved) {
-    let mut requested_at: Option<u64> = None;
-    let mut last_rollout_at: Option<u64> = None;
     let secs = |from: u64, to: u64| to.saturating_sub(from) as f64 * 1e-9;
-    for (at, event) in &resume.logged.events {
+    for (_, event) in &resume.logged.events {
         match event {
-            LoggedEvent::Request(r) => {
-                monitor.on_request(r.clone());
-                requested_at = Some(*at);
-                let index = monitor.next_index();
-                if let (Some(prev), Some(learn)) =
-                    (last_rollout_at, monitor.learn_wall.get_mut(&index))
-                {
-                    *learn = secs(prev, *at);
-                }
-            }
-            LoggedEvent::Rollout(r) => {
-                let before = monitor.episodes.len();
-                monitor.on_rollout(r.clone(), resolved);
-                if monitor.episodes.len() > before {
-                    if let (Some(e), Some(from)) = (monitor.episodes.last_mut(), requested_at) {
-                        e.rollout_secs = secs(from, *at);
-                    }
-                    last_rollout_at = Some(*at);
-                }
-            }
-            LoggedEvent::Policy(p)
-                if monitor
-                    .policies
-                    .last()
-                    .is_none_or(|l| p.version > l.version) =>
-            {
-                monitor.policies.push(p.clone());
-            }
-            LoggedEvent::Status(s) => {
-                let mut s = s.clone();
-                // The old learner's `Done` must not end the resumed run.
-                if s.phase == bus::Phase::Done {
-                    s.phase = bus::Phase::Rollout;
-                }
-                monitor.on_status(s);
-            }
+            LoggedEvent::Policy(p) => monitor.on_policy(p.clone()),
+            LoggedEvent::Status(s) => monitor.on_status(s.clone()),
             _ => {}
         }
     }
-    // Policies published after the last completed episode are learned again.
-    let done = monitor.episodes.len() as u64;
-    let r = u64::from(resolved.experiment.protocol.random_episodes);
-    let last_version = done.saturating_sub(r);
-    monitor.policies.retain(|p| p.version <= last_version);
-    monitor.request = None;
-    monitor.pending.clear();
-    monitor.last_rollout_at = None;
-    monitor.learner_done = false;
+    let mut previous: Option<u64> = None;
+    for e in &resume.logged.episodes {
+        let wall = previous.map(|p| secs(p, e.requested_at_ns));
+        monitor.accept_logged(
+            &e.request,
+            &e.rollout,
+            secs(e.requested_at_ns, e.rolled_out_at_ns),
+            wall,
+            resolved,
+        );
+        previous = Some(e.rolled_out_at_ns);
+    }
+    monitor.resume_from_here();
 }
