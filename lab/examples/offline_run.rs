@@ -20,9 +20,9 @@ use anyhow::{bail, Context, Result};
 use bus::{EpisodeMode, Plant, PolicyMsg, RolloutMsg};
 use lab::resolve::{find_experiment, resolve, Overrides, PlantConfig};
 use learner::offline::controller_from_policy;
-use learner::protocol::{EpisodePlan, Prepared, Protocol, Step};
+use lab::inprocess::{self, Event};
+use learner::protocol::Prepared;
 use learner::{Controller, Dataset, Experiment, MeanChoice};
-use policy_runner::policy::EpisodePolicy;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -41,42 +41,13 @@ fn plant(config: &PlantConfig) -> Result<(Box<dyn Plant>, bus::CostFn)> {
     })
 }
 
-fn rollout(
-    plant: &mut dyn Plant,
-    cost: &bus::CostFn,
-    policy: &PolicyMsg,
-    plan: &EpisodePlan,
-) -> Result<RolloutMsg> {
-    let bounds = plant.action_bounds();
-    let p = EpisodePolicy::new(policy, plan.mode, plan.seed)?;
-    let mut states = vec![plant.reset(plan.seed)?];
-    let mut actions = Vec::new();
-    for step in 0..plan.horizon {
-        let x = states.last().cloned().unwrap_or_default();
-        let u = bounds.clip(&p.action(step, &x)?);
-        let out = plant.step(&u)?;
-        actions.push(out.applied_action);
-        states.push(out.observation);
-    }
-    let step_costs: Vec<f64> = states.iter().map(|x| cost(x)).collect();
-    Ok(RolloutMsg {
-        episode: 0,
-        policy_version: policy.version,
-        cost: step_costs.iter().sum(),
-        states,
-        actions_applied: actions,
-        late_steps: 0,
-        step_costs,
-    })
-}
-
 struct Phase<'a> {
     exp: &'a Experiment,
     plant: &'a PlantConfig,
 }
 
-/// Runs `exp`'s episodes from `data` and `previous` through the protocol
-/// engine; returns the rollouts, the last policy and the dataset.
+/// Runs `exp`'s episodes from `data` and `previous` ([`lab::inprocess`]);
+/// returns the rollouts, the last policy and the dataset.
 fn run_phase(
     phase: &Phase<'_>,
     data: Dataset,
@@ -89,53 +60,47 @@ fn run_phase(
         warm_start: previous,
         episode_offset: 0,
     };
-    let mut protocol = Protocol::new(exp, start)?;
-    let mut rollouts = Vec::new();
-    let mut last = None;
-    loop {
-        match protocol.next_step() {
-            Step::Done => break,
-            Step::Episode(plan) => {
-                let policy = protocol
-                    .policy(plan.policy_version)
-                    .context("the protocol's policy is missing")?
-                    .clone();
-                let r = rollout(plant.as_mut(), &cost, &policy, &plan)?;
-                let score = phase.plant.success(&r.states);
-                println!(
-                    "{} episode {}: cost {:.3}, score {:?}",
-                    exp.name,
-                    plan.index,
-                    r.cost,
-                    score.map(|(ok, s)| (ok, (s * 100.0).round() / 100.0))
-                );
-                rollouts.push(r.clone());
-                protocol.record(&plan, r)?;
-                if plan.mode == EpisodeMode::Policy {
-                    last = Some(policy);
-                }
-            }
-            Step::Learn(it) => {
-                let result = it.run(&mut |_| {});
-                let done = protocol.complete(&it, result)?;
-                let imp = done.improvement;
-                println!(
-                    "{} iteration {}: nlml {:.2}, J {:.3} -> {:.3} ({}, {} line searches, {} evals), train {:.1} s, optimise {:.1} s",
-                    exp.name,
-                    it.iteration,
-                    imp.nlml,
-                    imp.initial_j,
-                    imp.predicted_j,
-                    imp.status,
-                    imp.iterations,
-                    imp.evals,
-                    imp.train_secs,
-                    imp.optimise_secs,
-                );
-            }
+    let mut report = |event: Event<'_>| match event {
+        Event::Episode { plan, rollout } => {
+            let score = phase.plant.success(&rollout.states);
+            println!(
+                "{} episode {}: cost {:.3}, score {:?}",
+                exp.name,
+                plan.index,
+                rollout.cost,
+                score.map(|(ok, s)| (ok, (s * 100.0).round() / 100.0))
+            );
         }
-    }
-    let (_, data) = protocol.finish();
+        Event::Learned {
+            iteration,
+            improvement: imp,
+        } => println!(
+            "{} iteration {iteration}: nlml {:.2}, J {:.3} -> {:.3} ({}, {} line searches, {} evals), train {:.1} s, optimise {:.1} s",
+            exp.name,
+            imp.nlml,
+            imp.initial_j,
+            imp.predicted_j,
+            imp.status,
+            imp.iterations,
+            imp.evals,
+            imp.train_secs,
+            imp.optimise_secs,
+        ),
+        _ => {}
+    };
+    let (outcome, data) = inprocess::run(exp, plant.as_mut(), &cost, start, &mut report)?;
+    let last = outcome
+        .episodes
+        .last()
+        .filter(|e| e.mode == EpisodeMode::Policy)
+        .and_then(|e| {
+            outcome
+                .policies
+                .iter()
+                .find(|p| p.version == e.rollout.policy_version)
+        })
+        .cloned();
+    let rollouts = outcome.episodes.into_iter().map(|e| e.rollout).collect();
     Ok((rollouts, last, data))
 }
 

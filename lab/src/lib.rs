@@ -14,6 +14,7 @@
 //! `sim-valve` (the valve's configuration and success criterion).
 
 pub mod children;
+pub mod inprocess;
 pub mod resolve;
 pub mod results;
 pub mod run;

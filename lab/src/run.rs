@@ -336,19 +336,19 @@ pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
     let lab_node = NodeName::new(LAB).map_err(BusError::from)?;
     let alive = declare_alive(&session, &keys, &lab_node).await?;
 
-    let result = follow(
-        &opts,
-        &resolved,
-        &dir,
-        &keys,
-        &session,
-        &bus,
-        &child_connect,
-        &config_path,
-        &plant_path,
+    let result = follow(Run {
+        opts: &opts,
+        resolved: &resolved,
+        dir: &dir,
+        keys: &keys,
+        session: &session,
+        bus: &bus,
+        connect: &child_connect,
+        config_path: &config_path,
+        plant_path: &plant_path,
         started,
-        resume.as_ref(),
-    )
+        resume: resume.as_ref(),
+    })
     .await;
     drop(alive);
     drop(bus);
@@ -358,20 +358,37 @@ pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
     result
 }
 
-#[allow(clippy::too_many_arguments)]
-async fn follow(
-    opts: &RunOptions,
-    resolved: &Resolved,
-    dir: &Path,
-    keys: &RunKeys,
-    session: &bus::zenoh::Session,
-    bus: &Bus,
-    connect: &[String],
-    config_path: &Path,
-    plant_path: &Path,
+/// What [`follow`] runs: the run's settings, directory, bus and files.
+#[derive(Clone, Copy)]
+struct Run<'a> {
+    opts: &'a RunOptions,
+    resolved: &'a Resolved,
+    dir: &'a Path,
+    keys: &'a RunKeys,
+    session: &'a bus::zenoh::Session,
+    bus: &'a Bus,
+    /// Where the children connect.
+    connect: &'a [String],
+    config_path: &'a Path,
+    plant_path: &'a Path,
     started: chrono::DateTime<chrono::Utc>,
-    resume: Option<&recording::Resume>,
-) -> Result<RunReport, LabError> {
+    resume: Option<&'a recording::Resume>,
+}
+
+async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
+    let Run {
+        opts,
+        resolved,
+        dir,
+        keys,
+        session,
+        bus,
+        connect,
+        config_path,
+        plant_path,
+        started,
+        resume,
+    } = run;
     let exp = &resolved.experiment;
     let t0 = Instant::now();
     let bins = bin_dir(opts)?;
@@ -436,14 +453,16 @@ async fn follow(
             &mut children,
             session,
             keys,
-            bins.join("recorder"),
-            common(RECORDER),
-            env.clone(),
-            dir,
-            config_path,
-            resume,
-            opts.alive_timeout,
-            !opts.no_spawn.iter().any(|n| n == RECORDER),
+            recording::RecorderStart {
+                program: bins.join("recorder"),
+                args: common(RECORDER),
+                env: env.clone(),
+                dir,
+                config_path,
+                resume,
+                timeout: opts.alive_timeout,
+                spawn: !opts.no_spawn.iter().any(|n| n == RECORDER),
+            },
         )
         .await?;
     }

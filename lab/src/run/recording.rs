@@ -136,23 +136,46 @@ pub fn learner_args(resume: Option<&Resume>, exact: bool) -> Vec<OsString> {
     }
 }
 
+/// How [`start_recorder`] starts the recorder.
+#[derive(Debug)]
+pub struct RecorderStart<'a> {
+    /// The recorder binary.
+    pub program: PathBuf,
+    /// Its bus arguments (`record` and the file come first).
+    pub args: Vec<OsString>,
+    /// Its environment.
+    pub env: Vec<(String, String)>,
+    /// The run directory (the log is `dir/log.mcap`).
+    pub dir: &'a Path,
+    /// The resolved experiment, recorded as metadata.
+    pub config_path: &'a Path,
+    /// The run resumed, if any (its log is continued).
+    pub resume: Option<&'a Resume>,
+    /// How long to wait for the recorder's liveliness token.
+    pub timeout: Duration,
+    /// Whether to spawn it (false: one started elsewhere).
+    pub spawn: bool,
+}
+
 /// Starts the recorder on `dir/log.mcap` (unless `spawn` is false: one
 /// started elsewhere with the same `--run`, `--no-spawn recorder`) and waits
 /// until it records (its liveliness token), it fails, or `timeout` passes.
-#[allow(clippy::too_many_arguments)]
 pub async fn start_recorder(
     children: &mut Children,
     session: &bus::zenoh::Session,
     keys: &RunKeys,
-    program: PathBuf,
-    mut args: Vec<OsString>,
-    env: Vec<(String, String)>,
-    dir: &Path,
-    config_path: &Path,
-    resume: Option<&Resume>,
-    timeout: Duration,
-    spawn: bool,
+    start: RecorderStart<'_>,
 ) -> Result<(), LabError> {
+    let RecorderStart {
+        program,
+        mut args,
+        env,
+        dir,
+        config_path,
+        resume,
+        timeout,
+        spawn,
+    } = start;
     let log = dir.join(LOG_FILE);
     args.splice(
         0..0,
