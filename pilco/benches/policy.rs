@@ -1,5 +1,5 @@
 //! Policy evaluation and optimisation on the nrontsis/PILCO fixture problem
-//! (`reference/nrontsis-pilco/policy_2s1a_H15_rbf10_n75.json`): 2 states,
+//! (`tests/data/nrontsis-pilco/policy_2s1a_H15_rbf10_n75.json`): 2 states,
 //! 1 action, H = 15, an RBF policy with 10 centres, dynamics GPs on
 //! n = 75 transitions with difference targets, single thread.
 //!

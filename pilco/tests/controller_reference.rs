@@ -1,5 +1,5 @@
 //! The controllers reproduce PILCO MATLAB (UCL-SML/pilco-matlab a0b48b7,
-//! GNU Octave 7.3; `shared/reference/pilco-matlab/controllers.json`):
+//! GNU Octave 7.3; `tests/data/pilco-matlab/controllers.json`):
 //! `congp`, `conlin`, `conCat(congp, gSat)` and `conCat(conlin, gSat)` at one
 //! uncertain state (D = 3, F = 2, nc = 10), values and all nine derivative
 //! arrays.

@@ -1,6 +1,6 @@
 //! `pilco::cost` against PILCO MATLAB, Monte Carlo and finite differences.
 //!
-//! Reference values: `shared/reference/pilco-matlab/sat_trig_loss.json`,
+//! Reference values: `tests/data/pilco-matlab/sat_trig_loss.json`,
 //! block `lossSat`, produced by UCL-SML/pilco-matlab HEAD a0b48b7
 //! (`lossSat.m`) under GNU Octave 7.3. PILCO's `dLds`, `dSds` are `D x D`
 //! matrices and `dCds` is `D x D^2`, all treating the entries of `s` as
@@ -11,7 +11,15 @@
 // exempts the test functions themselves).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use faer::{Col, Mat, MatRef};
+mod common;
+
+use common::finite_diff::{check_column, gaussian, stencil};
+use common::monte_carlo::{cholesky, inverse_spd, mean_and_se, within_4_se, z_score};
+use common::{
+    col_from, col_mat, col_of, mat_from_rows, reference, rel_err_named, row_mat, scalar_mat,
+    shaped, sym_cols, symmetrise,
+};
+use faer::{Col, Mat};
 use pilco::cost::{Cost, CostError, CostMoments, SaturatingCost, SaturatingSum};
 use proptest::prelude::*;
 use rand::SeedableRng;
@@ -19,98 +27,8 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde_json::Value;
 
-const REFERENCE: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/../../shared/reference/pilco-matlab/sat_trig_loss.json"
-);
-
-// ---------------------------------------------------------------- helpers
-
 fn load() -> Value {
-    let text = std::fs::read_to_string(REFERENCE).expect("reference file");
-    serde_json::from_str(&text).expect("reference JSON")
-}
-
-/// A JSON matrix (list of rows, a flat list or a number) of shape `shape`
-/// (from `x_shapes`).
-fn json_mat(value: &Value, shape: &Value) -> Mat<f64> {
-    let rows = shape[0].as_u64().expect("shape") as usize;
-    let cols = shape[1].as_u64().expect("shape") as usize;
-    let mut flat = Vec::with_capacity(rows * cols);
-    match value {
-        Value::Number(x) => flat.push(x.as_f64().expect("number")),
-        Value::Array(items) => {
-            for item in items {
-                match item {
-                    Value::Array(row) => {
-                        flat.extend(row.iter().map(|x| x.as_f64().expect("number")));
-                    }
-                    x => flat.push(x.as_f64().expect("number")),
-                }
-            }
-        }
-        _ => panic!("not a matrix: {value}"),
-    }
-    assert_eq!(flat.len(), rows * cols, "size of {value}");
-    // Lists of rows are row-major; a flat list is a row or column vector,
-    // for which both orders agree.
-    Mat::from_fn(rows, cols, |i, j| flat[i * cols + j])
-}
-
-fn col_of(m: &Mat<f64>) -> Col<f64> {
-    assert_eq!(m.ncols(), 1);
-    Col::from_fn(m.nrows(), |i| m[(i, 0)])
-}
-
-fn row_mat(c: &Col<f64>) -> Mat<f64> {
-    Mat::from_fn(1, c.nrows(), |_, j| c[j])
-}
-
-fn col_mat(c: &Col<f64>) -> Mat<f64> {
-    Mat::from_fn(c.nrows(), 1, |i, _| c[i])
-}
-
-fn scalar_mat(x: f64) -> Mat<f64> {
-    Mat::from_fn(1, 1, |_, _| x)
-}
-
-/// `0.5 (D(:, a + b d) + D(:, b + a d))`.
-fn symmetrise_columns(deriv: &Mat<f64>, d: usize) -> Mat<f64> {
-    Mat::from_fn(deriv.nrows(), d * d, |r, ab| {
-        let (a, b) = (ab % d, ab / d);
-        0.5 * (deriv[(r, a + b * d)] + deriv[(r, b + a * d)])
-    })
-}
-
-fn symmetrise(x: &Mat<f64>) -> Mat<f64> {
-    Mat::from_fn(x.nrows(), x.ncols(), |i, j| 0.5 * (x[(i, j)] + x[(j, i)]))
-}
-
-/// max |ours - reference| / max |reference|.
-fn rel_err(name: &str, ours: MatRef<'_, f64>, reference: MatRef<'_, f64>) -> f64 {
-    assert_eq!(
-        (ours.nrows(), ours.ncols()),
-        (reference.nrows(), reference.ncols()),
-        "shape of {name}"
-    );
-    let mut scale = 0.0_f64;
-    let mut err = 0.0_f64;
-    for j in 0..ours.ncols() {
-        for i in 0..ours.nrows() {
-            scale = scale.max(reference[(i, j)].abs());
-            err = err.max((ours[(i, j)] - reference[(i, j)]).abs());
-        }
-    }
-    assert!(scale > 0.0, "{name}: reference is all zeros");
-    err / scale
-}
-
-fn mat_from_rows(rows: &[&[f64]]) -> Mat<f64> {
-    Mat::from_fn(rows.len(), rows[0].len(), |i, j| rows[i][j])
-}
-
-fn col_from(xs: &[f64]) -> Col<f64> {
-    Col::from_fn(xs.len(), |i| xs[i])
+    reference("pilco-matlab/sat_trig_loss.json")
 }
 
 // ------------------------------------------------------ reference values
@@ -124,7 +42,7 @@ struct Reference {
 fn reference_case(json: &Value) -> Reference {
     let block = &json["lossSat"]["inputs"];
     let shapes = &json["x_shapes"]["lossSat"]["inputs"];
-    let get = |name: &str| json_mat(&block[name], &shapes[name]);
+    let get = |name: &str| shaped(&block[name], &shapes[name]);
     let cost = SaturatingCost::new(col_of(&get("z")), get("W")).unwrap();
     Reference {
         m: col_of(&get("m")),
@@ -145,7 +63,7 @@ fn loss_sat_matches_pilco_matlab() {
     let var = got.variance.as_ref().unwrap();
     let block = &json["lossSat"];
     let shapes = &json["x_shapes"]["lossSat"];
-    let get = |name: &str| json_mat(&block[name], &shapes[name]);
+    let get = |name: &str| shaped(&block[name], &shapes[name]);
     let checks: Vec<(&str, Mat<f64>, Mat<f64>)> = vec![
         ("L", scalar_mat(got.mean), get("L")),
         ("dLdm", row_mat(&got.dmean_dm), get("dLdm")),
@@ -155,15 +73,11 @@ fn loss_sat_matches_pilco_matlab() {
         ("dSds", var.dvariance_ds.clone(), symmetrise(&get("dSds"))),
         ("C", col_mat(&var.v), get("C")),
         ("dCdm", var.dv_dm.clone(), get("dCdm")),
-        (
-            "dCds",
-            var.dv_ds.clone(),
-            symmetrise_columns(&get("dCds"), d),
-        ),
+        ("dCds", var.dv_ds.clone(), sym_cols(&get("dCds"), d)),
     ];
     let mut worst = 0.0_f64;
     for (name, ours, reference) in &checks {
-        let rel = rel_err(name, ours.as_ref(), reference.as_ref());
+        let rel = rel_err_named(name, ours.as_ref(), reference.as_ref());
         println!("{name:>6}: max rel err {rel:.3e}");
         assert!(rel <= 1e-9, "{name}: relative error {rel:e} > 1e-9");
         worst = worst.max(rel);
@@ -180,75 +94,6 @@ fn loss_sat_matches_pilco_matlab() {
 }
 
 // ------------------------------------------------------------ Monte Carlo
-
-fn cholesky(s: MatRef<'_, f64>) -> Mat<f64> {
-    let n = s.nrows();
-    let mut l = Mat::<f64>::zeros(n, n);
-    for j in 0..n {
-        let mut diag = s[(j, j)];
-        for k in 0..j {
-            diag -= l[(j, k)] * l[(j, k)];
-        }
-        assert!(diag > 0.0, "covariance not positive definite");
-        l[(j, j)] = diag.sqrt();
-        for i in j + 1..n {
-            let mut x = s[(i, j)];
-            for k in 0..j {
-                x -= l[(i, k)] * l[(j, k)];
-            }
-            l[(i, j)] = x / l[(j, j)];
-        }
-    }
-    l
-}
-
-fn inverse_spd(s: MatRef<'_, f64>) -> Mat<f64> {
-    let n = s.nrows();
-    let l = cholesky(s);
-    let mut inv = Mat::<f64>::zeros(n, n);
-    for c in 0..n {
-        let mut y = vec![0.0; n];
-        for i in 0..n {
-            let mut x = if i == c { 1.0 } else { 0.0 };
-            for k in 0..i {
-                x -= l[(i, k)] * y[k];
-            }
-            y[i] = x / l[(i, i)];
-        }
-        for i in (0..n).rev() {
-            let mut x = y[i];
-            for k in i + 1..n {
-                x -= l[(k, i)] * inv[(k, c)];
-            }
-            inv[(i, c)] = x / l[(i, i)];
-        }
-    }
-    inv
-}
-
-/// Mean and standard error (sample std / sqrt N) of a sample.
-fn mean_and_se(xs: &[f64]) -> (f64, f64) {
-    let n = xs.len() as f64;
-    let mean = xs.iter().sum::<f64>() / n;
-    let var = xs.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / (n - 1.0);
-    (mean, (var / n).sqrt())
-}
-
-fn z_score(analytic: f64, (estimate, se): (f64, f64)) -> f64 {
-    assert!(se > 0.0, "zero standard error");
-    (estimate - analytic).abs() / se
-}
-
-fn within_4_se(what: &str, analytic: f64, est: (f64, f64)) -> f64 {
-    let z = z_score(analytic, est);
-    assert!(
-        z <= 4.0,
-        "{what}: analytic {analytic:.6e}, Monte Carlo {:.6e} +- {:.2e} ({z:.2} standard errors)",
-        est.0,
-        est.1
-    );
-    z
-}
 
 struct Sampled {
     /// Estimate and standard error of `E[c]`.
@@ -427,37 +272,6 @@ fn outputs(x: &CostMoments) -> [Vec<f64>; 3] {
     ]
 }
 
-fn stencil(f: impl Fn(f64) -> [Vec<f64>; 3]) -> [Vec<f64>; 3] {
-    let (p2, p1, m1, m2) = (f(2.0 * H), f(H), f(-H), f(-2.0 * H));
-    std::array::from_fn(|o| {
-        (0..p1[o].len())
-            .map(|r| (-p2[o][r] + 8.0 * p1[o][r] - 8.0 * m1[o][r] + m2[o][r]) / (12.0 * H))
-            .collect()
-    })
-}
-
-fn check_column(
-    what: &str,
-    analytic: &Mat<f64>,
-    col: usize,
-    fd: &[f64],
-) -> Result<(), TestCaseError> {
-    prop_assert_eq!(analytic.nrows(), fd.len());
-    for (r, &f) in fd.iter().enumerate() {
-        let a = analytic[(r, col)];
-        prop_assert!(
-            (a - f).abs() <= REL_TOL * f.abs() + ABS_FLOOR,
-            "{} row {} column {}: analytic {:e}, finite difference {:e}",
-            what,
-            r,
-            col,
-            a,
-            f
-        );
-    }
-    Ok(())
-}
-
 /// `d x d` matrix as the `1 x d^2` Jacobian row over `vec(s)`.
 fn vec_row(x: &Mat<f64>) -> Mat<f64> {
     let d = x.nrows();
@@ -487,13 +301,13 @@ fn check_derivatives(cost: &impl Cost, m: &Col<f64>, s: &Mat<f64>) -> Result<(),
     ];
     let names = ["dL/dm", "dVar/dm", "dV/dm"];
     for j in 0..d {
-        let fd = stencil(|h| {
+        let fd = stencil(H, |h| {
             let mut mh = m.clone();
             mh[j] += h;
             outputs(&eval(&mh, s))
         });
         for o in 0..3 {
-            check_column(names[o], &dm[o], j, &fd[o])?;
+            check_column(names[o], &dm[o], j, &fd[o], REL_TOL, ABS_FLOOR)?;
         }
     }
     let ds = [
@@ -504,14 +318,14 @@ fn check_derivatives(cost: &impl Cost, m: &Col<f64>, s: &Mat<f64>) -> Result<(),
     let names = ["dL/ds", "dVar/ds", "dV/ds"];
     for a in 0..d {
         for b in 0..=a {
-            let fd = stencil(|h| {
+            let fd = stencil(H, |h| {
                 let mut sh = s.clone();
                 sh[(a, b)] += 0.5 * h;
                 sh[(b, a)] += 0.5 * h;
                 outputs(&eval(m, &sh))
             });
             for o in 0..3 {
-                check_column(names[o], &ds[o], a + b * d, &fd[o])?;
+                check_column(names[o], &ds[o], a + b * d, &fd[o], REL_TOL, ABS_FLOOR)?;
                 for r in 0..ds[o].nrows() {
                     prop_assert_eq!(
                         ds[o][(r, a + b * d)],
@@ -524,18 +338,6 @@ fn check_derivatives(cost: &impl Cost, m: &Col<f64>, s: &Mat<f64>) -> Result<(),
         }
     }
     Ok(())
-}
-
-/// A random Gaussian input of dimension `d`: `m` in `[-1, 1]^d`,
-/// `s = A A^T / d + 0.05 I` with `A` in `[-1, 1]^(d x d)`.
-fn gaussian(d: usize, m_raw: &[f64], a_raw: &[f64]) -> (Col<f64>, Mat<f64>) {
-    let m = Col::from_fn(d, |i| m_raw[i]);
-    let a = Mat::from_fn(d, d, |i, j| a_raw[i * 4 + j]);
-    let mut s = &a * a.transpose() * (1.0 / d as f64);
-    for i in 0..d {
-        s[(i, i)] += 0.05;
-    }
-    (m, s)
 }
 
 /// A random weight `B B^T / k + floor I` of size `k` (positive definite on

@@ -1,6 +1,6 @@
 //! The policy objective and its gradient reproduce nrontsis/PILCO (a89c36a,
 //! TensorFlow 2.12, GPflow 2.1.5: `PILCO.predict` / `training_loss`), file
-//! `reference/nrontsis-pilco/policy_2s1a_H15_rbf10_n75.json`.
+//! `tests/data/nrontsis-pilco/policy_2s1a_H15_rbf10_n75.json`.
 //!
 //! Its conventions, mapped to ours:
 //!

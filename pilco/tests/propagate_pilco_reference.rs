@@ -1,7 +1,7 @@
 //! Propagation and the policy value reproduce PILCO MATLAB
 //! (UCL-SML/pilco-matlab HEAD a0b48b7, GNU Octave 7.3:
 //! `propagated.m`, `value.m`, `loss_pendulum.m`), file
-//! `reference/pilco-matlab/propagate_value_conlin_H15.json`.
+//! `tests/data/pilco-matlab/propagate_value_conlin_H15.json`.
 //!
 //! The problem is a pendulum, `x = [dθ, θ]`, with PILCO's general plant
 //! structure: `angi = [2]` augments θ with `[sin θ, cos θ]`; the controller

@@ -1,6 +1,6 @@
 //! `pilco::squash` against PILCO MATLAB, Monte Carlo and finite differences.
 //!
-//! Reference values: `shared/reference/pilco-matlab/sat_trig_loss.json`,
+//! Reference values: `tests/data/pilco-matlab/sat_trig_loss.json`,
 //! produced by UCL-SML/pilco-matlab HEAD a0b48b7 (`gSat.m`, `gTrig.m`) under
 //! GNU Octave 7.3. PILCO's indices are 1-based; ours are 0-based. PILCO's
 //! covariance derivatives treat the entries of `v` as independent, ours are
@@ -11,7 +11,12 @@
 // exempts the test functions themselves).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use faer::{Col, ColRef, Mat, MatRef};
+mod common;
+
+use common::finite_diff::{check_column, gaussian, stencil};
+use common::monte_carlo::{cholesky, inverse_spd, mean_and_se, within_4_se};
+use common::{col_mat, col_of, reference, rel_err_named, shaped, sym_cols};
+use faer::{Col, ColRef, Mat};
 use pilco::squash::{SineSquash, SquashError, SquashMoments, TrigAugment};
 use proptest::prelude::*;
 use rand::SeedableRng;
@@ -19,83 +24,14 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde_json::Value;
 
-const REFERENCE: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/../../shared/reference/pilco-matlab/sat_trig_loss.json"
-);
-
 // ---------------------------------------------------------------- helpers
 
 fn load() -> Value {
-    let text = std::fs::read_to_string(REFERENCE).expect("reference file");
-    serde_json::from_str(&text).expect("reference JSON")
-}
-
-/// A JSON matrix (list of rows, a flat list or a number) of shape `shape`
-/// (from `x_shapes`).
-fn json_mat(value: &Value, shape: &Value) -> Mat<f64> {
-    let rows = shape[0].as_u64().expect("shape") as usize;
-    let cols = shape[1].as_u64().expect("shape") as usize;
-    let mut flat = Vec::with_capacity(rows * cols);
-    match value {
-        Value::Number(x) => flat.push(x.as_f64().expect("number")),
-        Value::Array(items) => {
-            for item in items {
-                match item {
-                    Value::Array(row) => {
-                        flat.extend(row.iter().map(|x| x.as_f64().expect("number")));
-                    }
-                    x => flat.push(x.as_f64().expect("number")),
-                }
-            }
-        }
-        _ => panic!("not a matrix: {value}"),
-    }
-    assert_eq!(flat.len(), rows * cols, "size of {value}");
-    // Lists of rows are row-major; a flat list is a row or column vector,
-    // for which both orders agree.
-    Mat::from_fn(rows, cols, |i, j| flat[i * cols + j])
+    reference("pilco-matlab/sat_trig_loss.json")
 }
 
 fn field(block: &Value, shapes: &Value, name: &str) -> Mat<f64> {
-    json_mat(&block[name], &shapes[name])
-}
-
-fn col_of(m: &Mat<f64>) -> Col<f64> {
-    assert_eq!(m.ncols(), 1);
-    Col::from_fn(m.nrows(), |i| m[(i, 0)])
-}
-
-fn as_column_mat(c: &Col<f64>) -> Mat<f64> {
-    Mat::from_fn(c.nrows(), 1, |i, _| c[i])
-}
-
-/// `0.5 (D(:, a + b d) + D(:, b + a d))`.
-fn symmetrise_columns(deriv: &Mat<f64>, d: usize) -> Mat<f64> {
-    assert_eq!(deriv.ncols(), d * d);
-    Mat::from_fn(deriv.nrows(), d * d, |r, ab| {
-        let (a, b) = (ab % d, ab / d);
-        0.5 * (deriv[(r, a + b * d)] + deriv[(r, b + a * d)])
-    })
-}
-
-/// max |ours - reference| / max |reference|.
-fn rel_err(name: &str, ours: MatRef<'_, f64>, reference: MatRef<'_, f64>) -> f64 {
-    assert_eq!(
-        (ours.nrows(), ours.ncols()),
-        (reference.nrows(), reference.ncols()),
-        "shape of {name}"
-    );
-    let mut scale = 0.0_f64;
-    let mut err = 0.0_f64;
-    for j in 0..ours.ncols() {
-        for i in 0..ours.nrows() {
-            scale = scale.max(reference[(i, j)].abs());
-            err = err.max((ours[(i, j)] - reference[(i, j)]).abs());
-        }
-    }
-    assert!(scale > 0.0, "{name}: reference is all zeros");
-    err / scale
+    shaped(&block[name], &shapes[name])
 }
 
 /// Compares every output of `got` with the reference block; returns the
@@ -104,9 +40,9 @@ fn rel_err(name: &str, ours: MatRef<'_, f64>, reference: MatRef<'_, f64>) -> f64
 fn compare_reference(block: &Value, shapes: &Value, got: &SquashMoments, cov: &str) -> f64 {
     let d = field(&block["inputs"], &shapes["inputs"], "m").nrows();
     let get = |name: &str| field(block, shapes, name);
-    let sym = |name: &str| symmetrise_columns(&get(name), d);
+    let sym = |name: &str| sym_cols(&get(name), d);
     let checks: Vec<(String, Mat<f64>, Mat<f64>)> = vec![
-        ("M".into(), as_column_mat(&got.mean), get("M")),
+        ("M".into(), col_mat(&got.mean), get("M")),
         (cov.into(), got.cov.clone(), get(cov)),
         ("C".into(), got.v.clone(), get("C")),
         ("dMdm".into(), got.dmean_dm.clone(), get("dMdm")),
@@ -126,7 +62,7 @@ fn compare_reference(block: &Value, shapes: &Value, got: &SquashMoments, cov: &s
     ];
     let mut worst = 0.0_f64;
     for (name, ours, reference) in &checks {
-        let rel = rel_err(name, ours.as_ref(), reference.as_ref());
+        let rel = rel_err_named(name, ours.as_ref(), reference.as_ref());
         println!("{name:>6}: max rel err {rel:.3e}");
         assert!(rel <= 1e-9, "{name}: relative error {rel:e} > 1e-9");
         worst = worst.max(rel);
@@ -179,72 +115,6 @@ fn gtrig_matches_pilco_matlab() {
 }
 
 // ------------------------------------------------------------ Monte Carlo
-
-fn cholesky(s: MatRef<'_, f64>) -> Mat<f64> {
-    let n = s.nrows();
-    let mut l = Mat::<f64>::zeros(n, n);
-    for j in 0..n {
-        let mut diag = s[(j, j)];
-        for k in 0..j {
-            diag -= l[(j, k)] * l[(j, k)];
-        }
-        assert!(diag > 0.0, "covariance not positive definite");
-        l[(j, j)] = diag.sqrt();
-        for i in j + 1..n {
-            let mut x = s[(i, j)];
-            for k in 0..j {
-                x -= l[(i, k)] * l[(j, k)];
-            }
-            l[(i, j)] = x / l[(j, j)];
-        }
-    }
-    l
-}
-
-fn inverse_spd(s: MatRef<'_, f64>) -> Mat<f64> {
-    let n = s.nrows();
-    let l = cholesky(s);
-    // Solve L L^T X = I column by column.
-    let mut inv = Mat::<f64>::zeros(n, n);
-    for c in 0..n {
-        let mut y = vec![0.0; n];
-        for i in 0..n {
-            let mut x = if i == c { 1.0 } else { 0.0 };
-            for k in 0..i {
-                x -= l[(i, k)] * y[k];
-            }
-            y[i] = x / l[(i, i)];
-        }
-        for i in (0..n).rev() {
-            let mut x = y[i];
-            for k in i + 1..n {
-                x -= l[(k, i)] * inv[(k, c)];
-            }
-            inv[(i, c)] = x / l[(i, i)];
-        }
-    }
-    inv
-}
-
-/// Mean and standard error (sample std / sqrt N) of a sample.
-fn mean_and_se(xs: &[f64]) -> (f64, f64) {
-    let n = xs.len() as f64;
-    let mean = xs.iter().sum::<f64>() / n;
-    let var = xs.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / (n - 1.0);
-    (mean, (var / n).sqrt())
-}
-
-/// Checks `estimate` within 4 standard errors of `analytic`; returns the
-/// deviation in standard errors.
-fn within_4_se(what: &str, analytic: f64, (estimate, se): (f64, f64)) -> f64 {
-    assert!(se > 0.0, "{what}: zero standard error");
-    let z = (estimate - analytic).abs() / se;
-    assert!(
-        z <= 4.0,
-        "{what}: analytic {analytic:.6e}, Monte Carlo {estimate:.6e} +- {se:.2e} ({z:.2} standard errors)"
-    );
-    z
-}
 
 /// Monte Carlo check of mean, covariance and `V = s^-1 Cov[x, u]` with
 /// `N = 10^6` samples of `x ~ N(m, s)`.
@@ -410,37 +280,6 @@ fn outputs(x: &SquashMoments) -> [Vec<f64>; 3] {
     ]
 }
 
-fn stencil(f: impl Fn(f64) -> [Vec<f64>; 3]) -> [Vec<f64>; 3] {
-    let (p2, p1, m1, m2) = (f(2.0 * H), f(H), f(-H), f(-2.0 * H));
-    std::array::from_fn(|o| {
-        (0..p1[o].len())
-            .map(|r| (-p2[o][r] + 8.0 * p1[o][r] - 8.0 * m1[o][r] + m2[o][r]) / (12.0 * H))
-            .collect()
-    })
-}
-
-fn check_column(
-    what: &str,
-    analytic: &Mat<f64>,
-    col: usize,
-    fd: &[f64],
-) -> Result<(), TestCaseError> {
-    prop_assert_eq!(analytic.nrows(), fd.len());
-    for (r, &f) in fd.iter().enumerate() {
-        let a = analytic[(r, col)];
-        prop_assert!(
-            (a - f).abs() <= REL_TOL * f.abs() + ABS_FLOOR,
-            "{} row {} column {}: analytic {:e}, finite difference {:e}",
-            what,
-            r,
-            col,
-            a,
-            f
-        );
-    }
-    Ok(())
-}
-
 /// Every derivative of `moments` against central differences: `m` along each
 /// axis, `s` along `(E_ab + E_ba) / 2` against the (symmetrised) column
 /// `(a, b)`, which must also equal column `(b, a)`.
@@ -454,27 +293,27 @@ fn check_derivatives(
     let names = ["dM/dm", "dS/dm", "dV/dm"];
     let dm = [&at.dmean_dm, &at.dcov_dm, &at.dv_dm];
     for j in 0..d {
-        let fd = stencil(|h| {
+        let fd = stencil(H, |h| {
             let mut mh = m.clone();
             mh[j] += h;
             outputs(&moments(&mh, s))
         });
         for o in 0..3 {
-            check_column(names[o], dm[o], j, &fd[o])?;
+            check_column(names[o], dm[o], j, &fd[o], REL_TOL, ABS_FLOOR)?;
         }
     }
     let names = ["dM/ds", "dS/ds", "dV/ds"];
     let ds = [&at.dmean_ds, &at.dcov_ds, &at.dv_ds];
     for a in 0..d {
         for b in 0..=a {
-            let fd = stencil(|h| {
+            let fd = stencil(H, |h| {
                 let mut sh = s.clone();
                 sh[(a, b)] += 0.5 * h;
                 sh[(b, a)] += 0.5 * h;
                 outputs(&moments(m, &sh))
             });
             for o in 0..3 {
-                check_column(names[o], ds[o], a + b * d, &fd[o])?;
+                check_column(names[o], ds[o], a + b * d, &fd[o], REL_TOL, ABS_FLOOR)?;
                 for r in 0..ds[o].nrows() {
                     prop_assert_eq!(
                         ds[o][(r, a + b * d)],
@@ -487,19 +326,6 @@ fn check_derivatives(
         }
     }
     Ok(())
-}
-
-/// A random Gaussian input of dimension `d`: `m` in `[-2, 2]^d`,
-/// `s = A A^T / d + 0.05 I` with `A` in `[-1, 1]^(d x d)` (SPD, and a step of
-/// `2 H` cannot leave the cone).
-fn gaussian(d: usize, m_raw: &[f64], a_raw: &[f64]) -> (Col<f64>, Mat<f64>) {
-    let m = Col::from_fn(d, |i| m_raw[i]);
-    let a = Mat::from_fn(d, d, |i, j| a_raw[i * 4 + j]);
-    let mut s = &a * a.transpose() * (1.0 / d as f64);
-    for i in 0..d {
-        s[(i, i)] += 0.05;
-    }
-    (m, s)
 }
 
 proptest! {

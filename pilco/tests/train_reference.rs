@@ -1,6 +1,6 @@
 //! GP training objective against PILCO MATLAB (UCL-SML/pilco-matlab HEAD
 //! a0b48b7, `gpr.m` + `hypCurb.m` + `train.m`, run in GNU Octave 7.3):
-//! `reference/pilco-matlab/gp_train_hypcurb.json` on the training set of
+//! `tests/data/pilco-matlab/gp_train_hypcurb.json` on the training set of
 //! `gp_n75_D3_E2.json` (n = 75, D = 3, E = 2, zero prior mean).
 //!
 //! Layout there: `hyp(:, e) = [log l_1..l_D; log sf; log sn]`, the same as
