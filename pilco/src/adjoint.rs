@@ -40,9 +40,14 @@ use faer::{Accum, ColRef, Mat, MatRef, Par};
 use crate::controller::{Controller, ControllerTape};
 use crate::cost::Cost;
 use crate::gp::{GaussianInput, MomentCache, MomentDerivatives};
-use crate::linalg::{symmetrise, vec_index};
+use crate::linalg::vec_index;
 use crate::pool;
-use crate::propagate::{check_state, Dynamics, Horizon, Prediction, PropagateError, Propagator};
+use crate::propagate::checks::{
+    check_block, check_block_jacobians, check_gradient, check_objective, check_param_jacobians,
+    check_state, expected_cost, BlockMoments,
+};
+use crate::propagate::joint::{next_state, write_block};
+use crate::propagate::{Dynamics, Horizon, Prediction, PropagateError, Propagator};
 use crate::squash::SquashMoments;
 
 /// Forward Jacobians of a block (rows over `vec` of the outputs, columns
@@ -145,37 +150,6 @@ struct CostTape {
     ds: Mat<f64>,
 }
 
-fn check_finite(what: &str, name: &str, m: MatRef<'_, f64>) -> Result<(), PropagateError> {
-    for j in 0..m.ncols() {
-        for i in 0..m.nrows() {
-            if !m[(i, j)].is_finite() {
-                return Err(PropagateError::NonFinite(format!(
-                    "{what}: {name}[{i}, {j}] = {}",
-                    m[(i, j)]
-                )));
-            }
-        }
-    }
-    Ok(())
-}
-
-fn check_dims(
-    what: &str,
-    name: &str,
-    m: MatRef<'_, f64>,
-    rows: usize,
-    cols: usize,
-) -> Result<(), PropagateError> {
-    if m.nrows() != rows || m.ncols() != cols {
-        return Err(PropagateError::Dimension(format!(
-            "{what}: {name} is {}x{}, expected {rows}x{cols}",
-            m.nrows(),
-            m.ncols()
-        )));
-    }
-    Ok(())
-}
-
 /// The joint Gaussian of one step, values only.
 struct Joint {
     len: usize,
@@ -209,44 +183,13 @@ impl Joint {
         cov: MatRef<'_, f64>,
         c: MatRef<'_, f64>,
     ) -> Result<usize, PropagateError> {
-        let ni = inputs.len();
-        let nk = mean.len();
         let off = self.len;
-        let cap = self.mean.len();
-        if off + nk > cap {
-            return Err(PropagateError::Dimension(format!(
-                "{what}: {nk} outputs do not fit the joint of size {cap} at {off}"
-            )));
-        }
-        check_dims(what, "covariance", cov, nk, nk)?;
-        check_dims(what, "C", c, ni, nk)?;
-        if let Some(b) = mean.iter().position(|v| !v.is_finite()) {
-            return Err(PropagateError::NonFinite(format!(
-                "{what}: mean[{b}] = {}",
-                mean[b]
-            )));
-        }
-        check_finite(what, "covariance", cov)?;
-        check_finite(what, "C", c)?;
-        self.mean[off..off + nk].copy_from_slice(mean);
-        for b in 0..nk {
-            for a in 0..nk {
-                self.cov[(off + a, off + b)] = 0.5 * (cov[(a, b)] + cov[(b, a)]);
-            }
-        }
-        // The same order of sums as the forward mode, so that both give
-        // the same trajectory bit for bit.
-        for b in 0..nk {
-            for j in 0..off {
-                let mut v = 0.0;
-                for (a, &ia) in inputs.iter().enumerate() {
-                    v += self.cov[(j, ia)] * c[(a, b)];
-                }
-                self.cov[(j, off + b)] = v;
-                self.cov[(off + b, j)] = v;
-            }
-        }
-        self.len += nk;
+        let block = BlockMoments { what, mean, cov, c };
+        check_block(&block, inputs.len(), off, self.mean.len())?;
+        // The forward mode's write, so that both give the same trajectory
+        // bit for bit.
+        write_block(&mut self.mean, &mut self.cov, off, inputs, &block);
+        self.len += mean.len();
         Ok(off)
     }
 }
@@ -262,16 +205,6 @@ fn add_jt_v(dst: &mut Mat<f64>, jac: &Mat<f64>, v: &Mat<f64>) {
             1.0,
             Par::Seq,
         );
-    }
-}
-
-/// Where `x_{t+1,e}` comes from in the joint: `f_e`, plus `x_{t,e}` for a
-/// difference target.
-fn sources(diff: bool, e: usize, f_off: usize) -> ([usize; 2], usize) {
-    if diff {
-        ([f_off + e, e], 2)
-    } else {
-        ([f_off + e, 0], 1)
     }
 }
 
@@ -358,27 +291,8 @@ where
             adjoint,
         });
 
-        let mean: Vec<f64> = (0..d0)
-            .map(|e| {
-                let (ix, n) = sources(st.is_difference(e), e, d2);
-                ix[..n].iter().map(|&i| joint.mean[i]).sum()
-            })
-            .collect();
         let mut cov = pool::zeros(d0, d0);
-        for b in 0..d0 {
-            let (ib, nb) = sources(st.is_difference(b), b, d2);
-            for a in 0..d0 {
-                let (ia, na) = sources(st.is_difference(a), a, d2);
-                let mut v = 0.0;
-                for &i in &ia[..na] {
-                    for &j in &ib[..nb] {
-                        v += joint.cov[(i, j)];
-                    }
-                }
-                cov[(a, b)] = v;
-            }
-        }
-        symmetrise(&mut cov);
+        let mean = next_state(st, d2, &joint.mean, &joint.cov, &mut cov);
         Ok((
             mean,
             cov,
@@ -405,12 +319,12 @@ where
         let mut zm = pool::vec_zeros(cap);
         let mut zs = pool::zeros(cap, cap);
         for a in 0..d0 {
-            let (ia, na) = sources(st.is_difference(a), a, d2);
+            let (ia, na) = st.next_state_sources(a, d2);
             for &i in &ia[..na] {
                 zm[i] += m_bar[a];
             }
             for b in 0..d0 {
-                let (ib, nb) = sources(st.is_difference(b), b, d2);
+                let (ib, nb) = st.next_state_sources(b, d2);
                 let w = 0.5 * (s_bar[(a, b)] + s_bar[(b, a)]);
                 for &i in &ia[..na] {
                     for &j in &ib[..nb] {
@@ -492,15 +406,8 @@ where
         horizon: &Horizon,
         cost: &C,
     ) -> Result<Prediction, PropagateError> {
-        horizon.validate()?;
         let d = self.structure().state_dim();
-        if cost.dim() != d {
-            return Err(PropagateError::Dimension(format!(
-                "the cost is on {} dimensions, the state has {d}",
-                cost.dim()
-            )));
-        }
-        check_state(d, &initial.mean, initial.cov.as_ref())?;
+        check_objective(horizon, cost.dim(), d, initial)?;
         let h = horizon.steps;
         let p = self.num_params();
         let mut m = initial.mean.clone();
@@ -514,15 +421,7 @@ where
         let mut weight = 1.0;
         for t in 0..=h {
             if horizon.costed.includes(t, h) {
-                let cm = cost
-                    .expected(ColRef::from_slice(&m), s.as_ref())
-                    .map_err(|e| PropagateError::at(t, e.into()))?;
-                if !cm.mean.is_finite() {
-                    return Err(PropagateError::at(
-                        t,
-                        PropagateError::NonFinite(format!("expected cost {}", cm.mean)),
-                    ));
-                }
+                let cm = expected_cost(cost, t, &m, s.as_ref())?;
                 value += weight * cm.mean;
                 cost_tapes.push(Some(CostTape {
                     dm: (0..d).map(|a| weight * cm.dmean_dm[a]).collect(),
@@ -577,12 +476,7 @@ where
         for tape in tapes {
             tape.recycle();
         }
-        if let Some(q) = grad.iter().position(|g| !g.is_finite()) {
-            return Err(PropagateError::NonFinite(format!(
-                "gradient entry {q} = {}",
-                grad[q]
-            )));
-        }
+        check_gradient(&grad)?;
         Ok(Prediction {
             value,
             gradient: Some(grad),
@@ -606,12 +500,19 @@ fn jacobian_vjp(
 ) -> Result<(Vec<f64>, Mat<f64>), PropagateError> {
     let nk = m_bar.len();
     let ni = c_bar.nrows();
-    check_dims(what, "dM/dm", jac.dm_dm.as_ref(), nk, ni)?;
-    check_dims(what, "dM/ds", jac.dm_ds.as_ref(), nk, ni * ni)?;
-    check_dims(what, "dS/dm", jac.ds_dm.as_ref(), nk * nk, ni)?;
-    check_dims(what, "dS/ds", jac.ds_ds.as_ref(), nk * nk, ni * ni)?;
-    check_dims(what, "dC/dm", jac.dc_dm.as_ref(), ni * nk, ni)?;
-    check_dims(what, "dC/ds", jac.dc_ds.as_ref(), ni * nk, ni * ni)?;
+    check_block_jacobians(
+        what,
+        ni,
+        nk,
+        [
+            jac.dm_dm.as_ref(),
+            jac.dm_ds.as_ref(),
+            jac.ds_dm.as_ref(),
+            jac.ds_ds.as_ref(),
+            jac.dc_dm.as_ref(),
+            jac.dc_ds.as_ref(),
+        ],
+    )?;
     let vm = Mat::from_fn(nk, 1, |r, _| m_bar[r]);
     let vs = Mat::from_fn(nk * nk, 1, |r, _| s_bar[(r % nk, r / nk)]);
     let vc = Mat::from_fn(ni * nk, 1, |r, _| c_bar[(r % ni, r / ni)]);
@@ -625,9 +526,7 @@ fn jacobian_vjp(
     add_jt_v(&mut os, &jac.dc_ds, &vc);
     if let Some((pm, ps, pc)) = &jac.params {
         let np = grad.len();
-        check_dims(what, "dM/dp", pm.as_ref(), nk, np)?;
-        check_dims(what, "dS/dp", ps.as_ref(), nk * nk, np)?;
-        check_dims(what, "dC/dp", pc.as_ref(), ni * nk, np)?;
+        check_param_jacobians(what, ni, nk, np, [pm.as_ref(), ps.as_ref(), pc.as_ref()])?;
         let mut op = Mat::<f64>::zeros(np, 1);
         add_jt_v(&mut op, pm, &vm);
         add_jt_v(&mut op, ps, &vs);

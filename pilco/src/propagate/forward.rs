@@ -4,8 +4,8 @@
 
 use faer::{ColRef, Mat, MatRef};
 
-use super::checks::check_state;
-use super::joint::{local_seed, Block, BlockJac, Joint, ParamJac};
+use super::checks::{check_gradient, check_objective, check_state, expected_cost};
+use super::joint::{local_seed, next_state, Block, BlockJac, Joint, ParamJac};
 use super::plant::PlantStructure;
 use super::{Dynamics, PropagateError};
 use crate::controller::Controller;
@@ -405,34 +405,9 @@ where
         joint.append(&gin, &block)?;
 
         // 4. x_{t+1} = P z: f, plus x_t on difference coordinates.
-        let src = |e: usize| -> ([usize; 2], usize) {
-            if st.difference[e] {
-                ([d2 + e, e], 2)
-            } else {
-                ([d2 + e, 0], 1)
-            }
-        };
-        let mean: Vec<f64> = (0..d0)
-            .map(|e| {
-                let (ix, n) = src(e);
-                ix[..n].iter().map(|&i| joint.mean[i]).sum()
-            })
-            .collect();
+        let src = |e: usize| st.next_state_sources(e, d2);
         let mut cov = Mat::<f64>::zeros(d0, d0);
-        for b in 0..d0 {
-            let (ib, nb) = src(b);
-            for a in 0..d0 {
-                let (ia, na) = src(a);
-                let mut v = 0.0;
-                for &i in &ia[..na] {
-                    for &j in &ib[..nb] {
-                        v += joint.cov[(i, j)];
-                    }
-                }
-                cov[(a, b)] = v;
-            }
-        }
-        crate::linalg::symmetrise(&mut cov);
+        let mean = next_state(st, d2, &joint.mean, &joint.cov, &mut cov);
         let tangent = joint.tan.as_ref().map(|t| {
             let k = t.k;
             let mut dm = Mat::<f64>::zeros(d0, k);
@@ -470,15 +445,8 @@ where
         cost: &C,
         gradient: bool,
     ) -> Result<Prediction, PropagateError> {
-        horizon.validate()?;
         let d = self.structure.state_dim;
-        if cost.dim() != d {
-            return Err(PropagateError::Dimension(format!(
-                "the cost is on {} dimensions, the state has {d}",
-                cost.dim()
-            )));
-        }
-        check_state(d, &initial.mean, initial.cov.as_ref())?;
+        check_objective(horizon, cost.dim(), d, initial)?;
         let h = horizon.steps;
         let p = self.num_params;
         let mut m = initial.mean.clone();
@@ -492,15 +460,7 @@ where
         let mut weight = 1.0;
         for t in 0..=h {
             if horizon.costed.includes(t, h) {
-                let cm = cost
-                    .expected(ColRef::from_slice(&m), s.as_ref())
-                    .map_err(|e| PropagateError::at(t, e.into()))?;
-                if !cm.mean.is_finite() {
-                    return Err(PropagateError::at(
-                        t,
-                        PropagateError::NonFinite(format!("expected cost {}", cm.mean)),
-                    ));
-                }
+                let cm = expected_cost(cost, t, &m, s.as_ref())?;
                 value += weight * cm.mean;
                 if let Some(tn) = &tan {
                     accumulate_cost_gradient(&cm, tn, weight, &mut grad);
@@ -527,12 +487,7 @@ where
             }
             weight *= horizon.discount;
         }
-        if let Some(q) = grad.iter().position(|g| !g.is_finite()) {
-            return Err(PropagateError::NonFinite(format!(
-                "gradient entry {q} = {}",
-                grad[q]
-            )));
-        }
+        check_gradient(&grad)?;
         Ok(Prediction {
             value,
             gradient: gradient.then_some(grad),

@@ -5,7 +5,10 @@
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par};
 
-use super::checks::{check_finite_mat, check_shape};
+use super::checks::{
+    check_block, check_block_jacobians, check_finite_mat, check_param_jacobians, BlockMoments,
+};
+use super::plant::PlantStructure;
 use super::PropagateError;
 use crate::linalg::vec_index;
 use crate::squash::SquashMoments;
@@ -148,51 +151,27 @@ impl Joint {
         let nk = block.mean.len();
         let off = self.len;
         let cap = self.cap;
-        if off + nk > cap {
-            return Err(PropagateError::Dimension(format!(
-                "{what}: {nk} outputs do not fit the joint of size {cap} at {off}"
-            )));
-        }
-        check_shape(what, "covariance", block.cov, nk, nk)?;
-        check_shape(what, "C", block.c, ni, nk)?;
-        if let Some(b) = block.mean.iter().position(|v| !v.is_finite()) {
-            return Err(PropagateError::NonFinite(format!(
-                "{what}: mean[{b}] = {}",
-                block.mean[b]
-            )));
-        }
-        check_finite_mat(what, "covariance", block.cov)?;
-        check_finite_mat(what, "C", block.c)?;
-
-        for (b, &v) in block.mean.iter().enumerate() {
-            self.mean[off + b] = v;
-        }
-        for b in 0..nk {
-            for a in 0..nk {
-                self.cov[(off + a, off + b)] = 0.5 * (block.cov[(a, b)] + block.cov[(b, a)]);
-            }
-        }
-        for b in 0..nk {
-            for j in 0..off {
-                let mut v = 0.0;
-                for (a, &ia) in inputs.iter().enumerate() {
-                    v += self.cov[(j, ia)] * block.c[(a, b)];
-                }
-                self.cov[(j, off + b)] = v;
-                self.cov[(off + b, j)] = v;
-            }
-        }
+        let values = BlockMoments {
+            what,
+            mean: &block.mean,
+            cov: block.cov,
+            c: block.c,
+        };
+        check_block(&values, ni, off, cap)?;
+        write_block(&mut self.mean, &mut self.cov, off, inputs, &values);
 
         if let Some(t) = &mut self.tan {
             let jac = block.jac.as_ref().ok_or_else(|| {
                 PropagateError::Dimension(format!("{what}: derivatives were not returned"))
             })?;
-            check_shape(what, "dM/dm", jac.dm_dm, nk, ni)?;
-            check_shape(what, "dM/ds", jac.dm_ds, nk, ni * ni)?;
-            check_shape(what, "dS/dm", jac.ds_dm, nk * nk, ni)?;
-            check_shape(what, "dS/ds", jac.ds_ds, nk * nk, ni * ni)?;
-            check_shape(what, "dC/dm", jac.dc_dm, ni * nk, ni)?;
-            check_shape(what, "dC/ds", jac.dc_ds, ni * nk, ni * ni)?;
+            check_block_jacobians(
+                what,
+                ni,
+                nk,
+                [
+                    jac.dm_dm, jac.dm_ds, jac.ds_dm, jac.ds_ds, jac.dc_dm, jac.dc_ds,
+                ],
+            )?;
             let k = t.k;
             let tm = Mat::from_fn(ni, k, |a, q| t.dmean[(inputs[a], q)]);
             let ts = Mat::from_fn(ni * ni, k, |ab, q| {
@@ -217,9 +196,7 @@ impl Joint {
                         p.offset
                     )));
                 }
-                check_shape(what, "dM/dp", p.dm, nk, np)?;
-                check_shape(what, "dS/dp", p.ds, nk * nk, np)?;
-                check_shape(what, "dC/dp", p.dc, ni * nk, np)?;
+                check_param_jacobians(what, ni, nk, np, [p.dm, p.ds, p.dc])?;
                 for q in 0..np {
                     let col = p.offset + q;
                     for r in 0..nk {
@@ -278,4 +255,69 @@ pub(super) fn local_seed(d: usize, p: usize) -> (Mat<f64>, Mat<f64>) {
         }
     }
     (dm, ds)
+}
+
+/// Write the block `y = g(z[inputs])` into a joint Gaussian's `mean` and
+/// `cov` at `offset`: its mean, its covariance (symmetrised) and its
+/// cross-covariances `Cov[z_j, y] = Σ_{j,inputs} C` with every earlier entry
+/// `j < offset`. The reverse sweep ([`crate::adjoint`]) builds its joint by
+/// this too, so that both modes give the same trajectory bit for bit.
+pub(crate) fn write_block(
+    mean: &mut [f64],
+    cov: &mut Mat<f64>,
+    offset: usize,
+    inputs: &[usize],
+    block: &BlockMoments<'_>,
+) {
+    let nk = block.mean.len();
+    mean[offset..offset + nk].copy_from_slice(block.mean);
+    for b in 0..nk {
+        for a in 0..nk {
+            cov[(offset + a, offset + b)] = 0.5 * (block.cov[(a, b)] + block.cov[(b, a)]);
+        }
+    }
+    for b in 0..nk {
+        for j in 0..offset {
+            let mut v = 0.0;
+            for (a, &ia) in inputs.iter().enumerate() {
+                v += cov[(j, ia)] * block.c[(a, b)];
+            }
+            cov[(j, offset + b)] = v;
+            cov[(offset + b, j)] = v;
+        }
+    }
+}
+
+/// `x_{t+1} = P z` of a step whose model outputs `f` start at `f_off` in
+/// the joint `N(mean, cov)`: the next mean, and the next covariance written
+/// to `next_cov` (`D x D`, zeros on entry) and symmetrised.
+pub(crate) fn next_state(
+    st: &PlantStructure,
+    f_off: usize,
+    mean: &[f64],
+    cov: &Mat<f64>,
+    next_cov: &mut Mat<f64>,
+) -> Vec<f64> {
+    let d0 = st.state_dim();
+    let next_mean = (0..d0)
+        .map(|e| {
+            let (ix, n) = st.next_state_sources(e, f_off);
+            ix[..n].iter().map(|&i| mean[i]).sum()
+        })
+        .collect();
+    for b in 0..d0 {
+        let (ib, nb) = st.next_state_sources(b, f_off);
+        for a in 0..d0 {
+            let (ia, na) = st.next_state_sources(a, f_off);
+            let mut v = 0.0;
+            for &i in &ia[..na] {
+                for &j in &ib[..nb] {
+                    v += cov[(i, j)];
+                }
+            }
+            next_cov[(a, b)] = v;
+        }
+    }
+    crate::linalg::symmetrise(next_cov);
+    next_mean
 }

@@ -76,7 +76,7 @@
 mod augmented_cost;
 pub(crate) mod checks;
 mod forward;
-mod joint;
+pub(crate) mod joint;
 mod plant;
 
 use faer::MatRef;
@@ -90,7 +90,6 @@ use crate::gp::{
 use crate::squash::SquashError;
 
 pub use augmented_cost::AugmentedCost;
-pub(crate) use checks::check_state;
 pub use forward::{
     CostedStates, Horizon, Prediction, Propagator, StateTangent, Step, StepJacobians, TangentStep,
 };

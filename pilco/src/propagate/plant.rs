@@ -151,6 +151,16 @@ impl PlantStructure {
     pub(crate) fn trig(&self) -> Option<&TrigAugment> {
         self.trig.as_ref()
     }
+    /// Where `x_{t+1,e}` comes from in a step's joint Gaussian whose model
+    /// outputs `f` start at `f_off`: `f_e`, plus `x_{t,e}` for a difference
+    /// target (the entries, and how many of them are used).
+    pub(crate) fn next_state_sources(&self, e: usize, f_off: usize) -> ([usize; 2], usize) {
+        if self.is_difference(e) {
+            ([f_off + e, e], 2)
+        } else {
+            ([f_off + e, 0], 1)
+        }
+    }
     /// The difference-target coordinates.
     pub fn difference_targets(&self) -> Vec<usize> {
         (0..self.state_dim)
