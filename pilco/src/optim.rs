@@ -451,17 +451,13 @@ where
         let a0 = a0.min(opts.max_step / dnorm);
 
         let limit = opts.line_search.max_evals.min(opts.max_evals - evals);
-        let out = ls.run(
-            obj,
-            &x,
-            f,
+        let line = Line {
+            x0: &x,
+            d: &d,
+            f0: f,
             s0,
-            &d,
-            a0,
-            limit,
-            &opts.line_search,
-            &mut last_failure,
-        );
+        };
+        let out = ls.run(obj, line, a0, limit, &opts.line_search, &mut last_failure);
         evals += out.evals;
         failed_evals += out.failed;
         iterations += 1;
@@ -832,6 +828,32 @@ struct LsOutcome {
     ended_on_failure: bool,
 }
 
+/// The line a search runs along: `x0 + a d`, with value `f0` and slope
+/// `s0 = gᵀ d < 0` at `a = 0`.
+#[derive(Debug, Clone, Copy)]
+struct Line<'a> {
+    x0: &'a [f64],
+    d: &'a [f64],
+    f0: f64,
+    s0: f64,
+}
+
+/// The evaluations of one line search: `used` of at most `limit`, `failed`
+/// of them failed, the last failure kept for the caller.
+#[derive(Debug)]
+struct Budget<'f, E> {
+    used: usize,
+    failed: usize,
+    limit: usize,
+    last_failure: &'f mut Option<EvalFailure<E>>,
+}
+
+impl<E> Budget<'_, E> {
+    fn exhausted(&self) -> bool {
+        self.used >= self.limit
+    }
+}
+
 /// Line-search work space: the trial point and a pool of gradients.
 #[derive(Debug)]
 struct LineSearch {
@@ -859,27 +881,24 @@ impl LineSearch {
         (0..POOL).find(|s| !busy.contains(s)).unwrap_or(0)
     }
 
-    /// Evaluate at step `p.a` into `p.slot`, halving the step toward `toward`
-    /// on failure, within `limit` total evaluations (`*j` counts them).
-    /// Returns whether `p` now holds a good evaluation.
-    #[allow(clippy::too_many_arguments)]
+    /// Evaluate on `line` at step `p.a` into `p.slot`, halving the step
+    /// toward `toward` on failure, within the budget (which counts every
+    /// evaluation and failure). Returns whether `p` now holds a good
+    /// evaluation.
     fn eval_with_backoff<O>(
         &mut self,
         obj: &mut O,
-        x0: &[f64],
-        d: &[f64],
+        line: &Line<'_>,
         p: &mut Pt,
         toward: f64,
-        j: &mut usize,
-        failed: &mut usize,
-        limit: usize,
-        last_failure: &mut Option<EvalFailure<O::Error>>,
+        budget: &mut Budget<'_, O::Error>,
     ) -> bool
     where
         O: Objective + ?Sized,
     {
-        while *j < limit {
-            *j += 1;
+        let (x0, d) = (line.x0, line.d);
+        while !budget.exhausted() {
+            budget.used += 1;
             for i in 0..x0.len() {
                 self.xt[i] = x0[i] + p.a * d[i];
             }
@@ -891,12 +910,12 @@ impl LineSearch {
                     if p.s.is_finite() {
                         return true;
                     }
-                    *failed += 1;
-                    *last_failure = Some(EvalFailure::NonFiniteGradient { index: 0 });
+                    budget.failed += 1;
+                    *budget.last_failure = Some(EvalFailure::NonFiniteGradient { index: 0 });
                 }
                 Err(e) => {
-                    *failed += 1;
-                    *last_failure = Some(e);
+                    budget.failed += 1;
+                    *budget.last_failure = Some(e);
                 }
             }
             p.a = 0.5 * (toward + p.a);
@@ -904,16 +923,13 @@ impl LineSearch {
         false
     }
 
-    /// One line search from `x0` (value `f0`, slope `s0 < 0`) along `d`,
-    /// first trial step `a0`, at most `limit ≥ 1` evaluations.
-    #[allow(clippy::too_many_arguments)]
+    /// One line search along `line`, first trial step `a0`, at most
+    /// `limit ≥ 1` evaluations; the last failed evaluation, if any, goes to
+    /// `last_failure`.
     fn run<O>(
         &mut self,
         obj: &mut O,
-        x0: &[f64],
-        f0: f64,
-        s0: f64,
-        d: &[f64],
+        line: Line<'_>,
         a0: f64,
         limit: usize,
         prm: &LineSearchParams,
@@ -923,19 +939,23 @@ impl LineSearch {
         O: Objective + ?Sized,
     {
         let cond = Conditions {
-            f0,
-            s0,
+            f0: line.f0,
+            s0: line.s0,
             rho: prm.rho,
             sig: prm.sig,
         };
         let origin = Pt {
             a: 0.0,
-            f: f0,
-            s: s0,
+            f: line.f0,
+            s: line.s0,
             slot: ORIGIN,
         };
-        let mut j = 0usize;
-        let mut failed = 0usize;
+        let mut budget = Budget {
+            used: 0,
+            failed: 0,
+            limit,
+            last_failure,
+        };
         let mut p0 = origin;
         let mut p1 = origin;
         let mut p3 = Pt {
@@ -948,18 +968,8 @@ impl LineSearch {
         // Extrapolate while the slope stays steeply negative.
         let mut p3_ok;
         loop {
-            p3_ok = self.eval_with_backoff(
-                obj,
-                x0,
-                d,
-                &mut p3,
-                p1.a,
-                &mut j,
-                &mut failed,
-                limit,
-                last_failure,
-            );
-            if !p3_ok || cond.check(&p3) != Wolfe::Steep || j >= limit {
+            p3_ok = self.eval_with_backoff(obj, &line, &mut p3, p1.a, &mut budget);
+            if !p3_ok || cond.check(&p3) != Wolfe::Steep || budget.exhausted() {
                 break;
             }
             p0 = p1;
@@ -981,7 +991,7 @@ impl LineSearch {
         } else {
             loop {
                 let best = if p1.f > p3.f { p3 } else { p1 };
-                if cond.check(&best) == Wolfe::Satisfied || j >= limit {
+                if cond.check(&best) == Wolfe::Satisfied || budget.exhausted() {
                     break best;
                 }
                 let a = p1.a + min_cubic(p3.a - p1.a, p3.f - p1.f, p1.s, p3.s, false, prm);
@@ -991,17 +1001,7 @@ impl LineSearch {
                     s: f64::NAN,
                     slot: Self::free_slot([p1.slot, p3.slot, ORIGIN]),
                 };
-                let ok = self.eval_with_backoff(
-                    obj,
-                    x0,
-                    d,
-                    &mut p2,
-                    p1.a,
-                    &mut j,
-                    &mut failed,
-                    limit,
-                    last_failure,
-                );
+                let ok = self.eval_with_backoff(obj, &line, &mut p2, p1.a, &mut budget);
                 if !ok {
                     ended_on_failure = true;
                     break if p1.f > p3.f { p3 } else { p1 };
@@ -1020,8 +1020,8 @@ impl LineSearch {
             f: p2.f,
             slot: p2.slot,
             satisfied,
-            evals: j,
-            failed,
+            evals: budget.used,
+            failed: budget.failed,
             ended_on_failure: ended_on_failure && !satisfied,
         }
     }

@@ -243,21 +243,24 @@ fn direct_problem(
 ) -> Problem {
     shaped_problem(
         seed,
-        d,
-        f,
-        n,
-        nc,
-        squash,
-        false,
-        MeanKind::Linear,
-        max_steps,
+        Shape {
+            d,
+            f,
+            n,
+            nc,
+            squash,
+            linear: false,
+            mean: MeanKind::Linear,
+            max_steps,
+        },
     )
 }
 
-/// As [`direct_problem`] with any mean function and an RBF (`nc` centres)
-/// or linear policy, squashed or not.
-fn shaped_problem(
-    seed: u64,
+/// The shape of a [`shaped_problem`]: `d` states, `f` actions, a GP with
+/// prior mean `mean` on `n` transitions, an RBF policy with `nc` centres or
+/// (`linear`) a linear one, squashed or not, horizons up to `max_steps`.
+#[derive(Debug, Clone, Copy)]
+struct Shape {
     d: usize,
     f: usize,
     n: usize,
@@ -266,7 +269,21 @@ fn shaped_problem(
     linear: bool,
     mean: MeanKind,
     max_steps: usize,
-) -> Problem {
+}
+
+/// As [`direct_problem`] with any mean function and an RBF (`nc` centres)
+/// or linear policy, squashed or not.
+fn shaped_problem(seed: u64, shape: Shape) -> Problem {
+    let Shape {
+        d,
+        f,
+        n,
+        nc,
+        squash,
+        linear,
+        mean,
+        max_steps,
+    } = shape;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let structure = PlantStructure::direct(d).unwrap();
     let gp = random_gp(&mut rng, n, d + f, d, mean);
@@ -414,7 +431,16 @@ proptest! {
         kind in 0usize..4,
         mean in 0usize..3,
     ) {
-        let p = shaped_problem(seed, 2, 1, n, nc, kind % 2 == 1, kind >= 2, MEANS[mean], 15);
+        let p = shaped_problem(seed, Shape {
+            d: 2,
+            f: 1,
+            n,
+            nc,
+            squash: kind % 2 == 1,
+            linear: kind >= 2,
+            mean: MEANS[mean],
+            max_steps: 15,
+        });
         check(&p)?;
     }
 }
@@ -433,7 +459,16 @@ proptest! {
         kind in 0usize..4,
         mean in 0usize..3,
     ) {
-        let p = shaped_problem(seed, 9, 9, n, nc, kind % 2 == 1, kind >= 2, MEANS[mean], 2);
+        let p = shaped_problem(seed, Shape {
+            d: 9,
+            f: 9,
+            n,
+            nc,
+            squash: kind % 2 == 1,
+            linear: kind >= 2,
+            mean: MEANS[mean],
+            max_steps: 2,
+        });
         check(&p)?;
     }
 }
@@ -445,7 +480,19 @@ proptest! {
 #[test]
 fn thread_counts_give_the_same_bits() {
     for (d, f, n, nc, steps) in [(9, 9, 200, 10, 2), (2, 1, 75, 10, 15)] {
-        let p = shaped_problem(11, d, f, n, nc, true, false, MeanKind::Linear, steps);
+        let p = shaped_problem(
+            11,
+            Shape {
+                d,
+                f,
+                n,
+                nc,
+                squash: true,
+                linear: false,
+                mean: MeanKind::Linear,
+                max_steps: steps,
+            },
+        );
         let run = |threads: usize| {
             let prop = Propagator::new(&p.structure, &p.gp, &*p.ctrl)
                 .unwrap()

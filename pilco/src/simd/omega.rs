@@ -247,37 +247,36 @@ mod avx512 {
     const NEXT: u8 = 1;
     const PARTIAL: u8 = 2;
 
-    /// `ω` for column `j` of the block at `base` (row operands `f`, `β_a`,
-    /// `Zk` in registers), halved in lane `half` (none: `half == 0`), stored
-    /// to that column's sum.
+    /// One block of eight rows (those in `mask`) starting at row `base`,
+    /// with its row operands `f_i`, `β_ai` and `Zk_i·` in registers.
+    struct Rows<const D: usize> {
+        mask: __mmask8,
+        base: usize,
+        f: __m512d,
+        ba: __m512d,
+        zk: [__m512d; D],
+    }
+
+    /// `ω` for column `j` of the row block `rows`, halved in lane `half`
+    /// (none: `half == 0`), stored to that column's sum.
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
     unsafe fn omega_at<const D: usize, const ACC: u8>(
         p: &Ptrs<D>,
-        f: &__m512d,
-        ba: &__m512d,
-        zk: &[__m512d; D],
-        mask: __mmask8,
+        rows: &Rows<D>,
         half: __mmask8,
-        base: usize,
         j: usize,
     ) -> __m512d {
-        let q = exp8(exponent_at(p, f, zk, j));
-        weigh_at::<D, ACC>(p, ba, mask, half, base, j, q)
+        let q = exp8(exponent_at(p, rows, j));
+        weigh_at::<D, ACC>(p, rows, half, j, q)
     }
 
     /// The exponent `f_i + g_j + Σ_k Zk_ik ζ_jk` of column `j`.
     #[inline(always)]
-    unsafe fn exponent_at<const D: usize>(
-        p: &Ptrs<D>,
-        f: &__m512d,
-        zk: &[__m512d; D],
-        j: usize,
-    ) -> __m512d {
-        let mut x = _mm512_add_pd(*f, _mm512_set1_pd(*p.gj.add(j)));
+    unsafe fn exponent_at<const D: usize>(p: &Ptrs<D>, rows: &Rows<D>, j: usize) -> __m512d {
+        let mut x = _mm512_add_pd(rows.f, _mm512_set1_pd(*p.gj.add(j)));
         for k in 0..D {
             let z = *p.zeta[k].offset(j as isize * p.zeta_rs);
-            x = _mm512_fmadd_pd(zk[k], _mm512_set1_pd(z), x);
+            x = _mm512_fmadd_pd(rows.zk[k], _mm512_set1_pd(z), x);
         }
         x
     }
@@ -285,17 +284,12 @@ mod avx512 {
     /// `Q` of columns `j..j + 4`: their exponents, one range test for the
     /// four, then the exponentials (independent, in flight together).
     #[inline(always)]
-    unsafe fn q4<const D: usize>(
-        p: &Ptrs<D>,
-        f: &__m512d,
-        zk: &[__m512d; D],
-        j: usize,
-    ) -> [__m512d; 4] {
+    unsafe fn q4<const D: usize>(p: &Ptrs<D>, rows: &Rows<D>, j: usize) -> [__m512d; 4] {
         let x = [
-            exponent_at(p, f, zk, j),
-            exponent_at(p, f, zk, j + 1),
-            exponent_at(p, f, zk, j + 2),
-            exponent_at(p, f, zk, j + 3),
+            exponent_at(p, rows, j),
+            exponent_at(p, rows, j + 1),
+            exponent_at(p, rows, j + 2),
+            exponent_at(p, rows, j + 3),
         ];
         // (No closures here: they would not inherit the caller's target
         // features, and the intrinsics in them would become calls.)
@@ -311,20 +305,21 @@ mod avx512 {
         }
     }
 
-    /// `ω = Q (β_a β_bj - K⁻¹_j)` of column `j` from its `Q`, halved in lane
-    /// `half`, stored to the column's sum.
+    /// `ω = Q (β_a β_bj - K⁻¹_j)` of column `j` of the row block `rows` from
+    /// its `Q`, halved in lane `half`, stored to the column's sum.
     #[inline(always)]
     unsafe fn weigh_at<const D: usize, const ACC: u8>(
         p: &Ptrs<D>,
-        ba: &__m512d,
-        mask: __mmask8,
+        rows: &Rows<D>,
         half: __mmask8,
-        base: usize,
         j: usize,
         q: __m512d,
     ) -> __m512d {
-        let w = _mm512_mul_pd(*ba, _mm512_set1_pd(*p.bb.add(j)));
-        let w = _mm512_sub_pd(w, ld(mask, p.ik.offset(j as isize * p.ik_cs), base));
+        let w = _mm512_mul_pd(rows.ba, _mm512_set1_pd(*p.bb.add(j)));
+        let w = _mm512_sub_pd(
+            w,
+            ld(rows.mask, p.ik.offset(j as isize * p.ik_cs), rows.base),
+        );
         let x = _mm512_mul_pd(q, w);
         let x = _mm512_mask_mul_pd(x, half, x, _mm512_set1_pd(0.5));
         let a = p.acc.add(LANES * j);
@@ -372,6 +367,13 @@ mod avx512 {
         for k in 0..D {
             zk[k] = ld(mask, p.zk[k], base);
         }
+        let rows = Rows {
+            mask,
+            base,
+            f,
+            ba,
+            zk,
+        };
         let mut r_acc = _mm512_setzero_pd();
         let mut ov_acc = [_mm512_setzero_pd(); D];
         let mut j = 0;
@@ -386,13 +388,13 @@ mod avx512 {
             let end = p.n.min(base + LANES);
             while j + 4 <= end {
                 let l = j - base;
-                let q = q4(p, &f, &zk, j);
+                let q = q4(p, &rows, j);
                 for (c, qc) in q.into_iter().enumerate() {
                     let lc = l + c;
                     let w = if lc + 1 == LANES {
-                        weigh_at::<D, ACC>(p, &ba, mask, half_of(lc), base, j + c, qc)
+                        weigh_at::<D, ACC>(p, &rows, half_of(lc), j + c, qc)
                     } else {
-                        weigh_at::<D, PARTIAL>(p, &ba, mask, half_of(lc), base, j + c, qc)
+                        weigh_at::<D, PARTIAL>(p, &rows, half_of(lc), j + c, qc)
                     };
                     if NEED {
                         add_row_sums(p, &mut r_acc, &mut ov_acc, rows_of(lc), j + c, w);
@@ -402,11 +404,11 @@ mod avx512 {
             }
             while j + 2 <= end {
                 let l = j - base;
-                let x0 = omega_at::<D, PARTIAL>(p, &f, &ba, &zk, mask, half_of(l), base, j);
+                let x0 = omega_at::<D, PARTIAL>(p, &rows, half_of(l), j);
                 let x1 = if l + 2 == LANES {
-                    omega_at::<D, ACC>(p, &f, &ba, &zk, mask, half_of(l + 1), base, j + 1)
+                    omega_at::<D, ACC>(p, &rows, half_of(l + 1), j + 1)
                 } else {
-                    omega_at::<D, PARTIAL>(p, &f, &ba, &zk, mask, half_of(l + 1), base, j + 1)
+                    omega_at::<D, PARTIAL>(p, &rows, half_of(l + 1), j + 1)
                 };
                 if NEED {
                     add_row_sums(p, &mut r_acc, &mut ov_acc, rows_of(l), j, x0);
@@ -417,7 +419,7 @@ mod avx512 {
             if j < end {
                 // Only in a partial last block (LANES is even): l + 1 < LANES.
                 let l = j - base;
-                let x0 = omega_at::<D, PARTIAL>(p, &f, &ba, &zk, mask, half_of(l), base, j);
+                let x0 = omega_at::<D, PARTIAL>(p, &rows, half_of(l), j);
                 if NEED {
                     add_row_sums(p, &mut r_acc, &mut ov_acc, rows_of(l), j, x0);
                 }
@@ -427,9 +429,9 @@ mod avx512 {
         // Four columns per pass (independent exponentials in flight, one
         // range test for the four), their row sums added in column order.
         while j + 4 <= p.n {
-            let q = q4(p, &f, &zk, j);
+            let q = q4(p, &rows, j);
             for (c, qc) in q.into_iter().enumerate() {
-                let w = weigh_at::<D, ACC>(p, &ba, mask, 0, base, j + c, qc);
+                let w = weigh_at::<D, ACC>(p, &rows, 0, j + c, qc);
                 if NEED {
                     add_row_sums(p, &mut r_acc, &mut ov_acc, 0xff, j + c, w);
                 }
@@ -437,8 +439,8 @@ mod avx512 {
             j += 4;
         }
         while j + 2 <= p.n {
-            let x0 = omega_at::<D, ACC>(p, &f, &ba, &zk, mask, 0, base, j);
-            let x1 = omega_at::<D, ACC>(p, &f, &ba, &zk, mask, 0, base, j + 1);
+            let x0 = omega_at::<D, ACC>(p, &rows, 0, j);
+            let x1 = omega_at::<D, ACC>(p, &rows, 0, j + 1);
             if NEED {
                 add_row_sums(p, &mut r_acc, &mut ov_acc, 0xff, j, x0);
                 add_row_sums(p, &mut r_acc, &mut ov_acc, 0xff, j + 1, x1);
@@ -446,7 +448,7 @@ mod avx512 {
             j += 2;
         }
         if j < p.n {
-            let x0 = omega_at::<D, ACC>(p, &f, &ba, &zk, mask, 0, base, j);
+            let x0 = omega_at::<D, ACC>(p, &rows, 0, j);
             if NEED {
                 add_row_sums(p, &mut r_acc, &mut ov_acc, 0xff, j, x0);
             }

@@ -47,12 +47,15 @@ const MIN_PAIR_ENTRIES_PER_THREAD: usize = 1 << 18;
 
 /// The moment-matching call as a [`Kernel`], so its body is inlined
 /// into code compiled with the CPU's vector extensions.
+#[derive(Clone, Copy)]
 pub(super) struct MomentMatch<'p, 'a> {
     pub(super) parts: &'p GpParts<'a>,
     pub(super) mu: &'p [f64],
     pub(super) sigma: MatRef<'p, f64>,
     pub(super) opts: MomentOptions,
+    /// Keep what the reverse sweep needs ([`MomentCache`]).
     pub(super) cache: bool,
+    /// Keep what the parameter adjoint needs as well (implies `cache`).
     pub(super) params: bool,
     /// Threads for the pair pass (1: the calling thread only).
     pub(super) threads: usize,
@@ -63,15 +66,7 @@ impl Kernel for MomentMatch<'_, '_> {
 
     #[inline(always)]
     fn run(self) -> Self::Output {
-        moment_match_impl(
-            self.parts,
-            self.mu,
-            self.sigma,
-            self.opts,
-            self.cache,
-            self.params,
-            self.threads,
-        )
+        moment_match_impl(self)
     }
 }
 
@@ -145,17 +140,21 @@ impl Workspace {
 }
 
 #[inline(always)]
-fn moment_match_impl(
-    parts: &GpParts<'_>,
-    mu: &[f64],
-    sigma: MatRef<'_, f64>,
-    opts: MomentOptions,
-    want_cache: bool,
-    want_params: bool,
-    threads: usize,
-) -> Result<(Moments, Option<MomentCache>), GpError> {
+fn moment_match_impl(call: MomentMatch<'_, '_>) -> Result<(Moments, Option<MomentCache>), GpError> {
     // The parameter adjoint is built on top of the cache.
-    let want_cache = want_cache || want_params;
+    let call = MomentMatch {
+        cache: call.cache || call.params,
+        ..call
+    };
+    let MomentMatch {
+        parts,
+        mu,
+        sigma,
+        opts,
+        cache: want_cache,
+        params: want_params,
+        ..
+    } = call;
     if want_params && opts.variance != VarianceKind::MeanOnly {
         return Err(GpError::Dimension(
             "the parameter adjoint is for mean-only moment matching".into(),
@@ -187,33 +186,27 @@ fn moment_match_impl(
     // The D x D ingredients of the derivatives: needed for the Jacobians and the cache.
     let need = opts.derivatives || want_cache;
     let mut ws = Workspace::take((n, d, need, want_params));
-    let result = moment_match_body(
-        parts,
-        mu,
-        sigma,
-        opts,
-        want_cache,
-        want_params,
-        threads,
-        &mut ws,
-    );
+    let result = moment_match_body(call, &mut ws);
     ws.give_back();
     result
 }
 
-/// [`moment_match_impl`] after the checks, with its buffers.
-#[allow(clippy::too_many_arguments)]
+/// [`moment_match_impl`] after the checks (`call.cache` set whenever
+/// `call.params` is), with its buffers.
 #[inline(always)]
 fn moment_match_body(
-    parts: &GpParts<'_>,
-    mu: &[f64],
-    sigma: MatRef<'_, f64>,
-    opts: MomentOptions,
-    want_cache: bool,
-    want_params: bool,
-    threads: usize,
+    call: MomentMatch<'_, '_>,
     ws: &mut Workspace,
 ) -> Result<(Moments, Option<MomentCache>), GpError> {
+    let MomentMatch {
+        parts,
+        mu,
+        sigma,
+        opts,
+        cache: want_cache,
+        params: want_params,
+        threads,
+    } = call;
     let x = parts.inputs;
     let (n, d) = (x.nrows(), x.ncols());
     let e = parts.outputs.len();
