@@ -138,6 +138,7 @@ pub mod keys;
 pub mod liveliness;
 pub mod messages;
 pub mod plant;
+pub mod seed;
 pub mod session;
 
 pub use clock::{Clock, ManualClock, SimClock, WallClock};

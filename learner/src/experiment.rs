@@ -551,35 +551,9 @@ fn check_vec(field: &str, v: &[f64], len: Option<usize>) -> Result<(), Experimen
     Ok(())
 }
 
-/// What a derived seed is for.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[non_exhaustive]
-pub enum SeedUse {
-    /// The seed of the `k`-th episode (plant noise, random actions).
-    Episode,
-    /// GP training restarts of learning iteration `k`.
-    Train,
-    /// Policy initialisation and restarts of learning iteration `k`.
-    Policy,
-}
-
-/// The seed for `what` number `index`, from the master seed: SplitMix64 of
-/// the three, so the streams of different uses and indices are unrelated.
-pub fn derive_seed(master: u64, what: SeedUse, index: u64) -> u64 {
-    let tag: u64 = match what {
-        SeedUse::Episode => 0x0065_7069_736f_6465, // "episode"
-        SeedUse::Train => 0x0000_0074_7261_696e,   // "train"
-        SeedUse::Policy => 0x0000_706f_6c69_6379,  // "policy"
-    };
-    splitmix64(splitmix64(master ^ tag) ^ index)
-}
-
-fn splitmix64(x: u64) -> u64 {
-    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
+/// What a derived seed is for, and the derivation from the master seed:
+/// the run's seed contract lives in [`bus::seed`].
+pub use bus::seed::{derive_seed, SeedUse};
 
 #[cfg(test)]
 mod tests {

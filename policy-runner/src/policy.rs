@@ -64,15 +64,9 @@ pub enum PolicyError {
     },
 }
 
-/// Seed of the runner's random-action stream for an episode seed: decorrelated
-/// from the plant's noise, which is seeded from the same episode seed.
-pub fn random_action_seed(episode_seed: u64) -> u64 {
-    // SplitMix64 finaliser of the seed xor a fixed tag ("runner").
-    let mut z = (episode_seed ^ 0x7275_6E6E_6572).wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
+/// Seed of the runner's random-action stream for an episode seed (the
+/// seed contract of [`bus::seed`]).
+pub use bus::seed::random_action_seed;
 
 /// Pseudo targets of PILCO's RBF network (`congp`) whose weights are `w`:
 /// the network is `π_a(x) = Σ_i β_ai k_a(x, c_i)` with

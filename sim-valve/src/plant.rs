@@ -26,18 +26,10 @@ pub struct ValvePlant {
 }
 
 /// The noise seed of an episode: SplitMix64 of the plant seed mixed with the
-/// episode seed. With the same two seeds an episode's noise is the same; a
+/// episode seed, by the seed contract of [`bus::seed`] (the same rule for
+/// every plant). With the same two seeds an episode's noise is the same; a
 /// different plant seed (`sim-valve --seed`) gives independent noise.
-pub fn episode_seed(plant_seed: u64, episode_seed: u64) -> u64 {
-    splitmix64(plant_seed ^ splitmix64(episode_seed))
-}
-
-fn splitmix64(x: u64) -> u64 {
-    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
+pub use bus::seed::plant_noise_seed as episode_seed;
 
 impl ValvePlant {
     /// A valve plant with `config` (validated here) whose episodes are
