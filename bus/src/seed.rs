@@ -331,7 +331,10 @@ mod tests {
     fn the_runner_and_the_plant_streams_differ() {
         // Both start from the same episode seed and must not coincide.
         for (plant, episode, _) in PLANT {
-            assert_ne!(random_action_seed(episode), plant_noise_seed(plant, episode));
+            assert_ne!(
+                random_action_seed(episode),
+                plant_noise_seed(plant, episode)
+            );
         }
     }
 }
