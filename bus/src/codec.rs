@@ -1,6 +1,11 @@
 //! Wire codec: bincode by default, JSON accepted everywhere, chosen by the
 //! Zenoh sample's encoding.
 //!
+//! The codec needs no transport: an encoding is its text
+//! (`<mime>;<schema tag>`, see [`EncodingText`]) and a payload its bytes.
+//! With the `transport` feature, `encoding_for`, `encode` and `decode`
+//! speak Zenoh's `Encoding`, `ZBytes` and `Sample` (in `zenoh_codec.rs`).
+//!
 //! | format | encoding string on the sample |
 //! |---|---|
 //! | bincode 1.3 | `application/octet-stream;pilco/<Type>/v<N>` |
@@ -21,10 +26,12 @@
 
 use crate::messages::{Dims, Message, ValidationError, SCHEMA_VERSION};
 use bincode::Options;
+use std::borrow::Cow;
 use std::fmt;
 use thiserror::Error;
-use zenoh::bytes::{Encoding, ZBytes};
-use zenoh::sample::{Sample, SampleKind};
+
+#[cfg(feature = "transport")]
+pub use crate::zenoh_codec::{decode, encode, encoding_for};
 
 /// Largest payload the decoder accepts (and the encoder produces), bytes.
 pub const MAX_PAYLOAD_BYTES: u64 = 64 * 1024 * 1024;
@@ -32,14 +39,52 @@ pub const MAX_PAYLOAD_BYTES: u64 = 64 * 1024 * 1024;
 /// Prefix of every schema tag.
 pub const SCHEMA_PREFIX: &str = "pilco/";
 
+/// MIME type of bincode payloads.
+pub const BINCODE_MIME: &str = "application/octet-stream";
+
+/// MIME type of JSON payloads (`text/json` is accepted too).
+pub const JSON_MIME: &str = "application/json";
+
 /// Serialisation of a payload.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+#[cfg_attr(feature = "transport", derive(clap::ValueEnum))]
 pub enum WireFormat {
     /// bincode 1.3, `application/octet-stream` (the default).
     #[default]
     Bincode,
     /// JSON, `application/json`.
     Json,
+}
+
+impl WireFormat {
+    /// The MIME type of the format: [`BINCODE_MIME`] or [`JSON_MIME`].
+    pub const fn mime(self) -> &'static str {
+        match self {
+            WireFormat::Bincode => BINCODE_MIME,
+            WireFormat::Json => JSON_MIME,
+        }
+    }
+}
+
+/// A sample's encoding as text, `<mime>[;<schema tag>]`, e.g.
+/// `application/octet-stream;pilco/StateMsg/v1`: a `str` or `String` (as
+/// an MCAP log keeps it), or a Zenoh `Encoding` (with the `transport`
+/// feature).
+pub trait EncodingText {
+    /// The encoding's text.
+    fn encoding_text(&self) -> Cow<'_, str>;
+}
+
+impl EncodingText for str {
+    fn encoding_text(&self) -> Cow<'_, str> {
+        Cow::Borrowed(self)
+    }
+}
+
+impl EncodingText for String {
+    fn encoding_text(&self) -> Cow<'_, str> {
+        Cow::Borrowed(self)
+    }
 }
 
 impl fmt::Display for WireFormat {
@@ -138,13 +183,10 @@ pub fn schema_tag<M: Message>() -> String {
     format!("{SCHEMA_PREFIX}{}/v{SCHEMA_VERSION}", M::TYPE_NAME)
 }
 
-/// The Zenoh encoding of message type `M` in `format`, schema tag included.
-pub fn encoding_for<M: Message>(format: WireFormat) -> Encoding {
-    let base = match format {
-        WireFormat::Bincode => Encoding::APPLICATION_OCTET_STREAM,
-        WireFormat::Json => Encoding::APPLICATION_JSON,
-    };
-    base.with_schema(schema_tag::<M>())
+/// The encoding of message type `M` in `format` as text, schema tag
+/// included, e.g. `application/octet-stream;pilco/StateMsg/v1`.
+pub fn encoding_text<M: Message>(format: WireFormat) -> String {
+    format!("{};{}", format.mime(), schema_tag::<M>())
 }
 
 fn bincode_options() -> impl Options {
@@ -168,28 +210,21 @@ pub fn encode_payload<M: Message>(msg: &M, format: WireFormat) -> Result<Vec<u8>
     })
 }
 
-/// Serialises `msg` in `format` and returns the payload with its encoding,
-/// ready for `session.put(key, payload).encoding(encoding)` or a query reply.
-pub fn encode<M: Message>(msg: &M, format: WireFormat) -> Result<(ZBytes, Encoding), EncodeError> {
-    Ok((
-        ZBytes::from(encode_payload(msg, format)?),
-        encoding_for::<M>(format),
-    ))
-}
-
 /// Reads the format and the schema tag's type name and version from an encoding.
-pub fn parse_encoding(encoding: &Encoding) -> Result<(WireFormat, String, u32), DecodeErrorKind> {
-    let text = encoding.to_string();
+pub fn parse_encoding(
+    encoding: &(impl EncodingText + ?Sized),
+) -> Result<(WireFormat, String, u32), DecodeErrorKind> {
+    let text = encoding.encoding_text();
     let (mime, schema) = match text.split_once(';') {
         Some((mime, schema)) => (mime, Some(schema)),
-        None => (text.as_str(), None),
+        None => (&*text, None),
     };
     let format = match mime {
-        "application/octet-stream" => WireFormat::Bincode,
-        "application/json" | "text/json" => WireFormat::Json,
+        BINCODE_MIME => WireFormat::Bincode,
+        JSON_MIME | "text/json" => WireFormat::Json,
         _ => {
             return Err(DecodeErrorKind::UnknownEncoding {
-                encoding: text.clone(),
+                encoding: text.to_string(),
             })
         }
     };
@@ -197,7 +232,7 @@ pub fn parse_encoding(encoding: &Encoding) -> Result<(WireFormat, String, u32), 
         Some(s) if !s.is_empty() => s,
         _ => {
             return Err(DecodeErrorKind::MissingSchema {
-                encoding: text.clone(),
+                encoding: text.to_string(),
                 expected: format!("{SCHEMA_PREFIX}<Type>/v{SCHEMA_VERSION}"),
             })
         }
@@ -218,7 +253,7 @@ pub fn parse_encoding(encoding: &Encoding) -> Result<(WireFormat, String, u32), 
 }
 
 fn decode_kind<M: Message>(
-    encoding: &Encoding,
+    encoding: &(impl EncodingText + ?Sized),
     payload: &[u8],
     dims: &Dims,
 ) -> Result<M, DecodeErrorKind> {
@@ -255,10 +290,11 @@ fn decode_kind<M: Message>(
     Ok(msg)
 }
 
-/// Decodes and validates a message from its parts; `key` only labels errors.
+/// Decodes and validates a message from its parts (the encoding as text or,
+/// with the transport, a Zenoh `Encoding`); `key` only labels errors.
 pub fn decode_parts<M: Message>(
     key: &str,
-    encoding: &Encoding,
+    encoding: &(impl EncodingText + ?Sized),
     payload: &[u8],
     dims: &Dims,
 ) -> Result<M, DecodeError> {
@@ -269,16 +305,81 @@ pub fn decode_parts<M: Message>(
     })
 }
 
-/// Decodes and validates the message of a Zenoh sample.
-pub fn decode<M: Message>(sample: &Sample, dims: &Dims) -> Result<M, DecodeError> {
-    let key = sample.key_expr().as_str();
-    if sample.kind() == SampleKind::Delete {
-        return Err(DecodeError {
-            key: key.to_owned(),
-            expected_type: M::TYPE_NAME,
-            kind: DecodeErrorKind::DeleteSample,
-        });
+/// Logs a rejected sample at error level, with its key and reason as fields.
+pub fn log_rejected(err: &DecodeError) {
+    tracing::error!(
+        key = %err.key,
+        message_type = err.expected_type,
+        reason = %err.kind,
+        "rejected message: {err}"
+    );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::messages::StateMsg;
+
+    #[test]
+    fn encodings_as_text() {
+        assert_eq!(
+            encoding_text::<StateMsg>(WireFormat::Bincode),
+            "application/octet-stream;pilco/StateMsg/v1"
+        );
+        assert_eq!(
+            encoding_text::<StateMsg>(WireFormat::Json),
+            "application/json;pilco/StateMsg/v1"
+        );
+        for f in [WireFormat::Bincode, WireFormat::Json] {
+            assert_eq!(
+                parse_encoding(&encoding_text::<StateMsg>(f)),
+                Ok((f, "StateMsg".to_owned(), SCHEMA_VERSION))
+            );
+        }
+        assert_eq!(
+            parse_encoding("text/json;pilco/ActionMsg/v2"),
+            Ok((WireFormat::Json, "ActionMsg".to_owned(), 2))
+        );
+        assert!(matches!(
+            parse_encoding("text/plain;pilco/StateMsg/v1"),
+            Err(DecodeErrorKind::UnknownEncoding { .. })
+        ));
+        assert!(matches!(
+            parse_encoding("application/json"),
+            Err(DecodeErrorKind::MissingSchema { .. })
+        ));
     }
-    let payload = sample.payload().to_bytes();
-    decode_parts(key, sample.encoding(), &payload, dims)
+
+    #[test]
+    fn decoding_from_text_parts() {
+        let msg = StateMsg {
+            episode: 1,
+            step: 2,
+            t_secs: 0.5,
+            x: vec![1.0, -1.0],
+        };
+        for f in [WireFormat::Bincode, WireFormat::Json] {
+            let payload = encode_payload(&msg, f).unwrap();
+            let encoding = encoding_text::<StateMsg>(f);
+            let back: StateMsg = decode_parts("k", &encoding, &payload, &Dims::ANY).unwrap();
+            assert_eq!(back, msg);
+            let back: StateMsg =
+                decode_parts("k", encoding.as_str(), &payload, &Dims::ANY).unwrap();
+            assert_eq!(back, msg);
+        }
+        let err = decode_parts::<StateMsg>(
+            "k",
+            "application/octet-stream;pilco/ActionMsg/v1",
+            &[],
+            &Dims::ANY,
+        )
+        .unwrap_err();
+        assert!(matches!(
+            err.kind,
+            DecodeErrorKind::WrongMessageType {
+                expected: "StateMsg",
+                ..
+            }
+        ));
+    }
 }

@@ -1,10 +1,17 @@
 //! The crate's error type for everything that talks to Zenoh.
+//!
+//! Plain data (it names no Zenoh type), so that crates without the
+//! transport can carry it too.
 
 use crate::codec::{DecodeError, EncodeError};
 use crate::keys::NameError;
 use crate::messages::ValidationError;
 use std::time::Duration;
 use thiserror::Error;
+
+/// A transport's error: what Zenoh's operations return (`zenoh::Error` is
+/// this type).
+pub type TransportError = Box<dyn std::error::Error + Send + Sync + 'static>;
 
 /// Errors of session setup, publishing, subscribing and the plant loop.
 #[derive(Debug, Error)]
@@ -17,7 +24,7 @@ pub enum BusError {
         context: String,
         /// Zenoh's error.
         #[source]
-        source: zenoh::Error,
+        source: TransportError,
     },
     /// A configuration value could not be built.
     #[error("Zenoh configuration `{key}`: {reason}")]

@@ -12,11 +12,17 @@
 //! | `pilco/<run>/policy` | [`PolicyMsg`](crate::PolicyMsg) (publication and queryable) |
 //! | `pilco/<run>/status/<node>` | [`StatusMsg`](crate::StatusMsg) |
 //! | `pilco/<run>/alive/<node>` | liveliness token, no payload |
+//!
+//! This module is plain text and needs no transport: names are validated
+//! strings, [`RunKeys::key_str`] spells a channel's key and
+//! [`RunKeys::classify`] reads one back. With the `transport` feature
+//! (the default) every name is also checked by Zenoh when it is made, and
+//! [`RunKeys`] hands out Zenoh key expressions (`RunKeys::episode()` and the
+//! like, in `zenoh_keys.rs`).
 
 use std::fmt;
 use std::str::FromStr;
 use thiserror::Error;
-use zenoh::key_expr::{keyexpr, KeyExpr, OwnedKeyExpr};
 
 /// Top-level chunk of every PILCO Lab key.
 pub const ROOT: &str = "pilco";
@@ -61,7 +67,9 @@ pub enum NameError {
         /// Its length in bytes.
         len: usize,
     },
-    /// Zenoh itself refused the name as a key chunk.
+    /// Zenoh itself refused the name as a key chunk (with the `transport`
+    /// feature, which checks every name with Zenoh too; the checks above
+    /// make this unreachable in practice).
     #[error("{what} name {name:?} is not a valid key chunk: {reason}")]
     NotAKeyChunk {
         /// `run` or `node`.
@@ -73,7 +81,7 @@ pub enum NameError {
     },
 }
 
-fn validate_chunk(what: &'static str, name: &str) -> Result<OwnedKeyExpr, NameError> {
+fn validate_chunk(what: &'static str, name: &str) -> Result<Chunk, NameError> {
     if name.is_empty() {
         return Err(NameError::Empty { what });
     }
@@ -99,18 +107,26 @@ fn validate_chunk(what: &'static str, name: &str) -> Result<OwnedKeyExpr, NameEr
             name: name.to_owned(),
         });
     }
-    OwnedKeyExpr::new(name).map_err(|e| NameError::NotAKeyChunk {
-        what,
-        name: name.to_owned(),
-        reason: e.to_string(),
+    Ok(Chunk {
+        #[cfg(feature = "transport")]
+        key: crate::zenoh_keys::ChunkKey::new(what, name)?,
+        text: name.to_owned(),
     })
+}
+
+/// A validated key chunk: its text and, with the transport, Zenoh's form.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+struct Chunk {
+    text: String,
+    #[cfg(feature = "transport")]
+    key: crate::zenoh_keys::ChunkKey,
 }
 
 macro_rules! name_type {
     ($(#[$doc:meta])* $ty:ident, $what:literal) => {
         $(#[$doc])*
         #[derive(Debug, Clone, PartialEq, Eq, Hash)]
-        pub struct $ty(OwnedKeyExpr);
+        pub struct $ty(Chunk);
 
         impl $ty {
             /// Validates `name`: one non-empty key chunk without '/', '*',
@@ -122,12 +138,12 @@ macro_rules! name_type {
 
             /// The name.
             pub fn as_str(&self) -> &str {
-                self.0.as_str()
+                &self.0.text
             }
 
-            /// The name as a key chunk.
-            pub fn as_keyexpr(&self) -> &keyexpr {
-                &self.0
+            #[cfg(feature = "transport")]
+            pub(crate) fn chunk_key(&self) -> &crate::zenoh_keys::ChunkKey {
+                &self.0.key
             }
         }
 
@@ -195,53 +211,41 @@ pub enum Channel {
     Alive(NodeName),
 }
 
+impl Channel {
+    /// The key's part after `pilco/<run>/`, e.g. `rollout` or `status/learner`.
+    pub fn suffix(&self) -> String {
+        match self {
+            Channel::Episode => "episode".into(),
+            Channel::State => "state".into(),
+            Channel::Action => "action".into(),
+            Channel::Rollout => "rollout".into(),
+            Channel::Policy => "policy".into(),
+            Channel::Status(node) => format!("status/{node}"),
+            Channel::Alive(node) => format!("alive/{node}"),
+        }
+    }
+}
+
 /// The key expressions of one run, `pilco/<run>/...`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RunKeys {
     run: RunName,
-    prefix: OwnedKeyExpr,
-    episode: OwnedKeyExpr,
-    state: OwnedKeyExpr,
-    action: OwnedKeyExpr,
-    rollout: OwnedKeyExpr,
-    policy: OwnedKeyExpr,
-    status_prefix: OwnedKeyExpr,
-    alive_prefix: OwnedKeyExpr,
-    status_all: OwnedKeyExpr,
-    alive_all: OwnedKeyExpr,
-    all: OwnedKeyExpr,
-}
-
-fn chunk(s: &'static str) -> Result<&'static keyexpr, NameError> {
-    keyexpr::new(s).map_err(|e| NameError::NotAKeyChunk {
-        what: "literal",
-        name: s.to_owned(),
-        reason: e.to_string(),
-    })
+    prefix: String,
+    #[cfg(feature = "transport")]
+    zenoh: crate::zenoh_keys::ZenohKeys,
 }
 
 impl RunKeys {
     /// The keys of run `run`.
     ///
-    /// The only error is a literal chunk refused by Zenoh, which the unit
-    /// tests rule out; it is reported rather than panicking.
+    /// The only error is a literal chunk refused by Zenoh (with the
+    /// `transport` feature), which the unit tests rule out; it is reported
+    /// rather than panicking.
     pub fn new(run: RunName) -> Result<Self, NameError> {
-        let root = OwnedKeyExpr::from(chunk(ROOT)?);
-        let prefix = &root / run.as_keyexpr();
-        let status_prefix = &prefix / chunk("status")?;
-        let alive_prefix = &prefix / chunk("alive")?;
         Ok(RunKeys {
-            episode: &prefix / chunk("episode")?,
-            state: &prefix / chunk("state")?,
-            action: &prefix / chunk("action")?,
-            rollout: &prefix / chunk("rollout")?,
-            policy: &prefix / chunk("policy")?,
-            status_all: &status_prefix / chunk("*")?,
-            alive_all: &alive_prefix / chunk("*")?,
-            all: &prefix / chunk("**")?,
-            status_prefix,
-            alive_prefix,
-            prefix,
+            prefix: format!("{ROOT}/{run}"),
+            #[cfg(feature = "transport")]
+            zenoh: crate::zenoh_keys::ZenohKeys::new(&run)?,
             run,
         })
     }
@@ -256,68 +260,26 @@ impl RunKeys {
         &self.run
     }
 
-    /// `pilco/<run>`.
-    pub fn prefix(&self) -> KeyExpr<'static> {
-        self.prefix.clone().into()
+    /// `pilco/<run>`, as text.
+    pub fn prefix_str(&self) -> &str {
+        &self.prefix
     }
 
-    /// `pilco/<run>/episode`.
-    pub fn episode(&self) -> KeyExpr<'static> {
-        self.episode.clone().into()
+    /// The key of `channel`, as text, e.g. `pilco/<run>/rollout`.
+    pub fn key_str(&self, channel: &Channel) -> String {
+        format!("{}/{}", self.prefix, channel.suffix())
     }
 
-    /// `pilco/<run>/state`.
-    pub fn state(&self) -> KeyExpr<'static> {
-        self.state.clone().into()
-    }
-
-    /// `pilco/<run>/action`.
-    pub fn action(&self) -> KeyExpr<'static> {
-        self.action.clone().into()
-    }
-
-    /// `pilco/<run>/rollout`.
-    pub fn rollout(&self) -> KeyExpr<'static> {
-        self.rollout.clone().into()
-    }
-
-    /// `pilco/<run>/policy`.
-    pub fn policy(&self) -> KeyExpr<'static> {
-        self.policy.clone().into()
-    }
-
-    /// `pilco/<run>/status/<node>`.
-    pub fn status(&self, node: &NodeName) -> KeyExpr<'static> {
-        (&self.status_prefix / node.as_keyexpr()).into()
-    }
-
-    /// `pilco/<run>/status/*`: every node's status.
-    pub fn status_all(&self) -> KeyExpr<'static> {
-        self.status_all.clone().into()
-    }
-
-    /// `pilco/<run>/alive/<node>`.
-    pub fn alive(&self, node: &NodeName) -> KeyExpr<'static> {
-        (&self.alive_prefix / node.as_keyexpr()).into()
-    }
-
-    /// `pilco/<run>/alive/*`: every node's liveliness token.
-    pub fn alive_all(&self) -> KeyExpr<'static> {
-        self.alive_all.clone().into()
-    }
-
-    /// `pilco/<run>/**`: everything of the run.
-    pub fn all(&self) -> KeyExpr<'static> {
-        self.all.clone().into()
+    #[cfg(feature = "transport")]
+    pub(crate) fn zenoh(&self) -> &crate::zenoh_keys::ZenohKeys {
+        &self.zenoh
     }
 
     /// What a concrete key of this run carries, or `None` for a key outside
-    /// the run or not part of the protocol.
-    pub fn classify(&self, key: &keyexpr) -> Option<Channel> {
-        let rest = key
-            .as_str()
-            .strip_prefix(self.prefix.as_str())?
-            .strip_prefix('/')?;
+    /// the run or not part of the protocol. Takes any text (a Zenoh key
+    /// expression derefs to it).
+    pub fn classify(&self, key: &str) -> Option<Channel> {
+        let rest = key.strip_prefix(self.prefix.as_str())?.strip_prefix('/')?;
         match rest {
             "episode" => Some(Channel::Episode),
             "state" => Some(Channel::State),
@@ -342,68 +304,45 @@ mod tests {
     use super::*;
 
     #[test]
-    fn keys_of_a_run() {
+    fn plain_keys_of_a_run() {
         let keys = RunKeys::for_run("valve-42").unwrap();
         let node = NodeName::new("sim-valve").unwrap();
-        assert_eq!(keys.prefix().as_str(), "pilco/valve-42");
-        assert_eq!(keys.episode().as_str(), "pilco/valve-42/episode");
-        assert_eq!(keys.state().as_str(), "pilco/valve-42/state");
-        assert_eq!(keys.action().as_str(), "pilco/valve-42/action");
-        assert_eq!(keys.rollout().as_str(), "pilco/valve-42/rollout");
-        assert_eq!(keys.policy().as_str(), "pilco/valve-42/policy");
+        assert_eq!(keys.prefix_str(), "pilco/valve-42");
+        assert_eq!(keys.key_str(&Channel::Episode), "pilco/valve-42/episode");
+        assert_eq!(keys.key_str(&Channel::State), "pilco/valve-42/state");
+        assert_eq!(keys.key_str(&Channel::Action), "pilco/valve-42/action");
+        assert_eq!(keys.key_str(&Channel::Rollout), "pilco/valve-42/rollout");
+        assert_eq!(keys.key_str(&Channel::Policy), "pilco/valve-42/policy");
         assert_eq!(
-            keys.status(&node).as_str(),
+            keys.key_str(&Channel::Status(node.clone())),
             "pilco/valve-42/status/sim-valve"
         );
-        assert_eq!(keys.alive(&node).as_str(), "pilco/valve-42/alive/sim-valve");
-        assert_eq!(keys.status_all().as_str(), "pilco/valve-42/status/*");
-        assert_eq!(keys.alive_all().as_str(), "pilco/valve-42/alive/*");
-        assert_eq!(keys.all().as_str(), "pilco/valve-42/**");
+        assert_eq!(
+            keys.key_str(&Channel::Alive(node)),
+            "pilco/valve-42/alive/sim-valve"
+        );
         assert_eq!(keys.run().as_str(), "valve-42");
     }
 
     #[test]
-    fn all_matches_every_key_and_no_other_run() {
-        let keys = RunKeys::for_run("a").unwrap();
-        let other = RunKeys::for_run("ab").unwrap();
-        let node = NodeName::new("n").unwrap();
-        for k in [
-            keys.episode(),
-            keys.state(),
-            keys.action(),
-            keys.rollout(),
-            keys.policy(),
-            keys.status(&node),
-            keys.alive(&node),
-        ] {
-            assert!(keys.all().intersects(&k), "{k}");
-            assert!(!other.all().intersects(&k), "{k}");
-        }
-        assert!(keys.alive_all().intersects(&keys.alive(&node)));
-        assert!(!keys.alive_all().intersects(&keys.status(&node)));
-    }
-
-    #[test]
-    fn classify_round_trips() {
+    fn plain_classify_round_trips() {
         let keys = RunKeys::for_run("r1").unwrap();
         let node = NodeName::new("learner").unwrap();
-        assert_eq!(keys.classify(&keys.episode()), Some(Channel::Episode));
-        assert_eq!(keys.classify(&keys.state()), Some(Channel::State));
-        assert_eq!(keys.classify(&keys.action()), Some(Channel::Action));
-        assert_eq!(keys.classify(&keys.rollout()), Some(Channel::Rollout));
-        assert_eq!(keys.classify(&keys.policy()), Some(Channel::Policy));
-        assert_eq!(
-            keys.classify(&keys.status(&node)),
-            Some(Channel::Status(node.clone()))
-        );
-        assert_eq!(
-            keys.classify(&keys.alive(&node)),
-            Some(Channel::Alive(node.clone()))
-        );
+        for channel in [
+            Channel::Episode,
+            Channel::State,
+            Channel::Action,
+            Channel::Rollout,
+            Channel::Policy,
+            Channel::Status(node.clone()),
+            Channel::Alive(node),
+        ] {
+            assert_eq!(keys.classify(&keys.key_str(&channel)), Some(channel));
+        }
         let other = RunKeys::for_run("r10").unwrap();
-        assert_eq!(keys.classify(&other.state()), None);
-        let junk = keyexpr::new("pilco/r1/bogus").unwrap();
-        assert_eq!(keys.classify(junk), None);
+        assert_eq!(keys.classify(&other.key_str(&Channel::State)), None);
+        assert_eq!(keys.classify("pilco/r1/bogus"), None);
+        assert_eq!(keys.classify("pilco/r1/status/a/b"), None);
     }
 
     #[test]

@@ -1,10 +1,21 @@
 //! The contract every PILCO Lab process speaks: message types, key
-//! expressions, codec, Zenoh session setup and the plant-node loop.
+//! expressions, codec, the seed contract, Zenoh session setup and the
+//! plant-node loop.
 //!
-//! This crate depends on Zenoh, tokio, serde, bincode, serde_json and clap,
-//! and on nothing of `pilco`: controller parameters travel as plain numbers
-//! ([`ControllerParams`]). This page is the protocol reference for anyone
-//! bridging a robot, or writing a node, in another language.
+//! This crate depends on nothing of `pilco`: controller parameters travel
+//! as plain numbers ([`ControllerParams`]). This page is the protocol
+//! reference for anyone bridging a robot, or writing a node, in another
+//! language.
+//!
+//! # Features
+//!
+//! | feature | default | adds | depends on |
+//! |---|---|---|---|
+//! | (none) | | [`messages`], [`codec`], [`keys`], [`seed`], [`BusError`]: plain data and functions, no transport | serde, bincode, serde_json, thiserror, tracing |
+//! | `transport` | yes | Zenoh key expressions, encodings and samples; [`Qos`]; `session`, `liveliness`, `plant`, `clock`, `cli` | Zenoh, tokio, clap, tracing-subscriber |
+//!
+//! A crate that only reads messages (a log reader, an offline tool) takes
+//! `bus` with `default-features = false` and pulls in no Zenoh or tokio.
 //!
 //! # Keys
 //!
@@ -12,7 +23,7 @@
 //! chunk (no `/ * $ ? #`, whitespace or control characters, not starting
 //! with `@`, at most 128 bytes, see [`RunName`]). Build keys with [`RunKeys`].
 //!
-//! | key | from → to | message | QoS |
+//! | key | from → to | message | QoS ([`Delivery`]) |
 //! |---|---|---|---|
 //! | `pilco/<run>/episode` | learner → plant, runner | [`EpisodeRequest`] | reliable, block |
 //! | `pilco/<run>/state` | plant → runner | [`StateMsg`] | reliable, block, express |
@@ -124,41 +135,62 @@
 //!
 //! # Rust
 //!
-//! Binaries flatten [`ZenohArgs`] into their CLI, call [`open_session`],
-//! and use [`TypedPublisher`] / [`TypedSubscriber`], which apply each
+//! Binaries flatten `ZenohArgs` into their CLI, call `open_session`,
+//! and use `TypedPublisher` / `TypedSubscriber`, which apply each
 //! message type's QoS, encoding and validation. Simulators and bridges
-//! implement [`Plant`] and run a [`PlantNode`]. Zenoh needs a multi-threaded
-//! tokio runtime.
+//! implement `Plant` and run a `PlantNode`. Zenoh needs a multi-threaded
+//! tokio runtime. (All of these come with the `transport` feature.)
 
-pub mod cli;
-pub mod clock;
+// Transport-free: the contract as plain data.
 pub mod codec;
 pub mod error;
 pub mod keys;
-pub mod liveliness;
 pub mod messages;
-pub mod plant;
 pub mod seed;
-pub mod session;
 
-pub use clock::{Clock, ManualClock, SimClock, WallClock};
+// The transport (Zenoh, tokio).
+#[cfg(feature = "transport")]
+pub mod cli;
+#[cfg(feature = "transport")]
+pub mod clock;
+#[cfg(feature = "transport")]
+pub mod liveliness;
+#[cfg(feature = "transport")]
+pub mod plant;
+#[cfg(feature = "transport")]
+pub mod session;
+#[cfg(feature = "transport")]
+mod zenoh_codec;
+#[cfg(feature = "transport")]
+mod zenoh_keys;
+
 pub use codec::{
-    decode, decode_parts, encode, encode_payload, encoding_for, schema_tag, DecodeError,
-    DecodeErrorKind, EncodeError, WireFormat,
+    decode_parts, encode_payload, encoding_text, log_rejected, schema_tag, DecodeError,
+    DecodeErrorKind, EncodeError, EncodingText, WireFormat,
 };
 pub use error::BusError;
 pub use keys::{Channel, NameError, NodeName, RunKeys, RunName};
-pub use liveliness::{AliveEvent, LivelinessWatch};
 pub use messages::{
-    ActionBounds, ActionMsg, ControllerParams, Dims, EpisodeMode, EpisodeRequest, Message, Phase,
-    PolicyMsg, Qos, RolloutMsg, StateMsg, StatusMsg, Timing, ValidationError, SCHEMA_VERSION,
+    ActionBounds, ActionMsg, ControllerParams, Delivery, Dims, EpisodeMode, EpisodeRequest,
+    Message, Phase, PolicyMsg, RolloutMsg, StateMsg, StatusMsg, Timing, ValidationError,
+    SCHEMA_VERSION,
 };
+
+#[cfg(feature = "transport")]
+pub use clock::{Clock, ManualClock, SimClock, WallClock};
+#[cfg(feature = "transport")]
+pub use codec::{decode, encode, encoding_for};
+#[cfg(feature = "transport")]
+pub use liveliness::{AliveEvent, LivelinessWatch};
+#[cfg(feature = "transport")]
 pub use plant::{
     CostFn, Fallback, Plant, PlantError, PlantNode, PlantNodeBuilder, PlantStats,
     PlantStatsSnapshot, StepOutcome, StepTiming,
 };
+#[cfg(feature = "transport")]
 pub use session::{
-    declare_alive, fetch_latest, log_rejected, open_session, wait_for_alive, TypedPublisher,
+    declare_alive, fetch_latest, open_session, wait_for_alive, Qos, TypedPublisher,
     TypedSubscriber, ZenohArgs, ZenohMode,
 };
+#[cfg(feature = "transport")]
 pub use zenoh;

@@ -1,9 +1,10 @@
 //! Message types: plain data, serde, one schema version for all of them.
 //!
 //! Every type implements [`Message`], which gives it a wire name
-//! ([`Message::TYPE_NAME`]), the quality of service its publishers use
-//! ([`Message::QOS`]) and a structural check ([`Message::validate`]) that every
-//! receiver runs after decoding. Validation rejects empty vectors, rows of
+//! ([`Message::TYPE_NAME`]), the delivery its publishers need
+//! ([`Message::DELIVERY`]; the session layer maps it to the transport's
+//! quality of service) and a structural check ([`Message::validate`]) that
+//! every receiver runs after decoding. Validation rejects empty vectors, rows of
 //! inconsistent length, NaN or infinite numbers and, when the receiver knows
 //! them ([`Dims`]), vectors whose length is not the plant's state or action
 //! dimension.
@@ -16,7 +17,6 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use std::fmt::Debug;
 use thiserror::Error;
-use zenoh::qos::{CongestionControl, Priority};
 
 /// Version of the message schemas. It is part of every sample's encoding tag
 /// (`pilco/<Type>/v<SCHEMA_VERSION>`); receivers reject any other version.
@@ -105,45 +105,28 @@ impl Dims {
     }
 }
 
-/// The quality of service a message type is published with.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Qos {
-    /// What a publisher does when the network queue is full.
-    pub congestion_control: CongestionControl,
-    /// Zenoh priority.
-    pub priority: Priority,
-    /// Send at once instead of batching.
-    pub express: bool,
-}
-
-impl Qos {
-    /// Episode requests, rollouts, policies: reliable, blocking, never dropped.
-    pub const CONTROL: Qos = Qos {
-        congestion_control: CongestionControl::Block,
-        priority: Priority::Data,
-        express: false,
-    };
-    /// States and actions: reliable, blocking (lockstep must not lose a step),
-    /// express and at a high priority for latency.
-    pub const STEP: Qos = Qos {
-        congestion_control: CongestionControl::Block,
-        priority: Priority::InteractiveHigh,
-        express: true,
-    };
-    /// Status/progress: may be dropped under congestion.
-    pub const STATUS: Qos = Qos {
-        congestion_control: CongestionControl::Drop,
-        priority: Priority::DataLow,
-        express: false,
-    };
+/// What delivery a message type needs, as plain data; the session layer
+/// maps it to the transport's quality of service (for Zenoh: congestion
+/// control, priority, express; see `bus::Qos`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[non_exhaustive]
+pub enum Delivery {
+    /// Never dropped, normal priority, may be batched: episode requests,
+    /// rollouts, policies.
+    Reliable,
+    /// Never dropped (lockstep must not lose a step), sent at once at a high
+    /// priority for latency: states and actions.
+    Interactive,
+    /// May be dropped under congestion, low priority: status and progress.
+    BestEffort,
 }
 
 /// A message of the PILCO Lab protocol.
 pub trait Message: Serialize + DeserializeOwned + Debug + Clone + Send + Sync + 'static {
     /// The type name used in the encoding's schema tag, e.g. `StateMsg`.
     const TYPE_NAME: &'static str;
-    /// Quality of service of this message's publishers.
-    const QOS: Qos;
+    /// The delivery this message's publishers need.
+    const DELIVERY: Delivery;
     /// Structural check run by every receiver after decoding.
     fn validate(&self, dims: &Dims) -> Result<(), ValidationError>;
 }
@@ -459,7 +442,7 @@ fn check_len(
 
 impl Message for EpisodeRequest {
     const TYPE_NAME: &'static str = "EpisodeRequest";
-    const QOS: Qos = Qos::CONTROL;
+    const DELIVERY: Delivery = Delivery::Reliable;
 
     fn validate(&self, _dims: &Dims) -> Result<(), ValidationError> {
         if self.horizon == 0 || self.horizon > MAX_HORIZON {
@@ -474,7 +457,7 @@ impl Message for EpisodeRequest {
 
 impl Message for StateMsg {
     const TYPE_NAME: &'static str = "StateMsg";
-    const QOS: Qos = Qos::STEP;
+    const DELIVERY: Delivery = Delivery::Interactive;
 
     fn validate(&self, dims: &Dims) -> Result<(), ValidationError> {
         check_scalar("t_secs", self.t_secs)?;
@@ -485,7 +468,7 @@ impl Message for StateMsg {
 
 impl Message for ActionMsg {
     const TYPE_NAME: &'static str = "ActionMsg";
-    const QOS: Qos = Qos::STEP;
+    const DELIVERY: Delivery = Delivery::Interactive;
 
     fn validate(&self, dims: &Dims) -> Result<(), ValidationError> {
         check_vec("u", &self.u, dims.action_dim)?;
@@ -495,7 +478,7 @@ impl Message for ActionMsg {
 
 impl Message for RolloutMsg {
     const TYPE_NAME: &'static str = "RolloutMsg";
-    const QOS: Qos = Qos::CONTROL;
+    const DELIVERY: Delivery = Delivery::Reliable;
 
     fn validate(&self, dims: &Dims) -> Result<(), ValidationError> {
         check_rows("states", &self.states, dims.state_dim)?;
@@ -587,7 +570,7 @@ impl ControllerParams {
 
 impl Message for PolicyMsg {
     const TYPE_NAME: &'static str = "PolicyMsg";
-    const QOS: Qos = Qos::CONTROL;
+    const DELIVERY: Delivery = Delivery::Reliable;
 
     fn validate(&self, dims: &Dims) -> Result<(), ValidationError> {
         self.controller.validate(dims)?;
@@ -611,7 +594,7 @@ impl Message for PolicyMsg {
 
 impl Message for StatusMsg {
     const TYPE_NAME: &'static str = "StatusMsg";
-    const QOS: Qos = Qos::STATUS;
+    const DELIVERY: Delivery = Delivery::BestEffort;
 
     fn validate(&self, _dims: &Dims) -> Result<(), ValidationError> {
         if self.node.is_empty() {

@@ -30,6 +30,7 @@
 //! loop keeps running in every case.
 
 use crate::clock::{Clock, SimClock, WallClock};
+use crate::codec::log_rejected;
 use crate::codec::WireFormat;
 use crate::error::BusError;
 use crate::keys::{NodeName, RunKeys};
@@ -37,7 +38,7 @@ use crate::messages::{
     check_vec, ActionBounds, ActionMsg, Dims, EpisodeRequest, Message, RolloutMsg, StateMsg,
     ValidationError,
 };
-use crate::session::{declare_alive, log_rejected, TypedPublisher, TypedSubscriber};
+use crate::session::{declare_alive, TypedPublisher, TypedSubscriber};
 use std::fmt;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;

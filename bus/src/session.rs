@@ -1,10 +1,11 @@
-//! Zenoh session setup, typed publishers and subscribers, liveliness.
+//! Zenoh session setup, quality of service, typed publishers and
+//! subscribers, liveliness.
 
-use crate::codec::{decode, encode_payload, encoding_for, DecodeError, WireFormat};
+use crate::codec::{decode, encode_payload, encoding_for, log_rejected, DecodeError, WireFormat};
 use crate::error::BusError;
 use crate::keys::{NodeName, RunKeys, RunName};
 use crate::liveliness::LivelinessWatch;
-use crate::messages::{Dims, Message};
+use crate::messages::{Delivery, Dims, Message};
 use std::fmt;
 use std::marker::PhantomData;
 use std::path::PathBuf;
@@ -13,8 +14,59 @@ use zenoh::handlers::FifoChannelHandler;
 use zenoh::key_expr::KeyExpr;
 use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::{Publisher, Subscriber};
+use zenoh::qos::{CongestionControl, Priority};
 use zenoh::sample::Sample;
 use zenoh::{Config, Session};
+
+/// The Zenoh quality of service a message type is published with: its
+/// [`Delivery`] ([`Message::DELIVERY`]) as Zenoh understands it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Qos {
+    /// What a publisher does when the network queue is full.
+    pub congestion_control: CongestionControl,
+    /// Zenoh priority.
+    pub priority: Priority,
+    /// Send at once instead of batching.
+    pub express: bool,
+}
+
+impl Qos {
+    /// Episode requests, rollouts, policies: reliable, blocking, never dropped.
+    pub const CONTROL: Qos = Qos {
+        congestion_control: CongestionControl::Block,
+        priority: Priority::Data,
+        express: false,
+    };
+    /// States and actions: reliable, blocking (lockstep must not lose a step),
+    /// express and at a high priority for latency.
+    pub const STEP: Qos = Qos {
+        congestion_control: CongestionControl::Block,
+        priority: Priority::InteractiveHigh,
+        express: true,
+    };
+    /// Status/progress: may be dropped under congestion.
+    pub const STATUS: Qos = Qos {
+        congestion_control: CongestionControl::Drop,
+        priority: Priority::DataLow,
+        express: false,
+    };
+
+    /// The quality of service of message type `M`.
+    pub const fn of<M: Message>() -> Qos {
+        M::DELIVERY.qos()
+    }
+}
+
+impl Delivery {
+    /// The Zenoh quality of service of this delivery.
+    pub const fn qos(self) -> Qos {
+        match self {
+            Delivery::Reliable => Qos::CONTROL,
+            Delivery::Interactive => Qos::STEP,
+            Delivery::BestEffort => Qos::STATUS,
+        }
+    }
+}
 
 /// Zenoh role of a process.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
@@ -150,7 +202,7 @@ fn zenoh_err(context: String) -> impl FnOnce(zenoh::Error) -> BusError {
 }
 
 /// A publisher of one message type on one key, with the type's QoS
-/// ([`Message::QOS`]) and encoding. It validates every message before sending.
+/// ([`Qos::of`], from [`Message::DELIVERY`]) and encoding. It validates every message before sending.
 pub struct TypedPublisher<M> {
     publisher: Publisher<'static>,
     key: String,
@@ -178,12 +230,13 @@ impl<M: Message> TypedPublisher<M> {
         dims: Dims,
     ) -> Result<Self, BusError> {
         let key_str = key.as_str().to_owned();
+        let qos = Qos::of::<M>();
         let publisher = session
             .declare_publisher(key)
             .encoding(encoding_for::<M>(format))
-            .congestion_control(M::QOS.congestion_control)
-            .priority(M::QOS.priority)
-            .express(M::QOS.express)
+            .congestion_control(qos.congestion_control)
+            .priority(qos.priority)
+            .express(qos.express)
             .await
             .map_err(zenoh_err(format!("declaring a publisher on `{key_str}`")))?;
         Ok(TypedPublisher {
@@ -282,16 +335,6 @@ impl<M: Message> TypedSubscriber<M> {
     }
 }
 
-/// Logs a rejected sample at error level, with its key and reason as fields.
-pub fn log_rejected(err: &DecodeError) {
-    tracing::error!(
-        key = %err.key,
-        message_type = err.expected_type,
-        reason = %err.kind,
-        "rejected message: {err}"
-    );
-}
-
 /// Fetches the current value of `key` from its queryable (e.g. the learner's
 /// policy), or `None` if no queryable answered within `timeout`. Replies that
 /// do not decode are logged and skipped.
@@ -368,6 +411,23 @@ mod tests {
     struct Cli {
         #[command(flatten)]
         zenoh: ZenohArgs,
+    }
+
+    #[test]
+    fn every_delivery_has_its_qos() {
+        use crate::messages::{
+            ActionMsg, EpisodeRequest, PolicyMsg, RolloutMsg, StateMsg, StatusMsg,
+        };
+        assert_eq!(Qos::of::<EpisodeRequest>(), Qos::CONTROL);
+        assert_eq!(Qos::of::<RolloutMsg>(), Qos::CONTROL);
+        assert_eq!(Qos::of::<PolicyMsg>(), Qos::CONTROL);
+        assert_eq!(Qos::of::<StateMsg>(), Qos::STEP);
+        assert_eq!(Qos::of::<ActionMsg>(), Qos::STEP);
+        assert_eq!(Qos::of::<StatusMsg>(), Qos::STATUS);
+        assert_eq!(Qos::CONTROL.congestion_control, CongestionControl::Block);
+        assert_eq!(Qos::STEP.congestion_control, CongestionControl::Block);
+        assert_eq!(Qos::STEP.priority, Priority::InteractiveHigh);
+        assert_eq!(Qos::STATUS.congestion_control, CongestionControl::Drop);
     }
 
     #[test]

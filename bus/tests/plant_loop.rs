@@ -11,8 +11,8 @@ use bus::zenoh::qos::CongestionControl;
 use bus::zenoh::Session;
 use bus::{
     encode_payload, encoding_for, wait_for_alive, ActionMsg, BusError, Dims, EpisodeMode,
-    EpisodeRequest, Fallback, ManualClock, Message, PlantNode, PlantStats, RolloutMsg, RunKeys,
-    StateMsg, StepTiming, TypedPublisher, TypedSubscriber, WireFormat,
+    EpisodeRequest, Fallback, ManualClock, PlantNode, PlantStats, RolloutMsg, RunKeys, StateMsg,
+    StepTiming, TypedPublisher, TypedSubscriber, WireFormat,
 };
 use common::{node, replay, session_pair, toy_cost, toy_policy, unique_keys, within, ToyPlant};
 use std::sync::Arc;
@@ -84,8 +84,8 @@ impl Driver {
             .put(self.keys.action(), payload)
             .encoding(encoding)
             .congestion_control(CongestionControl::Block)
-            .priority(ActionMsg::QOS.priority)
-            .express(ActionMsg::QOS.express)
+            .priority(bus::Qos::of::<ActionMsg>().priority)
+            .express(bus::Qos::of::<ActionMsg>().express)
             .await
             .unwrap();
     }

@@ -8,7 +8,7 @@ mod common;
 
 use bus::{
     encode_payload, encoding_for, wait_for_alive, ActionMsg, Dims, EpisodeMode, EpisodeRequest,
-    Message, PlantNode, RolloutMsg, StateMsg, TypedPublisher, TypedSubscriber, WireFormat,
+    PlantNode, RolloutMsg, StateMsg, TypedPublisher, TypedSubscriber, WireFormat,
 };
 use common::{node, session_pair, toy_cost, unique_keys, within, ToyPlant};
 use std::io::Write;
@@ -90,8 +90,8 @@ async fn rejected_and_stale_actions_are_logged_with_key_and_reason() {
         let payload = encode_payload(&msg, WireFormat::Bincode).unwrap();
         b.put(keys.action(), payload)
             .encoding(encoding_for::<ActionMsg>(WireFormat::Bincode))
-            .priority(ActionMsg::QOS.priority)
-            .express(ActionMsg::QOS.express)
+            .priority(bus::Qos::of::<ActionMsg>().priority)
+            .express(bus::Qos::of::<ActionMsg>().express)
     };
     let good = ActionMsg {
         episode: 1,

@@ -136,7 +136,7 @@ impl KnownType {
 
     /// The quality of service the bus publishes this type with.
     pub fn qos(self) -> Qos {
-        with_type!(self, M => M::QOS)
+        with_type!(self, M => Qos::of::<M>())
     }
 
     /// The JSON Schema of the type (derived once, then cached).
