@@ -11,8 +11,9 @@
 //!
 //! | feature | default | adds | depends on |
 //! |---|---|---|---|
-//! | (none) | | [`messages`], [`codec`], [`keys`], [`seed`], [`BusError`]: plain data and functions, no transport | serde, bincode, serde_json, thiserror, tracing |
+//! | (none) | | [`messages`], [`codec`], [`keys`], [`seed`], [`registry`], [`BusError`]: plain data and functions, no transport | serde, bincode, serde_json, thiserror, tracing |
 //! | `transport` | yes | Zenoh key expressions, encodings and samples; [`Qos`]; `session`, `liveliness`, `plant`, `clock`, `cli` | Zenoh, tokio, clap, tracing-subscriber |
+//! | `schema` | yes | `schema`: JSON Schemas of the messages, derived from their serde shape (for the recorder's schema records and for bridge authors) | serde-reflection |
 //!
 //! A crate that only reads messages (a log reader, an offline tool) takes
 //! `bus` with `default-features = false` and pulls in no Zenoh or tokio.
@@ -146,7 +147,11 @@ pub mod codec;
 pub mod error;
 pub mod keys;
 pub mod messages;
+pub mod registry;
 pub mod seed;
+
+#[cfg(feature = "schema")]
+pub mod schema;
 
 // The transport (Zenoh, tokio).
 #[cfg(feature = "transport")]
@@ -175,6 +180,7 @@ pub use messages::{
     Message, Phase, PolicyMsg, RolloutMsg, StateMsg, StatusMsg, Timing, ValidationError,
     SCHEMA_VERSION,
 };
+pub use registry::{AnyMessage, KnownType, SchemaError};
 
 #[cfg(feature = "transport")]
 pub use clock::{Clock, ManualClock, SimClock, WallClock};

@@ -6,6 +6,7 @@ use crate::error::BusError;
 use crate::keys::{NodeName, RunKeys, RunName};
 use crate::liveliness::LivelinessWatch;
 use crate::messages::{Delivery, Dims, Message};
+use crate::registry::KnownType;
 use std::fmt;
 use std::marker::PhantomData;
 use std::path::PathBuf;
@@ -54,6 +55,13 @@ impl Qos {
     /// The quality of service of message type `M`.
     pub const fn of<M: Message>() -> Qos {
         M::DELIVERY.qos()
+    }
+}
+
+impl KnownType {
+    /// The quality of service the bus publishes this type with.
+    pub fn qos(self) -> Qos {
+        self.delivery().qos()
     }
 }
 

@@ -7,6 +7,7 @@ use crate::codec::{
     EncodingText, WireFormat,
 };
 use crate::messages::{Dims, Message};
+use crate::registry::{with_type, KnownType};
 use std::borrow::Cow;
 use zenoh::bytes::{Encoding, ZBytes};
 use zenoh::sample::{Sample, SampleKind};
@@ -25,6 +26,13 @@ pub fn encoding_for<M: Message>(format: WireFormat) -> Encoding {
         WireFormat::Json => Encoding::APPLICATION_JSON,
     };
     base.with_schema(schema_tag::<M>())
+}
+
+impl KnownType {
+    /// The Zenoh encoding of this type in `format`.
+    pub fn encoding(self, format: WireFormat) -> Encoding {
+        with_type!(self, M => encoding_for::<M>(format))
+    }
 }
 
 /// Serialises `msg` in `format` and returns the payload with its encoding,

@@ -141,5 +141,14 @@ impl RecorderError {
     }
 }
 
+impl From<bus::SchemaError> for RecorderError {
+    fn from(e: bus::SchemaError) -> Self {
+        RecorderError::Schema {
+            type_name: e.type_name,
+            reason: e.reason,
+        }
+    }
+}
+
 /// Result with a [`RecorderError`].
 pub type Result<T, E = RecorderError> = std::result::Result<T, E>;

@@ -12,7 +12,7 @@
 //! | [`mod@replay`] | republish a log with its original timing and encodings, optionally into another run |
 //! | [`export`] | CSV per channel, and JSON-encoded MCAP for Foxglove |
 //! | [`channel`] | the mapping between Zenoh samples and MCAP channels |
-//! | [`types`] | the bus message types: schema names, JSON Schemas, decoding |
+//! | [`types`] | the bus message types: schema names, JSON Schemas, decoding (`bus::registry` and `bus::schema`, re-exported) |
 //!
 //! # The file format
 //!
