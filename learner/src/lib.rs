@@ -10,7 +10,7 @@
 //! * [`offline`]: a recorded run read back from its MCAP log, re-learned
 //!   without a plant, or preloaded to resume it or start from it.
 //!
-//! Depends on `pilco` (maths), `bus` (wire contract) and `recorder` (reading
+//! Depends on `pilco` (maths), `bus` (wire contract) and `runlog` (reading
 //! logs, in [`offline`]); the maths modules use neither Zenoh nor tokio.
 
 pub mod dataset;

@@ -74,13 +74,13 @@ use crate::experiment::{derive_seed, Experiment, ExperimentError, SeedUse};
 use crate::improve::{
     improve, ImproveError, Improvement, LearnConfig, LearnedController, Progress,
 };
+use bus::{AnyMessage, KnownType};
 use bus::{ControllerParams, EpisodeMode, EpisodeRequest, PolicyMsg, RolloutMsg, StatusMsg};
 use faer::Mat;
 use pilco::controller::rbf::NOISE_STD;
 use pilco::controller::{LinearController, RbfController, Squashed};
-use recorder::read::LogFile;
-use recorder::record::{META_EXPERIMENT, META_RECORDING};
-use recorder::{AnyMessage, KnownType, RecordedChannel, RecorderError};
+use runlog::read::LogFile;
+use runlog::{LogError as RecorderError, RecordedChannel, META_EXPERIMENT, META_RECORDING};
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use thiserror::Error;

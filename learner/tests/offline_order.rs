@@ -55,7 +55,7 @@ impl<W: std::io::Write + std::io::Seek> Log<W> {
             return *id;
         }
         let meta = BTreeMap::from([(
-            recorder::channel::META_ZENOH_ENCODING.to_string(),
+            runlog::META_ZENOH_ENCODING.to_string(),
             encoding_for::<M>(WireFormat::Bincode).to_string(),
         )]);
         let id = self.writer.add_channel(0, topic, "bincode", &meta).unwrap();

@@ -21,21 +21,17 @@
 //! `publish_time` the Zenoh timestamp of the sample if it had one (else the
 //! receive time), both in nanoseconds since the UNIX epoch; `sequence`
 //! counts the channel's messages from 0.
+//!
+//! This module is the writing side ([`channel_spec`]); the names and the
+//! reading side ([`RecordedChannel`]) are `runlog`'s, re-exported here.
 
-use crate::types::{KnownType, SCHEMA_ENCODING};
-use bus::WireFormat;
+use bus::{KnownType, WireFormat};
 use std::collections::BTreeMap;
 use zenoh::bytes::Encoding;
 use zenoh::sample::SampleKind;
 
-/// Channel metadata key holding the sample's Zenoh encoding.
-pub const META_ZENOH_ENCODING: &str = "zenoh.encoding";
-/// Channel metadata key holding the sample kind (`put` or `delete`).
-pub const META_ZENOH_KIND: &str = "zenoh.kind";
-/// `message_encoding` of bincode channels.
-pub const BINCODE: &str = "bincode";
-/// `message_encoding` of JSON channels.
-pub const JSON: &str = "json";
+pub use runlog::channel::RecordedChannel;
+pub use runlog::layout::{BINCODE, JSON, META_ZENOH_ENCODING, META_ZENOH_KIND};
 
 /// The MCAP channel a sample belongs to.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -90,97 +86,6 @@ fn is_pilco_tagged(encoding: &str) -> bool {
     encoding
         .split_once(';')
         .is_some_and(|(_, tag)| tag.starts_with(bus::codec::SCHEMA_PREFIX))
-}
-
-/// A channel of a recorded file, with what the recorder needs to replay or
-/// export it.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct RecordedChannel {
-    /// MCAP channel id.
-    pub id: u16,
-    /// Topic (the key expression for our files).
-    pub topic: String,
-    /// The channel's `message_encoding`.
-    pub message_encoding: String,
-    /// Schema name, if the channel has a schema.
-    pub schema_name: Option<String>,
-    /// Schema encoding, if the channel has a schema.
-    pub schema_encoding: Option<String>,
-    /// The known message type, from the schema name or the Zenoh encoding.
-    pub known: Option<KnownType>,
-    /// `zenoh.encoding` metadata, if present.
-    pub zenoh_encoding: Option<String>,
-    /// Whether the channel holds delete samples.
-    pub is_delete: bool,
-}
-
-impl RecordedChannel {
-    /// Reads the channel record.
-    pub fn from_mcap(channel: &mcap::Channel<'_>) -> Self {
-        let zenoh_encoding = channel.metadata.get(META_ZENOH_ENCODING).cloned();
-        let schema_name = channel.schema.as_ref().map(|s| s.name.clone());
-        let schema_encoding = channel.schema.as_ref().map(|s| s.encoding.clone());
-        let known = schema_name
-            .as_deref()
-            .and_then(KnownType::from_schema_name)
-            .or_else(|| {
-                zenoh_encoding
-                    .as_deref()
-                    .and_then(|e| KnownType::from_encoding(&Encoding::from(e)).map(|(t, _)| t))
-            });
-        RecordedChannel {
-            id: channel.id,
-            topic: channel.topic.clone(),
-            message_encoding: channel.message_encoding.clone(),
-            schema_name,
-            schema_encoding,
-            known,
-            zenoh_encoding,
-            is_delete: channel.metadata.get(META_ZENOH_KIND).map(String::as_str) == Some("delete"),
-        }
-    }
-
-    /// The Zenoh encoding to publish this channel's payloads with: the
-    /// recorded `zenoh.encoding`, else one rebuilt from `message_encoding`
-    /// and the schema for `bincode` and `json` channels. Other channels
-    /// (written by another tool, e.g. `cdr` or `protobuf`) have none; the
-    /// error says why.
-    pub fn encoding(&self) -> Result<Encoding, String> {
-        if let Some(e) = &self.zenoh_encoding {
-            return Ok(Encoding::from(e.as_str()));
-        }
-        let format = match self.message_encoding.as_str() {
-            BINCODE => WireFormat::Bincode,
-            JSON => WireFormat::Json,
-            other => {
-                return Err(format!(
-                    "unknown message encoding `{other}` and no `{META_ZENOH_ENCODING}` metadata"
-                ))
-            }
-        };
-        match (self.known, format) {
-            (Some(t), f) => Ok(t.encoding(f)),
-            (None, WireFormat::Json) => Ok(Encoding::APPLICATION_JSON),
-            (None, WireFormat::Bincode) => Err(
-                "bincode channel without a known pilco schema and no `zenoh.encoding` metadata"
-                    .into(),
-            ),
-        }
-    }
-
-    /// The payload format, if the channel holds a known message type in
-    /// bincode or JSON.
-    pub fn decodable(&self) -> Option<(KnownType, Encoding)> {
-        let t = self.known?;
-        let encoding = self.encoding().ok()?;
-        let (found, _) = KnownType::from_encoding(&encoding)?;
-        (found == t).then_some((t, encoding))
-    }
-
-    /// Whether the channel's schema record is ours (`jsonschema`).
-    pub fn has_json_schema(&self) -> bool {
-        self.schema_encoding.as_deref() == Some(SCHEMA_ENCODING)
-    }
 }
 
 #[cfg(test)]

@@ -38,7 +38,6 @@ use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
-use zenoh::bytes::Encoding;
 
 /// Output format of `export`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -90,7 +89,7 @@ pub struct ExportReport {
 
 #[derive(Clone)]
 enum Decoder {
-    Known(KnownType, Encoding),
+    Known(KnownType, String),
     Json,
 }
 
@@ -631,6 +630,8 @@ pub fn export_json_mcap(
                 return Ok(());
             }
             LogEvent::Message(m) => m,
+            // `LogEvent` is `runlog`'s and may grow: nothing else is copied.
+            _ => return Ok(()),
         };
         let Some(decoded) = channels.decode(&m) else {
             return Ok(());

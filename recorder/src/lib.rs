@@ -1,22 +1,28 @@
 //! Records all bus traffic to MCAP; replays, recovers and exports logs.
 //!
-//! This crate depends on `bus` (message types, keys, codec, session setup),
-//! Zenoh, tokio and the `mcap` crate; nothing of `pilco`. The `recorder`
+//! This crate depends on `bus` (message types, keys, codec, session setup,
+//! schemas), `runlog` (the log's layout and reader), Zenoh, tokio and the
+//! `mcap` crate; nothing of `pilco`. The `recorder`
 //! binary is thin wiring over it.
 //!
 //! | module | does |
 //! |---|---|
 //! | [`record`] | subscribe to `pilco/<run>/**` (or any key expression) and write every sample to MCAP, crash-safe |
-//! | [`read`] | open and check a log, its summary and metadata, stream its messages, typed reading for offline learning |
+//! | [`read`] | open and check a log, its summary and metadata, stream its messages, typed reading for offline learning (`runlog`'s reader, re-exported) |
 //! | [`mod@recover`] | rewrite every intact message of a truncated or damaged log into a finished file |
 //! | [`mod@replay`] | republish a log with its original timing and encodings, optionally into another run |
 //! | [`export`] | CSV per channel, and JSON-encoded MCAP for Foxglove |
 //! | [`channel`] | the mapping between Zenoh samples and MCAP channels |
 //! | [`types`] | the bus message types: schema names, JSON Schemas, decoding (`bus::registry` and `bus::schema`, re-exported) |
 //!
+//! What a reader needs (the layout's names, [`LogFile`], [`RecordedChannel`],
+//! [`RecorderError`]) lives in the `runlog` crate, which has no transport, so
+//! that the learner reads logs without depending on this crate; the paths
+//! here re-export it.
+//!
 //! # The file format
 //!
-//! An MCAP file, profile `pilco`, chunked (zstd by default), with a chunk
+//! (The reference is `runlog`'s documentation.) An MCAP file, profile `pilco`, chunked (zstd by default), with a chunk
 //! closed at least every 100 ms. One channel per key expression; its
 //! `message_encoding` is `bincode` or `json` for bus messages (from the
 //! sample's Zenoh encoding, kept verbatim in the channel metadata

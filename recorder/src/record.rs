@@ -36,14 +36,7 @@ use zenoh::pubsub::Subscriber;
 use zenoh::sample::{Sample, SampleKind};
 use zenoh::Session;
 
-/// Name of the metadata record written when recording starts.
-pub const META_RECORDING: &str = "pilco.recording";
-/// Name of the metadata record holding the experiment configuration.
-pub const META_EXPERIMENT: &str = "pilco.experiment";
-/// Name of the metadata record written when recording ends.
-pub const META_RECORDING_END: &str = "pilco.recording.end";
-/// MCAP header profile of our files.
-pub const PROFILE: &str = "pilco";
+pub use runlog::layout::{META_EXPERIMENT, META_RECORDING, META_RECORDING_END, PROFILE};
 
 /// Default longest time a chunk stays open.
 pub const DEFAULT_FLUSH_INTERVAL: Duration = Duration::from_millis(100);

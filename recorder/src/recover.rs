@@ -26,8 +26,7 @@ use std::fs::File;
 use std::io::{BufReader, BufWriter, Read};
 use std::path::Path;
 
-/// Name of the metadata record recover adds to its output.
-pub const META_RECOVER: &str = "pilco.recover";
+pub use runlog::layout::META_RECOVER;
 
 /// How to recover.
 #[derive(Debug, Clone, Default)]

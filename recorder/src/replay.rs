@@ -119,7 +119,7 @@ fn plan_channel(
             return Ok(Plan::Filtered);
         }
     }
-    let encoding = channel.encoding()?;
+    let encoding = Encoding::from(channel.encoding()?);
     let key = match &options.run {
         Some(run) => {
             let key = remap_run(&channel.topic, run);

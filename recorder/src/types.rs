@@ -3,11 +3,10 @@
 //!
 //! The registry of wire types is [`bus::registry`] ([`KnownType`],
 //! [`AnyMessage`]); the JSON Schemas (and the traced serde shapes the CSV
-//! export flattens by) are [`bus::schema`]. This module re-exports them
+//! export flattens by) are [`bus::schema`]; the schema records' encoding is
+//! part of the log layout ([`runlog::layout`]). This module re-exports them
 //! under their old paths.
 
 pub use bus::registry::{AnyMessage, KnownType};
 pub use bus::schema::{shape, Container, Shape, Ty, Variant};
-
-/// Schema encoding of every schema record the recorder writes.
-pub const SCHEMA_ENCODING: &str = "jsonschema";
+pub use runlog::SCHEMA_ENCODING;

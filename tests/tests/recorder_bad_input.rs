@@ -19,7 +19,7 @@ use std::path::Path;
 /// Copies `from` into `to` with every channel's message encoding replaced
 /// by `cbor` (and no schema), as a foreign tool might write it.
 fn with_unknown_encoding(from: &Path, to: &Path) {
-    let log = recorder::LogFile::open(from).unwrap();
+    let log = runlog::LogFile::open(from).unwrap();
     let mut w =
         mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(to).unwrap())).unwrap();
     let mut ids = BTreeMap::new();
@@ -193,7 +193,7 @@ async fn bad_logs_give_clear_errors_and_nothing_panics() {
     // A log without an experiment configuration needs --experiment.
     let bare = tmp.path().join("bare.mcap");
     {
-        let log = recorder::LogFile::open(&good).unwrap();
+        let log = runlog::LogFile::open(&good).unwrap();
         let mut w = mcap::Writer::new(std::io::BufWriter::new(
             std::fs::File::create(&bare).unwrap(),
         ))

@@ -12,8 +12,8 @@ use e2e_tests::{
 };
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
-use recorder::LogFile;
 use recorder_support::*;
+use runlog::LogFile;
 use serde_json::json;
 use std::ffi::OsStr;
 use std::time::{Duration, Instant};
@@ -90,7 +90,7 @@ async fn a_lab_run_is_recorded_completely_and_python_mcap_reads_it() {
     let info = LogFile::open(&log).unwrap();
     assert!(info.unfinished().is_none());
     let end = info
-        .metadata_named(recorder::record::META_RECORDING_END)
+        .metadata_named(runlog::META_RECORDING_END)
         .unwrap()
         .expect("pilco.recording.end");
     assert_eq!(end["dropped"], "0");

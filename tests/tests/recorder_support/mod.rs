@@ -5,7 +5,7 @@ use bus::zenoh::sample::Sample;
 use bus::zenoh::Session;
 use bus::{declare_alive, NodeName, RunKeys};
 use e2e_tests::{bin, finish, valve_experiment, Finished, EVENT_WAIT, RUN_WAIT};
-use recorder::LogFile;
+use runlog::LogFile;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
