@@ -7,6 +7,20 @@
 //! `π_a(x) = Σ_i β_ai exp(-½ (x - c_i)ᵀ Λ_a^-1 (x - c_i))`,
 //! `β_a = (K_a + 1e-4 I)^-1 y_a`.
 //!
+//! # Constructors
+//!
+//! * [`RbfController::new`] (and [`RbfController::from_params`], PILCO's
+//!   parameter vector): from the pseudo targets `y_a`, the parametrisation
+//!   the optimiser works in. `β_a` is then the solve `(K_a + σ_n² I)^-1 y_a`.
+//! * [`RbfController::from_weights`]: from the weights `β_a` themselves, as
+//!   the wire form of a policy carries them (what a policy runner receives):
+//!   `β` is kept bit for bit, so the actions are `Σ_i β_ai k_a(x, c_i)` with
+//!   exactly the weights that were sent, and the targets are the product
+//!   `y_a = (K_a + σ_n² I) β_a` (no solve), available through
+//!   [`RbfController::targets`] and [`Controller::params`] to warm-start
+//!   the optimiser. Rebuilding `y` and calling `new` instead would give back
+//!   `β` only up to the rounding of a factorisation and a solve.
+//!
 //! At `x ~ N(m, s)` the moments are those of the mean function (PILCO's gp2,
 //! [`VarianceKind::MeanOnly`](crate::gp::VarianceKind::MeanOnly)), with
 //! [`S_REGULARISER`] `= 1e-6` added to the diagonal of `S` as gp2 does.
@@ -36,6 +50,7 @@ use super::{
 };
 use crate::gp::param_derivs::{MeanOnlyGp, MeanOnlyGradient};
 use crate::gp::GpError;
+use crate::linalg::check_finite;
 
 /// Added to the diagonal of the action covariance, as PILCO's gp2 does.
 pub const S_REGULARISER: f64 = 1e-6;
@@ -90,13 +105,69 @@ impl RbfController {
                 log_lengthscales.ncols()
             )));
         }
-        let hyp = Mat::from_fn(d + 2, f, |r, a| match r {
+        let hyp = Self::hyp(&log_lengthscales);
+        let gp = MeanOnlyGp::new(centres, targets, hyp).map_err(gp_error)?;
+        Ok(Self { gp })
+    }
+
+    /// A network with support points `centres` (nc x D), weights `weights`
+    /// (nc x F, column `a` = `β_a = (K_a + σ_n² I)^-1 y_a`, kept exactly)
+    /// and log length scales `log_lengthscales` (F x D, row `a` for action
+    /// `a`); the pseudo targets are `y_a = (K_a + σ_n² I) β_a` (see the
+    /// module docs).
+    ///
+    /// Errors: [`ControllerError::Dimension`] for empty or mismatched shapes,
+    /// [`ControllerError::NonFinite`] naming the first non-finite entry of
+    /// the centres, the weights or the log length scales (or of the targets,
+    /// should the product overflow), [`ControllerError::Numerical`] if
+    /// `K + σ_n² I` cannot be factored.
+    pub fn from_weights(
+        centres: Mat<f64>,
+        weights: Mat<f64>,
+        log_lengthscales: Mat<f64>,
+    ) -> Result<Self, ControllerError> {
+        let (nc, d) = (centres.nrows(), centres.ncols());
+        let f = weights.ncols();
+        if nc == 0 || d == 0 || f == 0 {
+            return Err(ControllerError::Dimension(format!(
+                "{nc} centres of dimension {d} with {f} actions; all must be >= 1"
+            )));
+        }
+        if weights.nrows() != nc {
+            return Err(ControllerError::Dimension(format!(
+                "{} weight rows for {nc} centres",
+                weights.nrows()
+            )));
+        }
+        if log_lengthscales.nrows() != f || log_lengthscales.ncols() != d {
+            return Err(ControllerError::Dimension(format!(
+                "log length scales are {}x{}, expected F x D = {f}x{d}",
+                log_lengthscales.nrows(),
+                log_lengthscales.ncols()
+            )));
+        }
+        for (m, what) in [
+            (&centres, "RBF centres"),
+            (&weights, "RBF weights"),
+            (&log_lengthscales, "RBF log length scales"),
+        ] {
+            check_finite(m.as_ref(), what)
+                .map_err(|err| ControllerError::NonFinite(err.to_string()))?;
+        }
+        let hyp = Self::hyp(&log_lengthscales);
+        let gp = MeanOnlyGp::from_weights(centres, weights, hyp).map_err(gp_error)?;
+        Ok(Self { gp })
+    }
+
+    /// The network's `(D+2) x F` hyperparameters: column `a` =
+    /// `[log ℓ_a; log σ_f; log σ_n]` with the fixed `σ_f`, `σ_n`.
+    fn hyp(log_lengthscales: &Mat<f64>) -> Mat<f64> {
+        let (f, d) = (log_lengthscales.nrows(), log_lengthscales.ncols());
+        Mat::from_fn(d + 2, f, |r, a| match r {
             r if r < d => log_lengthscales[(a, r)],
             r if r == d => SIGNAL_STD.ln(),
             _ => NOISE_STD.ln(),
-        });
-        let gp = MeanOnlyGp::new(centres, targets, hyp).map_err(gp_error)?;
-        Ok(Self { gp })
+        })
     }
 
     /// Build from a PILCO parameter vector `p` (see the module docs) for
@@ -138,6 +209,15 @@ impl RbfController {
     /// Pseudo targets (nc x F).
     pub fn targets(&self) -> &Mat<f64> {
         self.gp.targets()
+    }
+
+    /// Weights `β` (nc x F, column `a` = `β_a = (K_a + σ_n² I)^-1 y_a`):
+    /// the network's action is `π_a(x) = Σ_i β_ai k_a(x, c_i)`. For a
+    /// controller built by [`Self::from_weights`] these are the given
+    /// weights, bit for bit.
+    pub fn weights(&self) -> Mat<f64> {
+        let (nc, f) = (self.num_centres(), self.action_dim());
+        Mat::from_fn(nc, f, |i, a| self.gp.beta(a).map_or(f64::NAN, |b| b[i]))
     }
 
     /// Log length scales (F x D, row `a` for action `a`).
@@ -368,5 +448,274 @@ impl Controller for RbfController {
         crate::pool::put(g.targets);
         crate::pool::put(g.hyp);
         Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use faer::Side;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    const NC: usize = 10;
+    const D: usize = 3;
+    const F: usize = 2;
+
+    /// Ten centres spread over `[-3, 3]³`, two actions with length scales
+    /// around 1, and targets of size 1.
+    fn network() -> (Mat<f64>, Mat<f64>, Mat<f64>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(0x5eed_f4bf);
+        let centres = Mat::from_fn(NC, D, |_, _| rng.gen_range(-3.0..3.0));
+        let targets = Mat::from_fn(NC, F, |_, _| rng.gen_range(-1.0..1.0));
+        let log_ls = Mat::from_fn(F, D, |_, _| rng.gen_range(-0.2..0.3));
+        (centres, targets, log_ls)
+    }
+
+    /// The condition number of `K_a + σ_n² I`, the matrix `new` solves with
+    /// and `from_weights` multiplies by.
+    fn condition(centres: &Mat<f64>, log_ls: &Mat<f64>, a: usize) -> f64 {
+        let ls: Vec<f64> = (0..D).map(|c| log_ls[(a, c)].exp()).collect();
+        let k = Mat::from_fn(NC, NC, |i, j| {
+            let q: f64 = (0..D)
+                .map(|c| ((centres[(i, c)] - centres[(j, c)]) / ls[c]).powi(2))
+                .sum();
+            SIGNAL_STD * SIGNAL_STD * (-0.5 * q).exp()
+                + if i == j { NOISE_STD * NOISE_STD } else { 0.0 }
+        });
+        let ev = k
+            .self_adjoint_eigenvalues(Side::Lower)
+            .expect("eigenvalues");
+        ev[NC - 1] / ev[0]
+    }
+
+    /// Probe states around and between the centres.
+    fn probes() -> Vec<Vec<f64>> {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        (0..50)
+            .map(|_| (0..D).map(|_| rng.gen_range(-3.5..3.5)).collect())
+            .collect()
+    }
+
+    /// `max |a - b| / max |b|` over the probes' actions.
+    fn action_rel_err(a: &RbfController, b: &RbfController) -> f64 {
+        let (mut err, mut scale) = (0.0_f64, 0.0_f64);
+        for x in probes() {
+            let (ua, ub) = (a.action(&x).expect("action"), b.action(&x).expect("action"));
+            for k in 0..F {
+                err = err.max((ua[k] - ub[k]).abs());
+                scale = scale.max(ub[k].abs());
+            }
+        }
+        err / scale
+    }
+
+    fn rel_err(a: &Mat<f64>, b: &Mat<f64>) -> f64 {
+        let (mut err, mut scale) = (0.0_f64, 0.0_f64);
+        for j in 0..b.ncols() {
+            for i in 0..b.nrows() {
+                err = err.max((a[(i, j)] - b[(i, j)]).abs());
+                scale = scale.max(b[(i, j)].abs());
+            }
+        }
+        err / scale
+    }
+
+    #[test]
+    fn from_weights_keeps_the_weights_bit_for_bit() {
+        let (centres, _, log_ls) = network();
+        // Weights of both signs over ten orders of magnitude, as a trained
+        // network's can be; they need not come from any solve.
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let weights = Mat::from_fn(NC, F, |_, _| {
+            rng.gen_range(-1.0..1.0) * 10f64.powi(rng.gen_range(-4..6))
+        });
+        let ctrl = RbfController::from_weights(centres.clone(), weights.clone(), log_ls.clone())
+            .expect("from_weights");
+        let got = ctrl.weights();
+        for a in 0..F {
+            let beta = ctrl.model().beta(a).expect("output");
+            for i in 0..NC {
+                assert_eq!(got[(i, a)].to_bits(), weights[(i, a)].to_bits());
+                assert_eq!(beta[i].to_bits(), weights[(i, a)].to_bits());
+            }
+        }
+        assert_eq!(ctrl.centres(), &centres);
+        assert_eq!(ctrl.log_lengthscales(), log_ls);
+        // The action is Σ_i β_ai k_a(x, c_i) with exactly these weights.
+        let x = [0.3, -1.2, 2.0];
+        let u = ctrl.action(&x).expect("action");
+        for a in 0..F {
+            let direct: f64 = (0..NC)
+                .map(|i| {
+                    let q: f64 = (0..D)
+                        .map(|c| {
+                            let r = centres[(i, c)] - x[c];
+                            r * r / (2.0 * log_ls[(a, c)]).exp()
+                        })
+                        .sum();
+                    weights[(i, a)] * (-0.5 * q).exp()
+                })
+                .sum();
+            assert_eq!(u[a].to_bits(), direct.to_bits());
+        }
+    }
+
+    /// `from_weights(c, β, ℓ)` with the `β` of `new(c, y, ℓ)` is that network.
+    ///
+    /// Its actions are the same bits (the same `β`); what differs is in the
+    /// targets: `y' = (K + σ_n² I) β̂` against the `y` that `β̂` was solved
+    /// from. A Cholesky solve is backward stable, so
+    /// `|y - (K + σ_n² I) β̂| ≤ c n ε |K + σ_n² I| |β̂| ≤ c n ε κ |y|`, with
+    /// `κ` the condition number of `K + σ_n² I`, and the product adds
+    /// `n ε κ` more; rebuilding the network from `y'` (the warm start) moves
+    /// `β` by `κ` times that again. Here `n = 10`, `ε = 1.1e-16` and the
+    /// centres are spread enough that `κ < 10` (asserted; measured: 5.7 and
+    /// 4.4), so each error is below `(c + 1) n ε κ² ≈ 5.5e-13` for `c = 4`:
+    /// 1e-12 holds with room (measured: 4e-16 at most), while a wrong matrix
+    /// in the product would not: leaving out `σ_n² = 1e-4` moves the targets
+    /// by `σ_n² |β| ≈ 1e-4 |y|` here.
+    #[test]
+    fn from_weights_agrees_with_new() {
+        let (centres, targets, log_ls) = network();
+        for a in 0..F {
+            let kappa = condition(&centres, &log_ls, a);
+            println!("output {a}: condition number of K + σ_n² I {kappa:.3}");
+            assert!(kappa < 10.0, "output {a}: condition number {kappa}");
+        }
+        let by_targets =
+            RbfController::new(centres.clone(), targets.clone(), log_ls.clone()).expect("new");
+        let beta = by_targets.weights();
+        let by_weights = RbfController::from_weights(centres.clone(), beta.clone(), log_ls.clone())
+            .expect("from_weights");
+        let actions = action_rel_err(&by_weights, &by_targets);
+        assert!(actions <= 1e-12, "actions: {actions:e}");
+        let ys = rel_err(by_weights.targets(), &targets);
+        assert!(ys <= 1e-12, "targets: {ys:e}");
+        // The warm start: a network rebuilt from from_weights' targets.
+        let rebuilt = RbfController::new(centres, by_weights.targets().clone(), log_ls)
+            .expect("new from the derived targets");
+        let round_trip = action_rel_err(&rebuilt, &by_targets);
+        assert!(round_trip <= 1e-12, "round trip: {round_trip:e}");
+        let betas = rel_err(&rebuilt.weights(), &beta);
+        println!(
+            "relative errors: actions {actions:.1e}, targets {ys:.1e}, \
+             round-trip actions {round_trip:.1e}, round-trip weights {betas:.1e}"
+        );
+        assert!(betas <= 1e-12, "weights after the round trip: {betas:e}");
+        // The moments and every derivative read β, the centres, the length
+        // scales and the factor of K + σ_n² I, all the same: the same bits.
+        let m = [0.2, -0.4, 1.0];
+        let s = Mat::from_fn(D, D, |i, j| if i == j { 0.3 } else { 0.05 });
+        let mw = by_weights.moments(&m, s.as_ref(), true).expect("moments");
+        let mt = by_targets.moments(&m, s.as_ref(), true).expect("moments");
+        let bits = |x: &Mat<f64>| -> Vec<u64> {
+            (0..x.ncols())
+                .flat_map(|j| (0..x.nrows()).map(move |i| x[(i, j)].to_bits()))
+                .collect()
+        };
+        let (dw, dt) = (
+            mw.derivs.as_ref().expect("derivatives"),
+            mt.derivs.as_ref().expect("derivatives"),
+        );
+        assert_eq!(
+            mw.mean.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            mt.mean.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        );
+        for (x, y) in [
+            (&mw.cov, &mt.cov),
+            (&mw.c, &mt.c),
+            (&dw.dm_dm, &dt.dm_dm),
+            (&dw.ds_ds, &dt.ds_ds),
+            (&dw.dc_ds, &dt.dc_ds),
+            (&dw.dm_dp, &dt.dm_dp),
+            (&dw.ds_dp, &dt.ds_dp),
+            (&dw.dc_dp, &dt.dc_dp),
+        ] {
+            assert_eq!(bits(x), bits(y));
+        }
+        // Both parametrise the same network for the optimiser.
+        assert_eq!(by_weights.num_params(), by_targets.num_params());
+        assert_eq!(
+            by_weights.free_param_indices(),
+            by_targets.free_param_indices()
+        );
+    }
+
+    #[test]
+    fn from_weights_names_what_is_wrong() {
+        let (centres, targets, log_ls) = network();
+        let message = |r: Result<RbfController, ControllerError>| match r {
+            Ok(_) => panic!("accepted"),
+            Err(e) => e.to_string(),
+        };
+        let dim = |r: Result<RbfController, ControllerError>| {
+            assert!(matches!(r, Err(ControllerError::Dimension(_))));
+            message(r)
+        };
+        let non_finite = |r: Result<RbfController, ControllerError>| {
+            assert!(matches!(r, Err(ControllerError::NonFinite(_))));
+            message(r)
+        };
+
+        let err = dim(RbfController::from_weights(
+            Mat::zeros(0, D),
+            Mat::zeros(0, F),
+            log_ls.clone(),
+        ));
+        assert!(err.contains("0 centres"), "{err}");
+        let err = dim(RbfController::from_weights(
+            centres.clone(),
+            Mat::zeros(NC - 1, F),
+            log_ls.clone(),
+        ));
+        assert!(err.contains("9 weight rows for 10 centres"), "{err}");
+        let err = dim(RbfController::from_weights(
+            centres.clone(),
+            targets.clone(),
+            Mat::zeros(F, D + 1),
+        ));
+        assert!(
+            err.contains("log length scales are 2x4, expected F x D = 2x3"),
+            "{err}"
+        );
+
+        let mut bad = centres.clone();
+        bad[(2, 1)] = f64::NAN;
+        let err = non_finite(RbfController::from_weights(
+            bad,
+            targets.clone(),
+            log_ls.clone(),
+        ));
+        assert!(
+            err.contains("RBF centres") && err.contains("(2, 1)"),
+            "{err}"
+        );
+        let mut bad = targets.clone();
+        bad[(4, 0)] = f64::INFINITY;
+        let err = non_finite(RbfController::from_weights(
+            centres.clone(),
+            bad,
+            log_ls.clone(),
+        ));
+        assert!(
+            err.contains("RBF weights") && err.contains("(4, 0)"),
+            "{err}"
+        );
+        let mut bad = log_ls.clone();
+        bad[(1, 2)] = f64::NEG_INFINITY;
+        let err = non_finite(RbfController::from_weights(
+            centres.clone(),
+            targets.clone(),
+            bad,
+        ));
+        assert!(
+            err.contains("RBF log length scales") && err.contains("(1, 2)"),
+            "{err}"
+        );
+        // Finite weights whose targets overflow.
+        let huge = Mat::from_fn(NC, F, |_, _| f64::MAX);
+        let err = non_finite(RbfController::from_weights(centres, huge, log_ls));
+        assert!(err.contains("targets"), "{err}");
     }
 }

@@ -140,6 +140,64 @@ fn mm(lhs: MatRef<'_, f64>, rhs: MatRef<'_, f64>) -> Mat<f64> {
     dst
 }
 
+/// `hyp` is `(D+2) x E` and finite.
+fn check_hyp(hyp: &Mat<f64>, d: usize, e: usize) -> Result<(), GpError> {
+    if hyp.nrows() != d + 2 || hyp.ncols() != e {
+        return Err(GpError::Dimension(format!(
+            "hyperparameters are {}x{}, expected (D+2) x E = {}x{e}",
+            hyp.nrows(),
+            hyp.ncols(),
+            d + 2
+        )));
+    }
+    check_finite(hyp.as_ref(), "hyperparameters").map_err(|err| GpError::NonFinite(err.to_string()))
+}
+
+/// Output `a`'s hyperparameters, kernel matrix `K` and the factor of
+/// `K + σ_n² I` (jittered if need be); `beta` is left empty for the caller.
+fn factor_output(inputs: &Mat<f64>, hyp: &Mat<f64>, a: usize) -> Result<Output, GpError> {
+    let (n, d) = (inputs.nrows(), inputs.ncols());
+    let lsq: Vec<f64> = (0..d).map(|c| (2.0 * hyp[(c, a)]).exp()).collect();
+    let signal_var = (2.0 * hyp[(d, a)]).exp();
+    let noise_var = (2.0 * hyp[(d + 1, a)]).exp();
+    if lsq.iter().any(|l| !(l.is_finite() && *l > 0.0))
+        || !(signal_var.is_finite() && signal_var > 0.0)
+        || !noise_var.is_finite()
+    {
+        return Err(GpError::NonFinite(format!(
+            "hyperparameters of output {a} overflow or underflow"
+        )));
+    }
+    let inv_lsq: Vec<f64> = lsq.iter().map(|l| 1.0 / l).collect();
+    let mut kern = Mat::<f64>::zeros(n, n);
+    for i in 0..n {
+        kern[(i, i)] = signal_var;
+        for j in 0..i {
+            let mut s = 0.0;
+            for c in 0..d {
+                let r = inputs[(i, c)] - inputs[(j, c)];
+                s += r * r * inv_lsq[c];
+            }
+            let v = signal_var * (-0.5 * s).exp();
+            kern[(i, j)] = v;
+            kern[(j, i)] = v;
+        }
+    }
+    let mut k2 = kern.clone();
+    for i in 0..n {
+        k2[(i, i)] += noise_var;
+    }
+    let chol = Cholesky::new_jittered(k2.as_ref(), &format!("kernel matrix of output {a}"))?;
+    Ok(Output {
+        lsq,
+        signal_var,
+        noise_var,
+        kern,
+        chol,
+        beta: Vec::new(),
+    })
+}
+
 impl MeanOnlyGp {
     /// Build the model: `inputs` n x D, `targets` n x E, `hyp` (D+2) x E
     /// (column `e` = `[log ℓ; log σ_f; log σ_n]` of output `e`).
@@ -149,63 +207,84 @@ impl MeanOnlyGp {
     /// derivatives.
     pub fn new(inputs: Mat<f64>, targets: Mat<f64>, hyp: Mat<f64>) -> Result<Self, GpError> {
         validate_data(&inputs, &targets)?;
-        let (n, d) = (inputs.nrows(), inputs.ncols());
+        let d = inputs.ncols();
         let e = targets.ncols();
-        if hyp.nrows() != d + 2 || hyp.ncols() != e {
-            return Err(GpError::Dimension(format!(
-                "hyperparameters are {}x{}, expected (D+2) x E = {}x{e}",
-                hyp.nrows(),
-                hyp.ncols(),
-                d + 2
-            )));
-        }
-        check_finite(hyp.as_ref(), "hyperparameters")
-            .map_err(|err| GpError::NonFinite(err.to_string()))?;
+        check_hyp(&hyp, d, e)?;
         let mut outs = Vec::with_capacity(e);
         for a in 0..e {
-            let lsq: Vec<f64> = (0..d).map(|c| (2.0 * hyp[(c, a)]).exp()).collect();
-            let signal_var = (2.0 * hyp[(d, a)]).exp();
-            let noise_var = (2.0 * hyp[(d + 1, a)]).exp();
-            if lsq.iter().any(|l| !(l.is_finite() && *l > 0.0))
-                || !(signal_var.is_finite() && signal_var > 0.0)
-                || !noise_var.is_finite()
-            {
-                return Err(GpError::NonFinite(format!(
-                    "hyperparameters of output {a} overflow or underflow"
-                )));
-            }
-            let inv_lsq: Vec<f64> = lsq.iter().map(|l| 1.0 / l).collect();
-            let mut kern = Mat::<f64>::zeros(n, n);
-            for i in 0..n {
-                kern[(i, i)] = signal_var;
-                for j in 0..i {
-                    let mut s = 0.0;
-                    for c in 0..d {
-                        let r = inputs[(i, c)] - inputs[(j, c)];
-                        s += r * r * inv_lsq[c];
-                    }
-                    let v = signal_var * (-0.5 * s).exp();
-                    kern[(i, j)] = v;
-                    kern[(j, i)] = v;
-                }
-            }
-            let mut k2 = kern.clone();
-            for i in 0..n {
-                k2[(i, i)] += noise_var;
-            }
-            let chol =
-                Cholesky::new_jittered(k2.as_ref(), &format!("kernel matrix of output {a}"))?;
-            let y: Vec<f64> = (0..n).map(|i| targets[(i, a)]).collect();
-            let beta = chol.solve_vec(&y);
-            outs.push(Output {
-                lsq,
-                signal_var,
-                noise_var,
-                kern,
-                chol,
-                beta,
-            });
+            let mut o = factor_output(&inputs, &hyp, a)?;
+            let y: Vec<f64> = (0..inputs.nrows()).map(|i| targets[(i, a)]).collect();
+            o.beta = o.chol.solve_vec(&y);
+            outs.push(o);
         }
+        Ok(Self {
+            inputs,
+            targets,
+            hyp,
+            outs,
+            zeros: vec![0.0; d],
+        })
+    }
+
+    /// Build the model from its weights `β` (n x E, column `a` =
+    /// `β_a = (K_a + σ_n² I)^-1 y_a`) instead of its targets: `β` is kept
+    /// exactly as given (so the mean is `Σ_i β_ai k_a(x, x_i)` with these
+    /// bits), and the targets are the product `y_a = (K_a + σ_n² I) β_a`,
+    /// not a solve. `inputs` and `hyp` as in [`Self::new`].
+    ///
+    /// `K + σ_n² I` is still factored (the derivatives and
+    /// [`Self::vjp`] solve with it); should that need jitter, the targets are
+    /// the product with the jittered matrix, so that targets, `β` and the
+    /// factor agree.
+    pub fn from_weights(
+        inputs: Mat<f64>,
+        weights: Mat<f64>,
+        hyp: Mat<f64>,
+    ) -> Result<Self, GpError> {
+        let n = inputs.nrows();
+        if n == 0 {
+            return Err(GpError::NoData);
+        }
+        if weights.nrows() != n {
+            return Err(GpError::Dimension(format!(
+                "{n} input rows but {} weight rows",
+                weights.nrows()
+            )));
+        }
+        if inputs.ncols() == 0 || weights.ncols() == 0 {
+            return Err(GpError::Dimension("zero input or output dimension".into()));
+        }
+        check_finite(inputs.as_ref(), "training inputs")
+            .map_err(|err| GpError::NonFinite(err.to_string()))?;
+        check_finite(weights.as_ref(), "weights")
+            .map_err(|err| GpError::NonFinite(err.to_string()))?;
+        let d = inputs.ncols();
+        let e = weights.ncols();
+        check_hyp(&hyp, d, e)?;
+        let mut targets = Mat::<f64>::zeros(n, e);
+        let mut outs = Vec::with_capacity(e);
+        for a in 0..e {
+            let mut o = factor_output(&inputs, &hyp, a)?;
+            let beta: Vec<f64> = (0..n).map(|i| weights[(i, a)]).collect();
+            // y_i = Σ_j M_ij β_j in order, M = K + σ_n² I + jitter I the
+            // matrix that was factored (its diagonal rounded as there).
+            for i in 0..n {
+                let mut y = 0.0;
+                for (j, bj) in beta.iter().enumerate() {
+                    let m = if i == j {
+                        (o.kern[(i, i)] + o.noise_var) + o.chol.jitter
+                    } else {
+                        o.kern[(i, j)]
+                    };
+                    y += m * bj;
+                }
+                targets[(i, a)] = y;
+            }
+            o.beta = beta;
+            outs.push(o);
+        }
+        check_finite(targets.as_ref(), "targets (K + σ_n² I) β")
+            .map_err(|err| GpError::NonFinite(err.to_string()))?;
         Ok(Self {
             inputs,
             targets,
