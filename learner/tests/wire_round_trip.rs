@@ -1,8 +1,7 @@
 //! The policy the learner publishes is the policy the runner executes: a
 //! learned controller, turned into wire parameters (`to_params`) and rebuilt
-//! by `policy-runner`, gives the same actions (to round-off amplified by the
-//! conditioning of the RBF network's `K + σ_n² I`, rebuilt from pseudo
-//! targets).
+//! by `policy-runner` (`policy_wire::Controller::from_policy`, which keeps
+//! the RBF weights as published), gives the same actions, bit for bit.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test code: panics are the assertions
 
@@ -49,12 +48,11 @@ fn rbf_and_linear_policies_survive_the_wire() {
     let states: Vec<[f64; 2]> = (0..50)
         .map(|_| [rng.gen_range(0.0..100.0), rng.gen_range(-150.0..150.0)])
         .collect();
-    // Actions are at most 20 V; 1e-9 V is far below anything physical and
-    // far above the ~1e-12 round-off seen.
-    check(&rbf, &states, 1e-9);
+    // The same weights through the same evaluation: no round-off at all.
+    check(&rbf, &states, 0.0);
 
     let lin =
         LinearController::new(Mat::from_fn(1, 2, |_, j| [0.02, -0.01][j]), vec![-0.5]).unwrap();
     let lin = Controller::Linear(Squashed::new(lin, vec![20.0]).unwrap());
-    check(&lin, &states, 1e-12);
+    check(&lin, &states, 0.0);
 }

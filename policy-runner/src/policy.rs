@@ -190,9 +190,9 @@ mod tests {
         let a = 1.0 * k([10.0, 0.0]) - 0.5 * k([90.0, 0.0]);
         let expected = 20.0 * (9.0 * a.sin() + (3.0 * a).sin()) / 8.0;
         let u = p.action(0, &x).unwrap();
-        // Through pseudo targets and a Cholesky solve: agreement to round-off
-        // amplified by cond(K + 1e-4 I) (about 1e4 here).
-        assert!((u[0] - expected).abs() < 1e-9, "{u:?} vs {expected}");
+        // The published weights are used as they are (no solve): the two
+        // sides differ only in the kernel's rounding, a few ulp of 20 V.
+        assert!((u[0] - expected).abs() < 1e-13, "{u:?} vs {expected}");
         assert!(p.action(0, &[1.0]).is_err());
     }
 

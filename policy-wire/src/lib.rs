@@ -173,7 +173,7 @@ impl Controller {
                         u_max.len()
                     )));
                 }
-                let rbf = rbf_from_weights(c, &w, ls)?;
+                let rbf = RbfController::from_weights(c, w, ls)?;
                 Ok(Some(Controller::Rbf(Squashed::new(rbf, u_max.to_vec())?)))
             }
         }
@@ -208,28 +208,6 @@ impl Controller {
             Controller::Linear(c) => c.u_max(),
         }
     }
-}
-
-/// The RBF network of weights `w` (pseudo targets `y = (K + σ_n² I) w`,
-/// then pilco's constructor).
-fn rbf_from_weights(c: Mat<f64>, w: &Mat<f64>, ls: Mat<f64>) -> Result<RbfController, WireError> {
-    let (nc, d, f) = (c.nrows(), c.ncols(), w.ncols());
-    let sf2 = pilco::controller::rbf::SIGNAL_STD * pilco::controller::rbf::SIGNAL_STD;
-    let sn2 = pilco::controller::rbf::NOISE_STD * pilco::controller::rbf::NOISE_STD;
-    let row = |i: usize| (0..d).map(|j| c[(i, j)]).collect::<Vec<_>>();
-    let points: Vec<Vec<f64>> = (0..nc).map(row).collect();
-    let mut y = Mat::<f64>::zeros(nc, f);
-    for a in 0..f {
-        let inv_lsq: Vec<f64> = (0..d).map(|j| (-2.0 * ls[(a, j)]).exp()).collect();
-        for i in 0..nc {
-            let mut acc = sn2 * w[(i, a)];
-            for k in 0..nc {
-                acc += pilco::gp::se_ard(&points[i], &points[k], &inv_lsq, sf2) * w[(k, a)];
-            }
-            y[(i, a)] = acc;
-        }
-    }
-    Ok(RbfController::new(c, y, ls)?)
 }
 
 /// Policy version 0 of every run: uniformly random actions within
@@ -332,12 +310,10 @@ mod tests {
     }
 
     #[test]
-    fn the_wire_weights_survive_a_round_trip() {
+    fn the_wire_weights_survive_a_round_trip_bit_for_bit() {
         let msg = rbf_policy();
         let c = Controller::from_policy(&msg).unwrap().unwrap();
-        // Through pseudo targets and pilco's factorisation: round-off
-        // amplified by cond(K + 1e-4 I), about 1e4 here.
-        assert!(max_abs_diff(&c.to_params(), &msg.controller) < 1e-11);
+        assert!(same_bits(&c.to_policy(3), &msg));
         let lin = PolicyMsg {
             version: 1,
             controller: ControllerParams::Linear {
