@@ -18,9 +18,9 @@
 
 use anyhow::{bail, Context, Result};
 use bus::{EpisodeMode, Plant, PolicyMsg, RolloutMsg};
+use lab::inprocess::{self, Event};
 use lab::resolve::{find_experiment, resolve, Overrides, PlantConfig};
 use learner::offline::controller_from_policy;
-use lab::inprocess::{self, Event};
 use learner::protocol::Prepared;
 use learner::{Controller, Dataset, Experiment, MeanChoice};
 use std::path::PathBuf;
@@ -60,7 +60,8 @@ fn run_phase(
         warm_start: previous,
         episode_offset: 0,
     };
-    let mut report = |event: Event<'_>| match event {
+    let mut report = |event: Event<'_>| {
+        match event {
         Event::Episode { plan, rollout } => {
             let score = phase.plant.success(&rollout.states);
             println!(
@@ -87,6 +88,7 @@ fn run_phase(
             imp.optimise_secs,
         ),
         _ => {}
+    }
     };
     let (outcome, data) = inprocess::run(exp, plant.as_mut(), &cost, start, &mut report)?;
     let last = outcome

@@ -369,7 +369,7 @@ pub enum Step {
     /// Run this episode and [`Protocol::record`] its rollout.
     Episode(EpisodePlan),
     /// Run this learning iteration and [`Protocol::complete`] it.
-    Learn(Iteration),
+    Learn(Box<Iteration>),
     /// Every episode has run.
     Done,
 }
@@ -470,7 +470,7 @@ impl Protocol {
             return Step::Episode(plan);
         }
         let iteration = u32::try_from(plan.policy_version - 1).unwrap_or(u32::MAX);
-        Step::Learn(Iteration {
+        Step::Learn(Box::new(Iteration {
             iteration,
             index: plan.index,
             config: self.config.clone(),
@@ -478,7 +478,7 @@ impl Protocol {
             previous: self.controller.clone(),
             train_seed: derive_seed(self.seed, SeedUse::Train, u64::from(iteration)),
             policy_seed: derive_seed(self.seed, SeedUse::Policy, u64::from(iteration)),
-        })
+        }))
     }
 
     /// Whether [`Protocol::record`] would take `rollout` into the dataset.

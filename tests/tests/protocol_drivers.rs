@@ -68,7 +68,11 @@ async fn every_driver_of_the_protocol_gives_the_same_run() {
         assert!(plan.is(&e.request), "in-process episode {}", plan.index);
     }
     for (mine, theirs) in outcome.episodes.iter().zip(&logged.episodes) {
-        assert_eq!(mine.rollout, theirs.rollout, "rollout of episode {}", mine.index);
+        assert_eq!(
+            mine.rollout, theirs.rollout,
+            "rollout of episode {}",
+            mine.index
+        );
         let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         assert_eq!(
             bits(&mine.rollout.step_costs),
@@ -88,7 +92,12 @@ async fn every_driver_of_the_protocol_gives_the_same_run() {
     let again = relearn(&logged, &exp, None, &mut |_, _| {}).unwrap();
     assert_eq!(again.len(), 3);
     for r in &again {
-        assert_eq!(r.identical(), Some(true), "re-learned v{}", r.policy.version);
+        assert_eq!(
+            r.identical(),
+            Some(true),
+            "re-learned v{}",
+            r.policy.version
+        );
     }
 
     // Lab's monitor: its summary and policies are the node's.
@@ -99,7 +108,10 @@ async fn every_driver_of_the_protocol_gives_the_same_run() {
         assert_eq!(s["index"].as_u64(), Some(u64::from(e.index)));
         assert_eq!(s["policy_version"].as_u64(), Some(e.request.policy_version));
         assert_eq!(s["wire_episode"].as_u64(), Some(e.request.episode));
-        assert_eq!(s["cost"].as_f64().map(f64::to_bits), Some(e.rollout.cost.to_bits()));
+        assert_eq!(
+            s["cost"].as_f64().map(f64::to_bits),
+            Some(e.rollout.cost.to_bits())
+        );
     }
     let lab_policies: Vec<bus::PolicyMsg> =
         serde_json::from_value(read_json(&dir.join("policies.json"))).unwrap();
