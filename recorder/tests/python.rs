@@ -1,8 +1,9 @@
 //! An independent reader: Python's `mcap` package reads our files.
 //!
-//! Runs only when `PILCO_PYTHON` names a Python with `mcap` (and
-//! `jsonschema`) installed, as `.ci/run` provides; otherwise it says so and
-//! passes.
+//! Needs a Python with `mcap` and `jsonschema`: `PILCO_PYTHON` (as `.ci/run`
+//! provides), else a virtualenv bootstrapped under the target directory
+//! (see the `test-python` crate). Without either it fails, saying what is
+//! missing and how to install it; it never passes without running.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test code
 
 mod common;
@@ -14,10 +15,7 @@ use std::collections::BTreeMap;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn python_mcap_reader_agrees() {
-    let Some(python) = std::env::var_os("PILCO_PYTHON") else {
-        eprintln!("PILCO_PYTHON is not set: the Python reader check does not run");
-        return;
-    };
+    let python = test_python::python();
     let dir = tempfile::tempdir().unwrap();
     let recorded = dir.path().join("log.mcap");
     let run = unique_run("python");

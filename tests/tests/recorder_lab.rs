@@ -111,7 +111,7 @@ async fn a_lab_run_is_recorded_completely_and_python_mcap_reads_it() {
     .await;
     assert_success(&export, "recorder export");
 
-    let Some(python) = python() else { return };
+    let python = python();
     let config = std::fs::read_to_string(dir.join("config.toml")).unwrap();
     let expected = json!({
         "run": run,
@@ -227,7 +227,7 @@ async fn a_recorder_killed_mid_run_loses_at_most_its_open_chunk() {
         "the check covered {old_rollouts} episodes"
     );
 
-    let Some(python) = python() else { return };
+    let python = python();
     let config = std::fs::read_to_string(dir.join("config.toml")).unwrap();
     let expected = json!({
         "run": run,

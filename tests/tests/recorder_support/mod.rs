@@ -164,18 +164,17 @@ pub async fn run_bin(name: &str, args: &[&std::ffi::OsStr]) -> Finished {
     finish(child, name, RUN_WAIT).await
 }
 
-/// The Python with `mcap` that `.ci/run` provides, if any.
-pub fn python() -> Option<std::ffi::OsString> {
-    let python = std::env::var_os("PILCO_PYTHON");
-    if python.is_none() {
-        eprintln!("PILCO_PYTHON is not set: the Python reader check does not run");
-    }
-    python
+/// The Python with `mcap` and `jsonschema`: `PILCO_PYTHON` (as `.ci/run`
+/// provides), else a virtualenv bootstrapped under the target directory
+/// (`test-python`). Fails the test, saying how to install them, when
+/// there is neither.
+pub fn python() -> PathBuf {
+    test_python::python()
 }
 
 /// Runs `tests/py/check_lab_log.py` and asserts it reports ok.
 pub fn python_check(
-    python: &std::ffi::OsStr,
+    python: &Path,
     log: &Path,
     exported: Option<&Path>,
     expected: &serde_json::Value,
