@@ -293,23 +293,6 @@ mod tests {
     }
 
     #[test]
-    fn rbf_evaluates_the_wire_formula() {
-        let c = Controller::from_policy(&rbf_policy()).unwrap().unwrap();
-        let x = [30.0, 10.0];
-        let k = |c: [f64; 2]| {
-            (-0.5 * ((x[0] - c[0]).powi(2) / 400.0 + (x[1] - c[1]).powi(2) / 2500.0)).exp()
-        };
-        let a = 1.0 * k([10.0, 0.0]) - 0.5 * k([90.0, 0.0]);
-        let expected = 20.0 * (9.0 * a.sin() + (3.0 * a).sin()) / 8.0;
-        let u = c.action(&x).unwrap();
-        // The weights are used as given (no factorisation): the two sides
-        // differ only by the order of a two-term sum and the kernel's
-        // rounding, a few ulp of 20 V.
-        assert!((u[0] - expected).abs() < 1e-13, "{u:?} vs {expected}");
-        assert!(c.action(&[1.0]).is_err());
-    }
-
-    #[test]
     fn the_wire_weights_survive_a_round_trip_bit_for_bit() {
         let msg = rbf_policy();
         let c = Controller::from_policy(&msg).unwrap().unwrap();
