@@ -198,30 +198,9 @@ fn moment_match_body(
     call: MomentMatch<'_, '_>,
     ws: &mut Workspace,
 ) -> Result<(Moments, Option<MomentCache>), GpError> {
-    let MomentMatch {
-        parts,
-        mu,
-        sigma,
-        opts,
-        cache: want_cache,
-        params: want_params,
-        threads,
-    } = call;
+    let MomentMatch { parts, mu, .. } = call;
     let x = parts.inputs;
-    let (n, d) = (x.nrows(), x.ncols());
-    let e = parts.outputs.len();
-    let derivs = opts.derivatives;
-    let need = derivs || want_cache;
-    let full = opts.variance == VarianceKind::Full;
-    // Sized up front: growing them one large entry at a time made malloc
-    // consolidate its free lists on every call (1 % of a valve J + ∇J).
-    let (n_outs, n_pairs) = if want_cache {
-        (e, e * (e + 1) / 2)
-    } else {
-        (0, 0)
-    };
-    let mut cached_outs: Vec<CachedOutput> = Vec::with_capacity(n_outs);
-    let mut cached_pairs: Vec<CachedPair> = Vec::with_capacity(n_pairs);
+    let d = x.ncols();
     let Workspace {
         zeta,
         h,
@@ -249,7 +228,45 @@ fn moment_match_body(
     }
     let zeta = &*zeta;
 
-    // ---- Mean pass -------------------------------------------------------
+    let mean = mean_pass(&call, zeta, h, wh, &mut pair_scr.tmp)?;
+    let pairs = pair_covariances(&call, zeta, &mean.outs, pair_scr)?;
+    assemble(&call, mean, pairs)
+}
+
+/// What the mean pass gives the pair pass and the assembly: per output its
+/// [`OutputMean`] and, for the cache, its [`CachedOutput`].
+struct MeanPass {
+    outs: Vec<OutputMean>,
+    cached: Vec<CachedOutput>,
+}
+
+/// The mean pass: per output `a`, `P_a = (Sigma + Λ_a)^-1`, `q_a`, `E[g_a]`,
+/// `Ṽ_a` and (derivatives or cache) `Z_a`, `T3_a`; `h`, `wh` and `tmp` are
+/// the workspace's `H`, `w ∘ H` and scratch.
+#[inline(always)]
+fn mean_pass(
+    call: &MomentMatch<'_, '_>,
+    zeta: &Mat<f64>,
+    h: &mut Mat<f64>,
+    wh: &mut Mat<f64>,
+    tmp: &mut [f64],
+) -> Result<MeanPass, GpError> {
+    let MomentMatch {
+        parts,
+        sigma,
+        opts,
+        cache: want_cache,
+        params: want_params,
+        ..
+    } = *call;
+    let (n, d) = (zeta.nrows(), zeta.ncols());
+    let e = parts.outputs.len();
+    let derivs = opts.derivatives;
+    let need = derivs || want_cache;
+    let full = opts.variance == VarianceKind::Full;
+    // Sized up front: growing them one large entry at a time made malloc
+    // consolidate its free lists on every call (1 % of a valve J + ∇J).
+    let mut cached_outs: Vec<CachedOutput> = Vec::with_capacity(if want_cache { e } else { 0 });
     let mut outs: Vec<OutputMean> = Vec::with_capacity(e);
     let mut w = vec![0.0; n];
     let mut qv = vec![0.0; if want_params { n } else { 0 }];
@@ -305,7 +322,7 @@ fn moment_match_body(
                 let col = if need {
                     wh.col_as_slice_mut(c)
                 } else {
-                    &mut pair_scr.tmp[..n]
+                    &mut tmp[..n]
                 };
                 for ((o, wv), hv) in col.iter_mut().zip(&w).zip(h.col_as_slice(c)) {
                     *o = wv * hv;
@@ -321,7 +338,7 @@ fn moment_match_body(
         let (z, t3) = if need {
             let mut z = pool::zeros(d, d);
             if by_lanes {
-                let tmp = &mut pair_scr.tmp[..n];
+                let tmp = &mut tmp[..n];
                 for l in 0..d {
                     let hl = &h.col_as_slice(l)[..n];
                     for k in 0..=l {
@@ -392,7 +409,47 @@ fn moment_match_body(
         });
     }
 
-    // ---- Covariance pass over output pairs ------------------------------
+    Ok(MeanPass {
+        outs,
+        cached: cached_outs,
+    })
+}
+
+/// The zero-mean part's `S_g` (E x E) and, with derivatives, its Jacobians
+/// `dS_g/dmu` (E² x D) and `dS_g/dSigma` (E² x D²), gathered from the output
+/// pairs (their cache entries too).
+struct PairSums {
+    sg: Mat<f64>,
+    ds_dmu: Mat<f64>,
+    ds_dsigma: Mat<f64>,
+    cached: Vec<CachedPair>,
+}
+
+/// The pair pass over all output pairs `(a, b)`, `b <= a`, on the calling
+/// thread or spread over `call.threads` scoped threads.
+#[inline(always)]
+fn pair_covariances(
+    call: &MomentMatch<'_, '_>,
+    zeta: &Mat<f64>,
+    outs: &[OutputMean],
+    pair_scr: &mut PairScratch,
+) -> Result<PairSums, GpError> {
+    let MomentMatch {
+        parts,
+        sigma,
+        opts,
+        cache: want_cache,
+        params: want_params,
+        threads,
+        ..
+    } = *call;
+    let (n, d) = (zeta.nrows(), zeta.ncols());
+    let e = parts.outputs.len();
+    let derivs = opts.derivatives;
+    let need = derivs || want_cache;
+    let full = opts.variance == VarianceKind::Full;
+    let mut cached_pairs: Vec<CachedPair> =
+        Vec::with_capacity(if want_cache { e * (e + 1) / 2 } else { 0 });
     let mut sg = pool::zeros(e, e);
     // dS_g/dmu (E² x D) and dS_g/dSigma (E² x D²), filled for both (a,b), (b,a).
     let mut ds_dmu = if derivs {
@@ -409,7 +466,7 @@ fn moment_match_body(
         parts,
         zeta: zeta.as_ref(),
         sigma,
-        outs: &outs,
+        outs,
         need,
         derivs,
         want_cache,
@@ -487,7 +544,42 @@ fn moment_match_body(
         }
     }
 
-    // ---- Assemble with the affine mean ----------------------------------
+    Ok(PairSums {
+        sg,
+        ds_dmu,
+        ds_dsigma,
+        cached: cached_pairs,
+    })
+}
+
+/// The affine mean added to the zero-mean part's moments: `M`, `S`, `V`,
+/// `Cov[x, f]`, the Jacobians if asked, and the cache.
+#[inline(always)]
+fn assemble(
+    call: &MomentMatch<'_, '_>,
+    mean_pass: MeanPass,
+    pairs: PairSums,
+) -> Result<(Moments, Option<MomentCache>), GpError> {
+    let MomentMatch {
+        parts,
+        mu,
+        sigma,
+        opts,
+        cache: want_cache,
+        ..
+    } = *call;
+    let (d, e) = (mu.len(), parts.outputs.len());
+    let derivs = opts.derivatives;
+    let MeanPass {
+        outs,
+        cached: cached_outs,
+    } = mean_pass;
+    let PairSums {
+        sg,
+        ds_dmu,
+        ds_dsigma,
+        cached: cached_pairs,
+    } = pairs;
     let amat = pool::from_fn(e, d, |a, c| parts.outputs[a].mean_weights[c]);
     let vt = pool::from_fn(d, e, |c, a| outs[a].vt[c]);
     let mean: Vec<f64> = (0..e)
