@@ -17,28 +17,79 @@
 
 use anyhow::{bail, Context, Result};
 use bus::{ActionBounds, ControllerParams, EpisodeMode, Plant, PolicyMsg, RolloutMsg};
-use lab::resolve::{find_experiment, resolve, Overrides, PlantConfig};
+use lab::resolve::{
+    find_experiment, resolve, Overrides, PlantResolution, ResolveError, ResolvedPlant,
+};
 use learner::offline::controller_from_policy;
 use learner::{
     derive_seed, improve, Dataset, Experiment, LearnConfig, LearnedController, MeanChoice, SeedUse,
 };
+use plant_spec::{FieldError, PlantView, ResolveOutput};
 use policy_runner::policy::EpisodePolicy;
 use std::path::PathBuf;
 use std::time::Instant;
 
-fn plant(config: &PlantConfig) -> Result<(Box<dyn Plant>, bus::CostFn)> {
-    Ok(match config {
-        PlantConfig::Valve(c) => {
-            let p = sim_valve::plant::ValvePlant::new(c.clone(), 0)?;
-            let cost = p.cost_fn();
-            (Box::new(p), cost)
-        }
-        PlantConfig::Robotino(c) => {
-            let p = sim_robotino::plant::RobotinoPlant::new((**c).clone(), 0)?;
-            let cost = p.cost_fn();
-            (Box::new(p), cost)
-        }
-    })
+/// A plant behind the [`Plant`] trait and its per-state cost.
+type Built = (Box<dyn Plant>, bus::CostFn);
+
+/// The plants this example runs in-process, by `plant.binary`: each one's
+/// own resolution (what its `resolve` subcommand prints) and construction
+/// from its resolved settings. A new plant is one more row.
+struct InProcessPlant {
+    binary: &'static str,
+    resolve: fn(&PlantView) -> Result<ResolveOutput, FieldError>,
+    build: fn(&toml::Table) -> Result<Built>,
+}
+
+const PLANTS: &[InProcessPlant] = &[
+    InProcessPlant {
+        binary: "sim-valve",
+        resolve: sim_valve::resolve_output,
+        build: valve,
+    },
+    InProcessPlant {
+        binary: "sim-robotino",
+        resolve: sim_robotino::resolve_output,
+        build: robotino,
+    },
+];
+
+fn valve(settings: &toml::Table) -> Result<Built> {
+    let config = sim_valve::resolve::config_from_settings(settings)?;
+    let p = sim_valve::plant::ValvePlant::new(config, 0)?;
+    let cost = p.cost_fn();
+    Ok((Box::new(p), cost))
+}
+
+fn robotino(settings: &toml::Table) -> Result<Built> {
+    let config = sim_robotino::resolve::config_from_settings(settings)?;
+    let p = sim_robotino::plant::RobotinoPlant::new(config, 0)?;
+    let cost = p.cost_fn();
+    Ok((Box::new(p), cost))
+}
+
+fn entry(binary: &str) -> Option<&'static InProcessPlant> {
+    PLANTS.iter().find(|p| p.binary == binary)
+}
+
+/// `lab`'s resolution with the plants of [`PLANTS`], in-process.
+fn resolve_in_process(exp: &Experiment) -> Result<PlantResolution, ResolveError> {
+    let Some(p) = entry(&exp.plant.binary) else {
+        return Err(ResolveError::NoProgram {
+            binary: exp.plant.binary.clone(),
+            tried: PLANTS
+                .iter()
+                .map(|p| format!("{} (in-process)", p.binary))
+                .collect(),
+        });
+    };
+    Ok(((p.resolve)(&exp.plant_view())?, None))
+}
+
+fn plant(config: &ResolvedPlant) -> Result<(Box<dyn Plant>, bus::CostFn)> {
+    let p = entry(config.binary())
+        .with_context(|| format!("no in-process plant `{}`", config.binary()))?;
+    (p.build)(config.settings())
 }
 
 fn rollout(
@@ -74,7 +125,7 @@ fn rollout(
 
 struct Phase<'a> {
     exp: &'a Experiment,
-    plant: &'a PlantConfig,
+    plant: &'a ResolvedPlant,
 }
 
 /// Runs `exp`'s episodes from `data` and `previous`; returns the rollouts
@@ -194,7 +245,7 @@ fn main() -> Result<()> {
         }
     }
     let t_run = Instant::now();
-    let first = resolve(&find_experiment(&name)?, &overrides)?;
+    let first = resolve(&find_experiment(&name)?, &overrides, &resolve_in_process)?;
     let exp = &first.experiment;
     let mut data = Dataset::new(exp.state_dim(), exp.action_dim());
     let phase = Phase {
@@ -206,7 +257,7 @@ fn main() -> Result<()> {
     println!("{} wall {:.1} s", exp.name, t_run.elapsed().as_secs_f64());
     if let Some(then) = then {
         let t_then = Instant::now();
-        let second = resolve(&find_experiment(&then)?, &overrides)?;
+        let second = resolve(&find_experiment(&then)?, &overrides, &resolve_in_process)?;
         let mut exp2 = second.experiment.clone();
         exp2.protocol.random_episodes = 0;
         let warm = match &last {

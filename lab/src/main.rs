@@ -86,7 +86,8 @@ struct RunArgs {
     #[arg(long, value_name = "NODE")]
     no_spawn: Vec<String>,
     /// Directory of the plant, policy-runner and learner binaries
-    /// (default: next to lab).
+    /// (default: next to lab). A bare `plant.binary` is looked for here,
+    /// then on PATH.
     #[arg(long, value_name = "DIR")]
     bin_dir: Option<PathBuf>,
     /// Seconds to wait for every node's liveliness token.

@@ -1,19 +1,19 @@
 //! Turning an experiment file into what the processes of a run need: the
 //! validated experiment (with command-line overrides applied) and the
-//! plant's own configuration, made consistent with the experiment.
+//! plant's settings, resolved by the plant itself.
 //!
-//! For `kind = "valve"` the table `[plant.valve]` holds overrides of
-//! [`sim_valve::ValveConfig`]. The quantities the experiment defines once
-//! are copied into it: `horizon_steps` from `protocol.horizon`, the voltage
-//! bounds from `task.action_max`, the start state from `task.start_mean`
-//! and the cost from `[cost]`; setting one of them in `[plant.valve]` to
-//! another value is an error, so there is a single source of truth. The resolved valve table
-//! (every field) replaces `[plant.valve]` in the `config.toml` a run writes.
+//! `lab` knows no plant. `[plant]` names the plant's program (`binary`);
+//! every other key of `[plant]` is the plant's own, opaque here. The plant
+//! checks them against the experiment and completes them
+//! ([`PlantResolver`]: normally its `resolve` subcommand, see
+//! [`plant_spec::contract`] and [`crate::plant::PlantBinaries`]); the
+//! resolved table (every field) replaces them in the `config.toml` a run
+//! writes and becomes its `plant.toml`. Success is the experiment's
+//! declared `[task.success]` ([`plant_spec::SuccessSpec`]), evaluated here
+//! for every plant alike.
 
-use learner::experiment::CostWeights;
 use learner::{Experiment, ExperimentError, MeanChoice};
-use sim_robotino::RobotinoConfig;
-use sim_valve::{CostConfig, ValveConfig};
+use plant_spec::{FieldError, ResolveOutput, SuccessSpec};
 use std::path::{Path, PathBuf};
 use thiserror::Error;
 
@@ -32,17 +32,36 @@ pub enum ResolveError {
         /// The paths tried.
         tried: Vec<PathBuf>,
     },
-    /// The plant kind has no binary.
-    #[error("experiment field `plant.kind`: unknown plant `{0}` (known: valve, robotino)")]
-    UnknownPlant(String),
-    /// A plant setting is invalid or conflicts with the experiment.
-    #[error("experiment field `{field}`: {reason}")]
+    /// The plant's program is not there.
+    #[error("experiment field `plant.binary`: no program `{binary}`: looked for {}", tried.join(", "))]
+    NoProgram {
+        /// `plant.binary`.
+        binary: String,
+        /// Where it was looked for.
+        tried: Vec<String>,
+    },
+    /// The plant refused its settings or the experiment (its message names
+    /// the field).
+    #[error("plant `{binary}` refused the experiment ({status}): {message}")]
+    Refused {
+        /// `plant.binary`.
+        binary: String,
+        /// How it exited.
+        status: String,
+        /// What it said on stderr.
+        message: String,
+    },
+    /// The plant's program could not be asked, or answered nonsense.
+    #[error("plant `{binary}`: {reason}")]
     Plant {
-        /// Dotted field path.
-        field: String,
-        /// What is wrong.
+        /// `plant.binary`.
+        binary: String,
+        /// What went wrong.
         reason: String,
     },
+    /// A field is invalid (an in-process plant's answer, or `plant.binary`).
+    #[error(transparent)]
+    Field(#[from] FieldError),
 }
 
 /// Command-line overrides of an experiment.
@@ -54,107 +73,115 @@ pub struct Overrides {
     pub mean: Option<MeanChoice>,
 }
 
-/// The plant of a resolved experiment.
-#[derive(Debug, Clone, PartialEq)]
-pub enum PlantConfig {
-    /// The throttle valve (`sim-valve`).
-    Valve(ValveConfig),
-    /// The Robotino XT with its continuum arm (`sim-robotino`).
-    Robotino(Box<RobotinoConfig>),
+/// A plant's answer to its resolution, and the program that runs it (if
+/// there is one here).
+pub type PlantResolution = (ResolveOutput, Option<PathBuf>);
+
+/// How a plant's settings are resolved.
+pub trait PlantResolver {
+    /// The plant's answer for `experiment` (validated, overrides applied)
+    /// and the program that runs the plant, if there is one here.
+    fn resolve_plant(&self, experiment: &Experiment) -> Result<PlantResolution, ResolveError>;
 }
 
-/// A Robotino episode succeeds when the final TCP position is this close to
-/// the grasp position (the issue's 5 cm).
-pub const ROBOTINO_SUCCESS_RADIUS_M: f64 = 0.05;
+/// Takes the plant's settings as they are, unchecked, with no program:
+/// for tests of what does not involve the plant, and for a plant run
+/// elsewhere whose program is not here.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PassThrough;
 
-impl PlantConfig {
-    /// The binary that runs this plant.
-    pub fn binary(&self) -> &'static str {
-        match self {
-            PlantConfig::Valve(_) => "sim-valve",
-            PlantConfig::Robotino(_) => "sim-robotino",
-        }
+impl PlantResolver for PassThrough {
+    fn resolve_plant(&self, experiment: &Experiment) -> Result<PlantResolution, ResolveError> {
+        Ok((ResolveOutput::new(experiment.plant.settings.clone()), None))
+    }
+}
+
+/// Any function of the experiment is a resolver (e.g. one that calls a
+/// plant crate's own resolution in-process, as the `offline_run` example).
+impl<F> PlantResolver for F
+where
+    F: Fn(&Experiment) -> Result<PlantResolution, ResolveError>,
+{
+    fn resolve_plant(&self, experiment: &Experiment) -> Result<PlantResolution, ResolveError> {
+        self(experiment)
+    }
+}
+
+/// The plant of a resolved experiment: its program, resolved settings and
+/// the experiment's success criterion.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResolvedPlant {
+    binary: String,
+    node: String,
+    program: Option<PathBuf>,
+    settings: toml::Table,
+    plots: bool,
+    success: Option<SuccessSpec>,
+    score_unit: String,
+}
+
+impl ResolvedPlant {
+    /// `plant.binary`, as the experiment names it.
+    pub fn binary(&self) -> &str {
+        &self.binary
     }
 
-    /// The plant's node name (its binary's default).
-    pub fn node(&self) -> &'static str {
-        self.binary()
+    /// The program that runs the plant, if the resolver found one.
+    pub fn program(&self) -> Option<&Path> {
+        self.program.as_deref()
     }
 
-    /// The plant's configuration file contents (TOML).
+    /// The plant's node name: its program's file name.
+    pub fn node(&self) -> &str {
+        &self.node
+    }
+
+    /// The resolved settings (every field).
+    pub fn settings(&self) -> &toml::Table {
+        &self.settings
+    }
+
+    /// The plant has the `plot` subcommand.
+    pub fn plots(&self) -> bool {
+        self.plots
+    }
+
+    /// The plant's configuration file contents (`plant.toml`, what its
+    /// program reads with `--config`).
     pub fn to_toml_string(&self) -> Result<String, ResolveError> {
-        let text = match self {
-            PlantConfig::Valve(c) => toml::to_string_pretty(c),
-            PlantConfig::Robotino(c) => toml::to_string_pretty(c),
-        };
-        text.map_err(|e| ResolveError::Plant {
-            field: format!("plant.{}", self.table()),
-            reason: e.to_string(),
+        toml::to_string_pretty(&self.settings).map_err(|e| ResolveError::Plant {
+            binary: self.binary.clone(),
+            reason: format!("writing its settings: {e}"),
         })
     }
 
-    /// The unit of [`PlantConfig::success`]'s score, as printed after it.
-    pub fn score_unit(&self) -> &'static str {
-        match self {
-            PlantConfig::Valve(_) => "°",
-            PlantConfig::Robotino(_) => " cm",
-        }
+    /// What follows [`ResolvedPlant::success`]'s score when printed
+    /// (`[task.success].unit`, e.g. `°` or ` cm`).
+    pub fn score_unit(&self) -> &str {
+        &self.score_unit
     }
 
-    /// The name of the plant's table under `[plant]`.
-    pub fn table(&self) -> &'static str {
-        match self {
-            PlantConfig::Valve(_) => "valve",
-            PlantConfig::Robotino(_) => "robotino",
-        }
+    /// The unit of the score as declared (`[task.success].unit`).
+    pub fn declared_unit(&self) -> Option<&str> {
+        self.success.as_ref().map(|s| s.unit.as_str())
     }
 
-    /// The plant's resolved settings as a TOML value (for `config.toml`).
-    fn to_toml_value(&self) -> Result<toml::Value, ResolveError> {
-        let value = match self {
-            PlantConfig::Valve(c) => toml::Value::try_from(c),
-            PlantConfig::Robotino(c) => toml::Value::try_from(c),
-        };
-        value.map_err(|e| plant_err(format!("plant.{}", self.table()), e.to_string()))
-    }
-
-    /// Success of a rollout, by the plant's own criterion:
-    /// `(success, score)`; for the valve the score is the mean |α − target|
-    /// over the last states, in degrees; for the Robotino the distance of the
-    /// final TCP position from the grasp position, in centimetres (success
-    /// within [`ROBOTINO_SUCCESS_RADIUS_M`]).
+    /// Success of a rollout by the experiment's `[task.success]`:
+    /// `(success, score)`, `None` without a criterion or when it cannot be
+    /// evaluated on these states.
     pub fn success(&self, states: &[Vec<f64>]) -> Option<(bool, f64)> {
-        match self {
-            PlantConfig::Robotino(c) => {
-                let last = states.last()?;
-                if last.len() != sim_robotino::STATE_DIM {
-                    return None;
-                }
-                let goal = c.goal().tcp_pose;
-                let d = (0..3)
-                    .map(|k| (last[3 + k] - goal[k]).powi(2))
-                    .sum::<f64>()
-                    .sqrt();
-                d.is_finite()
-                    .then_some((d <= ROBOTINO_SUCCESS_RADIUS_M, 100.0 * d))
-            }
-            PlantConfig::Valve(c) => {
-                let alphas: Vec<f64> = states.iter().filter_map(|x| x.first().copied()).collect();
-                sim_valve::success(&c.success, &alphas)
-                    .ok()
-                    .map(|r| (r.success, r.mean_abs_error_deg))
-            }
-        }
+        let outcome = self.success.as_ref()?.evaluate(states)?;
+        Some((outcome.success, outcome.score))
     }
 }
 
 /// An experiment ready to run.
 #[derive(Debug, Clone)]
 pub struct Resolved {
-    /// The experiment, overrides applied, plant table resolved.
+    /// The experiment, overrides applied, plant settings resolved.
     pub experiment: Experiment,
-    /// The plant's configuration.
-    pub plant: PlantConfig,
+    /// The plant.
+    pub plant: ResolvedPlant,
     /// Where the experiment was read from.
     pub source: PathBuf,
 }
@@ -188,237 +215,30 @@ pub fn find_experiment(name: &str) -> Result<PathBuf, ResolveError> {
     })
 }
 
-/// Fields of `[plant.valve]` the experiment defines elsewhere.
-const VALVE_DERIVED: [(&str, &str); 6] = [
-    ("horizon_steps", "protocol.horizon"),
-    ("u_min_volts", "task.action_max"),
-    ("u_max_volts", "task.action_max"),
-    ("alpha0_deg", "task.start_mean"),
-    ("omega0_deg_per_s", "task.start_mean"),
-    ("cost", "[cost]"),
-];
-
-fn plant_err(field: impl Into<String>, reason: impl Into<String>) -> ResolveError {
-    ResolveError::Plant {
-        field: field.into(),
-        reason: reason.into(),
-    }
+/// The node name of a plant program: its file name, a valid node name.
+pub fn plant_node(binary: &str) -> Result<String, FieldError> {
+    let name = Path::new(binary)
+        .file_name()
+        .and_then(|n| n.to_str())
+        .ok_or_else(|| FieldError::new("plant.binary", format!("{binary:?} names no program")))?;
+    bus::NodeName::new(name).map_err(|e| {
+        FieldError::new(
+            "plant.binary",
+            format!("the program's name {name:?} is not a node name: {e}"),
+        )
+    })?;
+    Ok(name.to_owned())
 }
 
-fn resolve_valve(exp: &Experiment) -> Result<ValveConfig, ResolveError> {
-    let table = match exp.plant.settings.get("valve") {
-        None => toml::Table::new(),
-        Some(toml::Value::Table(t)) => t.clone(),
-        Some(_) => return Err(plant_err("plant.valve", "must be a table")),
-    };
-    for key in exp.plant.settings.keys() {
-        if key != "valve" {
-            return Err(plant_err(
-                format!("plant.{key}"),
-                "unknown field (the valve's settings go in [plant.valve])",
-            ));
-        }
-    }
-    let mut config: ValveConfig = toml::Value::Table(table.clone())
-        .try_into()
-        .map_err(|e: toml::de::Error| plant_err("plant.valve", e.message().to_owned()))?;
-    if exp.state_dim() != sim_valve::STATE_DIM || exp.action_dim() != sim_valve::ACTION_DIM {
-        return Err(plant_err(
-            "task.start_mean",
-            format!(
-                "the valve has {} states and {} action, the experiment {} and {}",
-                sim_valve::STATE_DIM,
-                sim_valve::ACTION_DIM,
-                exp.state_dim(),
-                exp.action_dim()
-            ),
-        ));
-    }
-    config.horizon_steps = exp.protocol.horizon as usize;
-    config.u_max_volts = exp.task.action_max[0];
-    config.u_min_volts = -exp.task.action_max[0];
-    config.alpha0_deg = exp.task.start_mean[0];
-    config.omega0_deg_per_s = exp.task.start_mean[1];
-    let weights = match &exp.cost.weights {
-        CostWeights::One(w) => w,
-        CostWeights::Sum(_) => {
-            return Err(plant_err(
-                "cost.weights",
-                "the valve's cost is a single saturating term (one list of weights)",
-            ))
-        }
-    };
-    if !exp.cost.wrap_angles.is_empty() {
-        return Err(plant_err(
-            "cost.wrap_angles",
-            "the valve has no wrapping angle (its opening angle lives in 0..90°)",
-        ));
-    }
-    if exp
-        .protocol
-        .random_horizon
-        .is_some_and(|h| h != exp.protocol.horizon)
-    {
-        return Err(plant_err(
-            "protocol.random_horizon",
-            "the valve's episodes all have the same length (plant.valve.horizon_steps); leave it unset",
-        ));
-    }
-    config.cost = CostConfig {
-        goal_alpha_deg: exp.cost.target[0],
-        goal_omega_deg_per_s: exp.cost.target[1],
-        w_alpha_per_deg2: weights[0],
-        w_omega_secs2_per_deg2: weights[1],
-    };
-    let resolved =
-        toml::Table::try_from(&config).map_err(|e| plant_err("plant.valve", e.to_string()))?;
-    for (key, source) in VALVE_DERIVED {
-        if let Some(given) = table.get(key) {
-            if resolved.get(key) != Some(given) {
-                return Err(plant_err(
-                    format!("plant.valve.{key}"),
-                    format!("conflicts with {source}; set it there only"),
-                ));
-            }
-        }
-    }
-    config
-        .validate()
-        .map_err(|e| plant_err(format!("plant.valve.{}", e.field()), e.to_string()))?;
-    Ok(config)
-}
-
-/// Fields of `[plant.robotino]` the experiment defines elsewhere; the
-/// experiment's values must agree with the plant's (checked, not copied:
-/// the plant's settings are in its own units).
-fn check_close(
-    field: String,
-    given: f64,
-    plant: f64,
-    tol: f64,
-    what: &str,
-) -> Result<(), ResolveError> {
-    if (given - plant).abs() <= tol * plant.abs().max(1.0) {
-        Ok(())
-    } else {
-        Err(plant_err(
-            field,
-            format!("is {given}, but the plant's {what} is {plant}; they must agree"),
-        ))
-    }
-}
-
-fn resolve_robotino(exp: &Experiment) -> Result<RobotinoConfig, ResolveError> {
-    use sim_robotino::{Robotino, TaskCost, ACTION_DIM, STATE_DIM};
-    let table = match exp.plant.settings.get("robotino") {
-        None => toml::Table::new(),
-        Some(toml::Value::Table(t)) => t.clone(),
-        Some(_) => return Err(plant_err("plant.robotino", "must be a table")),
-    };
-    for key in exp.plant.settings.keys() {
-        if key != "robotino" {
-            return Err(plant_err(
-                format!("plant.{key}"),
-                "unknown field (the Robotino's settings go in [plant.robotino])",
-            ));
-        }
-    }
-    let config: RobotinoConfig = toml::Value::Table(table)
-        .try_into()
-        .map_err(|e: toml::de::Error| plant_err("plant.robotino", e.message().to_owned()))?;
-    config
-        .validate()
-        .map_err(|e| plant_err("plant.robotino", e.to_string()))?;
-    if exp.state_dim() != STATE_DIM || exp.action_dim() != ACTION_DIM {
-        return Err(plant_err(
-            "task.start_mean",
-            format!(
-                "the Robotino has {STATE_DIM} states and {ACTION_DIM} actions, the experiment {} and {}",
-                exp.state_dim(),
-                exp.action_dim()
-            ),
-        ));
-    }
-    // Action bounds: base speeds, then the six pressure changes.
-    let b = &config.base;
-    let bounds: Vec<f64> = [b.max_vx_mps, b.max_vy_mps, b.max_omega_rad_per_s]
-        .into_iter()
-        .chain(std::iter::repeat_n(config.pneumatics.max_delta_bar, 6))
-        .collect();
-    for (i, (&given, &plant)) in exp.task.action_max.iter().zip(&bounds).enumerate() {
-        check_close(
-            format!("task.action_max[{i}]"),
-            given,
-            plant,
-            1e-12,
-            "action bound",
-        )?;
-    }
-    // Start state: the noise-free observation at reset, to 1 mm / 1 mrad.
-    let robot =
-        Robotino::new(config.clone(), 0).map_err(|e| plant_err("plant.robotino", e.to_string()))?;
-    let s0 = robot
-        .true_observation()
-        .map_err(|e| plant_err("plant.robotino", e.to_string()))?;
-    for (i, (&given, &plant)) in exp.task.start_mean.iter().zip(&s0).enumerate() {
-        if (given - plant).abs() > 1e-3 {
-            return Err(plant_err(
-                format!("task.start_mean[{i}]"),
-                format!("is {given}, but the plant starts at {plant:.4} (s₀ to 1 mm / 1 mrad)"),
-            ));
-        }
-    }
-    // The cost: the plant's wide + peaked terms on the TCP pose, angle
-    // errors wrapped. The learner must optimise the same cost.
-    let task = TaskCost::new(&config);
-    let goal = task.goal_state();
-    for i in 3..STATE_DIM {
-        check_close(
-            format!("cost.target[{i}]"),
-            exp.cost.target[i],
-            goal[i],
-            1e-9,
-            "goal",
-        )?;
-    }
-    let terms = exp.cost.weights.terms();
-    let expected = [task.wide_weights(), task.peak_weights()];
-    if terms.len() != expected.len() {
-        return Err(plant_err(
-            "cost.weights",
-            format!(
-                "has {} term(s); the Robotino's cost is a wide and a peaked term: \
-                 weights = [[wide...], [peak...]]",
-                terms.len()
-            ),
-        ));
-    }
-    for (k, (w, e)) in terms.iter().zip(&expected).enumerate() {
-        for i in 0..STATE_DIM {
-            check_close(
-                format!("cost.weights[{k}][{i}]"),
-                w[i],
-                e[i],
-                1e-9,
-                "weight (1/width²)",
-            )?;
-        }
-    }
-    let angles = [6, 7, 8];
-    if !angles.iter().all(|a| exp.cost.wrap_angles.contains(a)) {
-        return Err(plant_err(
-            "cost.wrap_angles",
-            "must include 6, 7 and 8: the plant wraps the roll, pitch and yaw errors",
-        ));
-    }
-    Ok(config)
-}
-
-/// Reads `path`, applies `overrides`, validates, and resolves the plant.
-/// The experiment must be able to run on its own (a random phase); see
-/// [`resolve_with`].
-pub fn resolve(path: &Path, overrides: &Overrides) -> Result<Resolved, ResolveError> {
-    resolve_with(path, overrides, true)
+/// Reads `path`, applies `overrides`, validates, and has `plants` resolve
+/// the plant. The experiment must be able to run on its own (a random
+/// phase); see [`resolve_with`].
+pub fn resolve(
+    path: &Path,
+    overrides: &Overrides,
+    plants: &dyn PlantResolver,
+) -> Result<Resolved, ResolveError> {
+    resolve_with(path, overrides, true, plants)
 }
 
 /// [`resolve`]; `standalone = false` for a run that starts from another
@@ -427,6 +247,7 @@ pub fn resolve_with(
     path: &Path,
     overrides: &Overrides,
     standalone: bool,
+    plants: &dyn PlantResolver,
 ) -> Result<Resolved, ResolveError> {
     let mut experiment = Experiment::load(path)?;
     if let Some(seed) = overrides.seed {
@@ -440,16 +261,23 @@ pub fn resolve_with(
     } else {
         experiment.validate()?;
     }
-    let plant = match experiment.plant.kind.as_str() {
-        "valve" => PlantConfig::Valve(resolve_valve(&experiment)?),
-        "robotino" => PlantConfig::Robotino(Box::new(resolve_robotino(&experiment)?)),
-        other => return Err(ResolveError::UnknownPlant(other.to_owned())),
+    let node = plant_node(&experiment.plant.binary)?;
+    let (answer, program) = plants.resolve_plant(&experiment)?;
+    experiment.plant.settings = answer.settings.clone();
+    let success = experiment.task.success.clone();
+    let score_unit = success
+        .as_ref()
+        .map(SuccessSpec::unit_suffix)
+        .unwrap_or_default();
+    let plant = ResolvedPlant {
+        binary: experiment.plant.binary.clone(),
+        node,
+        program,
+        settings: answer.settings,
+        plots: answer.plots,
+        success,
+        score_unit,
     };
-    let table = plant.to_toml_value()?;
-    experiment
-        .plant
-        .settings
-        .insert(plant.table().into(), table);
     Ok(Resolved {
         experiment,
         plant,
@@ -466,8 +294,7 @@ mod tests {
 name = "valve"
 seed = 1
 [plant]
-kind = "valve"
-[plant.valve]
+binary = "sim-valve"
 kd = 3.5
 [protocol]
 random_episodes = 1
@@ -477,181 +304,157 @@ horizon = 15
 action_max = [20.0]
 start_mean = [10.0, 0.0]
 start_std = [0.2, 1.0]
+[task.success]
+states = [0]
+target = [90.0]
+last = 5
+measure = "mean_abs"
+below = 3.0
+unit = "°"
 [cost]
 target = [90.0, 0.0]
 weights = [0.01, 0.0]
 "#;
 
-    fn write(text: &str) -> tempfile_path::Temp {
-        tempfile_path::Temp::new(text)
+    pub(crate) fn write(text: &str) -> tempfile::NamedTempFile {
+        let mut f = tempfile::Builder::new()
+            .prefix("lab-resolve-")
+            .suffix(".toml")
+            .tempfile()
+            .unwrap();
+        f.write_all(text.as_bytes()).unwrap();
+        f
     }
 
-    mod tempfile_path {
-        /// A file removed on drop (no tempfile dependency in lab).
-        pub struct Temp(pub std::path::PathBuf);
-        impl Temp {
-            pub fn new(text: &str) -> Self {
-                use std::sync::atomic::{AtomicU32, Ordering};
-                static N: AtomicU32 = AtomicU32::new(0);
-                let path = std::env::temp_dir().join(format!(
-                    "lab-resolve-{}-{}.toml",
-                    std::process::id(),
-                    N.fetch_add(1, Ordering::Relaxed)
-                ));
-                let mut f = std::fs::File::create(&path).unwrap();
-                super::Write::write_all(&mut f, text.as_bytes()).unwrap();
-                Temp(path)
-            }
+    /// A plant resolved in-process: adds a field, checks `kd`.
+    fn fake(exp: &Experiment) -> Result<PlantResolution, ResolveError> {
+        if exp.plant.binary != "sim-valve" {
+            return Err(ResolveError::NoProgram {
+                binary: exp.plant.binary.clone(),
+                tried: vec!["the test's table".into()],
+            });
         }
-        impl Drop for Temp {
-            fn drop(&mut self) {
-                let _ = std::fs::remove_file(&self.0);
-            }
+        let view = exp.plant_view();
+        let mut settings = view.plant.settings.clone();
+        if settings.get("kd").and_then(toml::Value::as_float) == Some(-1.0) {
+            return Err(FieldError::new("plant.kd", "must be non-negative").into());
         }
+        settings.insert(
+            "horizon_steps".into(),
+            toml::Value::Integer(i64::from(view.protocol.horizon)),
+        );
+        let out = ResolveOutput {
+            plots: true,
+            settings,
+        };
+        Ok((out, None))
     }
+
+    const PLANTS: fn(&Experiment) -> Result<PlantResolution, ResolveError> = fake;
 
     #[test]
-    fn valve_takes_the_experiment_values() {
+    fn overrides_apply_and_the_plants_answer_replaces_its_settings() {
         let f = write(EXP);
         let r = resolve(
-            &f.0,
+            f.path(),
             &Overrides {
                 seed: Some(7),
                 mean: Some(MeanChoice::Zero),
             },
+            &PLANTS,
         )
         .unwrap();
         assert_eq!(r.experiment.seed, 7);
         assert_eq!(r.experiment.model.mean, MeanChoice::Zero);
-        let PlantConfig::Valve(v) = &r.plant else {
-            panic!("not the valve: {:?}", r.plant)
-        };
-        assert_eq!(v.kd, 3.5);
-        assert_eq!(v.horizon_steps, 15);
-        assert_eq!((v.u_min_volts, v.u_max_volts), (-20.0, 20.0));
-        assert_eq!(v.cost, CostConfig::default());
-        // config.toml holds the whole valve table and resolves to the same.
-        let text = r.experiment.to_toml_string().unwrap();
-        assert!(text.contains("obs_noise_alpha_deg"), "{text}");
-        let again = write(&text);
-        let r2 = resolve(&again.0, &Overrides::default()).unwrap();
-        assert_eq!(r2.plant, r.plant);
-        assert_eq!(r2.experiment, r.experiment);
-    }
-
-    #[test]
-    fn conflicts_and_bad_values_name_the_field() {
-        let f = write(&EXP.replace("kd = 3.5", "kd = 3.5\nhorizon_steps = 30"));
-        let err = resolve(&f.0, &Overrides::default())
-            .unwrap_err()
-            .to_string();
-        assert!(err.contains("plant.valve.horizon_steps"), "{err}");
-        let f = write(&EXP.replace("kd = 3.5", "kd = -1.0"));
-        let err = resolve(&f.0, &Overrides::default())
-            .unwrap_err()
-            .to_string();
-        assert!(err.contains("plant.valve.kd"), "{err}");
-        let f = write(&EXP.replace("kd = 3.5", "kdd = 1.0"));
-        let err = resolve(&f.0, &Overrides::default())
-            .unwrap_err()
-            .to_string();
-        assert!(err.contains("kdd"), "{err}");
-        let f = write(&EXP.replace("kind = \"valve\"", "kind = \"boat\""));
-        let err = resolve(&f.0, &Overrides::default())
-            .unwrap_err()
-            .to_string();
-        assert!(err.contains("plant.kind") && err.contains("boat"), "{err}");
-    }
-
-    fn repo_experiment(name: &str) -> PathBuf {
-        Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../experiments")
-            .join(format!("{name}.toml"))
-    }
-
-    #[test]
-    fn robotino_experiments_resolve_and_agree_with_the_plant() {
-        for (name, goal_x) in [("robotino-mug", 0.640), ("robotino-can", 0.830)] {
-            let r = resolve(&repo_experiment(name), &Overrides::default()).unwrap();
-            let PlantConfig::Robotino(c) = &r.plant else {
-                panic!("{name}: not the Robotino")
-            };
-            assert_eq!(c.goal().tcp_pose[0], goal_x, "{name}");
-            assert_eq!(r.plant.binary(), "sim-robotino");
-            assert_eq!(r.experiment.protocol.random_horizon(), 30);
-            assert_eq!(r.experiment.protocol.horizon, 20);
-            // The goal itself succeeds with score 0; s₀ misses by ~0.4 m.
-            let mut at_goal = vec![0.0; 9];
-            at_goal[3..].copy_from_slice(&c.goal().tcp_pose);
-            assert_eq!(r.plant.success(&[at_goal]), Some((true, 0.0)));
-            let s0 = r.experiment.task.start_mean.clone();
-            let (ok, cm) = r.plant.success(&[s0]).unwrap();
-            assert!(!ok && cm > 30.0, "{name}: {cm} cm");
-            // config.toml holds the whole Robotino table and resolves to the same.
-            let again = write(&r.experiment.to_toml_string().unwrap());
-            let r2 = resolve(&again.0, &Overrides::default()).unwrap();
-            assert_eq!(r2.plant, r.plant);
-        }
-    }
-
-    #[test]
-    fn robotino_cost_and_bounds_must_match_the_plant() {
-        let text = std::fs::read_to_string(repo_experiment("robotino-mug")).unwrap();
-        let cases = [
-            (
-                "400.0, 400.0, 400.0",
-                "400.0, 400.0, 401.0",
-                "cost.weights[1][5]",
-            ),
-            (
-                "wrap_angles = [6, 7, 8]",
-                "wrap_angles = [6, 7]",
-                "cost.wrap_angles",
-            ),
-            (
-                "0.640, 0.408, 0.071, 0.0, 0.511",
-                "0.640, 0.408, 0.072, 0.0, 0.511",
-                "cost.target[5]",
-            ),
-            (
-                "action_max = [0.1, 0.1, 0.3",
-                "action_max = [0.1, 0.2, 0.3",
-                "task.action_max[1]",
-            ),
-            (
-                "0.421, 0.0, 0.149",
-                "0.421, 0.0, 0.159",
-                "task.start_mean[5]",
-            ),
-            ("peak_widths", "peak_widthz", "peak_widthz"),
-        ];
-        for (from, to, field) in cases {
-            assert!(text.contains(from), "{from}");
-            let f = write(&text.replace(from, to));
-            let err = resolve(&f.0, &Overrides::default())
-                .unwrap_err()
-                .to_string();
-            assert!(err.contains(field), "{to}: {err}");
-        }
-        // A sum of one term is not the plant's cost.
-        let one = text.replace(
-            "    [0.0, 0.0, 0.0, 400.0, 400.0, 400.0, 25.0, 25.0, 25.0],\n",
-            "",
+        assert_eq!(
+            (r.plant.binary(), r.plant.node()),
+            ("sim-valve", "sim-valve")
         );
-        let f = write(&one);
-        let err = resolve(&f.0, &Overrides::default())
+        assert!(r.plant.plots());
+        assert_eq!(r.plant.settings()["kd"].as_float(), Some(3.5));
+        assert_eq!(r.plant.settings()["horizon_steps"].as_integer(), Some(15));
+        // config.toml holds the resolved settings and resolves to the same.
+        let text = r.experiment.to_toml_string().unwrap();
+        assert!(text.contains("horizon_steps = 15"), "{text}");
+        let again = write(&text);
+        let r2 = resolve(again.path(), &Overrides::default(), &PLANTS).unwrap();
+        assert_eq!(r2.plant, r.plant);
+        assert_eq!(r2.experiment.plant, r.experiment.plant);
+        assert!(r.plant.to_toml_string().unwrap().contains("kd = 3.5"));
+    }
+
+    #[test]
+    fn the_declared_criterion_scores_rollouts() {
+        let f = write(EXP);
+        let r = resolve(f.path(), &Overrides::default(), &PassThrough).unwrap();
+        assert_eq!(r.plant.score_unit(), "°");
+        let held: Vec<Vec<f64>> = (0..16).map(|_| vec![89.0, 0.0]).collect();
+        assert_eq!(r.plant.success(&held), Some((true, 1.0)));
+        let f = write(&EXP.replace("below = 3.0", "below = 0.5"));
+        let r = resolve(f.path(), &Overrides::default(), &PassThrough).unwrap();
+        assert_eq!(r.plant.success(&held), Some((false, 1.0)));
+        // No criterion: episodes are not scored.
+        let start = EXP.find("[task.success]").unwrap();
+        let end = EXP.find("[cost]").unwrap();
+        let f = write(&format!("{}{}", &EXP[..start], &EXP[end..]));
+        let r = resolve(f.path(), &Overrides::default(), &PassThrough).unwrap();
+        assert_eq!((r.plant.success(&held), r.plant.score_unit()), (None, ""));
+    }
+
+    #[test]
+    fn bad_values_name_the_field() {
+        let f = write(&EXP.replace("kd = 3.5", "kd = -1.0"));
+        let err = resolve(f.path(), &Overrides::default(), &PLANTS)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("plant.kd"), "{err}");
+        let f = write(&EXP.replace("binary = \"sim-valve\"", "binary = \"boat\""));
+        let err = resolve(f.path(), &Overrides::default(), &PLANTS)
             .unwrap_err()
             .to_string();
         assert!(
-            err.contains("cost.weights") && err.contains("1 term"),
+            err.contains("plant.binary") && err.contains("boat"),
             "{err}"
         );
+        let f = write(&EXP.replace("binary = \"sim-valve\"", "kind = \"valve\""));
+        let err = resolve(f.path(), &Overrides::default(), &PLANTS)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("plant.kind") && err.contains("plant.binary"),
+            "{err}"
+        );
+        let f = write(&EXP.replace("\"sim-valve\"", "\"bin/a b\""));
+        let err = resolve(f.path(), &Overrides::default(), &PassThrough)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("plant.binary"), "{err}");
+        let f = write(&EXP.replace("last = 5", "last = 50"));
+        let err = resolve(f.path(), &Overrides::default(), &PassThrough)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("task.success.last"), "{err}");
         // No random phase: fine when starting from another run only.
-        let f = write(&text.replace("random_episodes = 4", "random_episodes = 0"));
-        let err = resolve(&f.0, &Overrides::default())
+        let f = write(&EXP.replace("random_episodes = 1", "random_episodes = 0"));
+        let err = resolve(f.path(), &Overrides::default(), &PassThrough)
             .unwrap_err()
             .to_string();
         assert!(err.contains("protocol.random_episodes"), "{err}");
-        resolve_with(&f.0, &Overrides::default(), false).unwrap();
+        resolve_with(f.path(), &Overrides::default(), false, &PassThrough).unwrap();
+    }
+
+    #[test]
+    fn the_repository_experiments_name_their_plants_and_criteria() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../experiments");
+        for (name, binary, unit) in [
+            ("valve", "sim-valve", "°"),
+            ("robotino-mug", "sim-robotino", " cm"),
+            ("robotino-can", "sim-robotino", " cm"),
+        ] {
+            let path = dir.join(format!("{name}.toml"));
+            let r = resolve(&path, &Overrides::default(), &PassThrough).unwrap();
+            assert_eq!(r.plant.node(), binary, "{name}");
+            assert_eq!(r.plant.score_unit(), unit, "{name}");
+        }
     }
 }

@@ -56,9 +56,11 @@ pub struct EpisodeSummary {
     pub wire_episode: u64,
     /// The real cost `Σ_t c(x_t)` the plant reported.
     pub cost: f64,
-    /// The plant's success criterion.
+    /// The experiment's success criterion (`[task.success]`) holds.
     pub success: Option<bool>,
-    /// The plant's success score (valve: mean |α − 90°| over the last states, deg).
+    /// Its score (valve: mean |α − 90°| over the last states, deg;
+    /// Robotino: final TCP distance from the goal, cm), in the summary's
+    /// `success_unit`.
     pub success_score: Option<f64>,
     /// Transitions in this episode.
     pub transitions: usize,
@@ -95,6 +97,9 @@ pub struct Summary {
     pub final_cost: Option<f64>,
     /// Success of the last episode.
     pub final_success: Option<bool>,
+    /// The unit of the episodes' `success_score` (`[task.success].unit`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub success_unit: Option<String>,
     /// All transitions (with `--from`: this run's own).
     pub total_transitions: usize,
     /// The run directory this run started from (`lab run --from`), whose
@@ -154,29 +159,6 @@ pub fn write_all(
     )
     .map_err(|e| write_err(&png, e))?;
     Ok(())
-}
-
-/// For the Robotino: the TCP and base paths of episode `index` (top and
-/// side view, start and goal marked) as `paths/episode-<index>.svg/.png`.
-/// Other plants have no path plot (`Ok(None)`).
-pub fn write_episode_paths(
-    dir: &Path,
-    plant: &crate::resolve::PlantConfig,
-    index: u32,
-    states: &[Vec<f64>],
-) -> Result<Option<sim_robotino::PathPlots>, ResultsError> {
-    let crate::resolve::PlantConfig::Robotino(config) = plant else {
-        return Ok(None);
-    };
-    let out = dir.join("paths");
-    let states: Vec<[f64; sim_robotino::STATE_DIM]> = states
-        .iter()
-        .filter_map(|s| <[f64; sim_robotino::STATE_DIM]>::try_from(s.as_slice()).ok())
-        .collect();
-    let name = format!("episode-{index}");
-    sim_robotino::plot_episode_paths(&states, &config.goal().tcp_pose, &out, &name)
-        .map(Some)
-        .map_err(|e| write_err(&out.join(format!("{name}.svg")), e))
 }
 
 /// The learning curve: real cost per episode, random episodes in grey.
@@ -240,49 +222,4 @@ where
         .map_err(|e| err(&e))?;
     root.present().map_err(|e| err(&e))?;
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::resolve::PlantConfig;
-
-    #[test]
-    fn robotino_episodes_get_path_plots_and_the_valve_none() {
-        let dir = tempfile::tempdir().unwrap();
-        let plant = PlantConfig::Robotino(Box::default());
-        // A straight TCP path from s₀ towards the mug, the base following.
-        let states: Vec<Vec<f64>> = (0..=20)
-            .map(|t| {
-                let a = f64::from(t) / 20.0;
-                vec![
-                    0.3 * a,
-                    0.2 * a,
-                    0.4 * a,
-                    0.421 + 0.2 * a,
-                    0.4 * a,
-                    0.149 - 0.07 * a,
-                    0.0,
-                    0.5 * a,
-                    0.5 * a,
-                ]
-            })
-            .collect();
-        let plots = write_episode_paths(dir.path(), &plant, 3, &states)
-            .unwrap()
-            .unwrap();
-        for f in [&plots.svg, &plots.png] {
-            assert!(f.starts_with(dir.path().join("paths")), "{}", f.display());
-            assert!(
-                std::fs::metadata(f).unwrap().len() > 1000,
-                "{}",
-                f.display()
-            );
-        }
-        assert!(plots.svg.ends_with("episode-3.svg"));
-        let valve = PlantConfig::Valve(sim_valve::ValveConfig::default());
-        assert!(write_episode_paths(dir.path(), &valve, 0, &states)
-            .unwrap()
-            .is_none());
-    }
 }

@@ -19,10 +19,12 @@
 //!    the run with its exit status and last log lines; so does Ctrl-C.
 //! 5. Stop the children (runner, plant, learner, the recorder last so its
 //!    file is finished), close the session, and write `summary.json`,
-//!    `rollouts.json`, `policies.json`, the learning curve and (Robotino)
-//!    the path plots of every episode in `paths/`.
+//!    `rollouts.json`, `policies.json` and the learning curve. A plant
+//!    that plots (its resolution says so, e.g. the Robotino's path plots)
+//!    draws every episode into `paths/` as it arrives ([`crate::plant`]).
 
 use crate::children::{describe, ChildSpec, Children, SpawnError};
+use crate::plant::PlantBinaries;
 use crate::resolve::{find_experiment, resolve, resolve_with, Overrides, ResolveError, Resolved};
 use crate::results::{self, EpisodeSummary, LearnTimings, ResultsError, Summary};
 use bus::{
@@ -46,6 +48,8 @@ pub const RUNNER: &str = "policy-runner";
 pub const LEARNER: &str = "learner";
 /// `lab`'s own node name.
 pub const LAB: &str = "lab";
+/// The plant's resolved settings in the run directory (its `--config`).
+pub const PLANT_FILE: &str = "plant.toml";
 
 /// Why a run failed.
 #[derive(Debug, Error)]
@@ -378,16 +382,17 @@ struct Bus {
     statuses: TypedSubscriber<StatusMsg>,
 }
 
-/// The path plot of the episode just received (Robotino); a plot that
-/// cannot be drawn is logged, never fatal.
+/// The plant's plots of the episode just received (if it plots, e.g. the
+/// Robotino's paths); a plot that cannot be drawn is logged, never fatal.
 fn plot_last_paths(dir: &Path, resolved: &Resolved, monitor: &Monitor) {
     let (Some(e), Some(r)) = (monitor.episodes.last(), monitor.rollouts.last()) else {
         return;
     };
-    match results::write_episode_paths(dir, &resolved.plant, e.index, &r.states) {
-        Ok(Some(p)) => tracing::debug!(svg = %p.svg.display(), "path plot written"),
-        Ok(None) => {}
-        Err(err) => tracing::warn!(episode = e.index, reason = %err, "no path plot"),
+    let plant_toml = dir.join(PLANT_FILE);
+    match crate::plant::plot_episode(dir, &resolved.plant, &plant_toml, e.index, &r.states) {
+        Ok(true) => tracing::debug!(episode = e.index, "episode plotted"),
+        Ok(false) => {}
+        Err(err) => tracing::warn!(episode = e.index, reason = %err, "no episode plot"),
     }
 }
 
@@ -429,8 +434,9 @@ async fn shutdown_signal() {
 /// Runs an experiment; see the module docs.
 pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
     let path = find_experiment(&opts.experiment)?;
+    let plants = PlantBinaries::new(bin_dir(&opts)?, opts.no_spawn.clone());
     let resolved = match &opts.from {
-        None => resolve(&path, &opts.overrides)?,
+        None => resolve(&path, &opts.overrides, &plants)?,
         Some(from) => {
             let log = from.join(LOG_FILE);
             if !log.is_file() {
@@ -439,7 +445,7 @@ pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
                     reason: format!("it has no {LOG_FILE} (a run recorded by lab is needed)"),
                 });
             }
-            let mut r = resolve_with(&path, &opts.overrides, false)?;
+            let mut r = resolve_with(&path, &opts.overrides, false, &plants)?;
             // The other run's data replaces the random phase.
             r.experiment.protocol.random_episodes = 0;
             if r.experiment.protocol.learn_episodes == 0 {
@@ -470,7 +476,7 @@ pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
         exp.to_toml_string().map_err(ResolveError::from)?,
     )
     .map_err(io(format!("writing {}", config_path.display())))?;
-    let plant_path = dir.join("plant.toml");
+    let plant_path = dir.join(PLANT_FILE);
     std::fs::write(&plant_path, resolved.plant.to_toml_string()?)
         .map_err(io(format!("writing {}", plant_path.display())))?;
     let dir_name = dir
@@ -597,10 +603,14 @@ async fn follow(
         Ok(_) => Vec::new(),
         Err(_) => vec![("RUST_LOG".into(), "info,zenoh=warn".into())],
     };
+    let plant_program = resolved
+        .plant
+        .program()
+        .map_or_else(|| bins.join(resolved.plant.binary()), Path::to_path_buf);
     let specs = [
-        (plant_node, resolved.plant.binary(), plant_args),
-        (RUNNER, "policy-runner", runner_args),
-        (LEARNER, "learner", learner_args),
+        (plant_node, plant_program, plant_args),
+        (RUNNER, bins.join("policy-runner"), runner_args),
+        (LEARNER, bins.join("learner"), learner_args),
     ];
     let mut children = Children::new();
     if opts.record {
@@ -620,7 +630,7 @@ async fn follow(
         .await?;
     }
     let mut nodes = Vec::new();
-    for (node, binary, args) in specs {
+    for (node, program, args) in specs {
         nodes.push(NodeName::new(node).map_err(BusError::from)?);
         if opts.no_spawn.iter().any(|n| n == node) {
             continue;
@@ -628,7 +638,7 @@ async fn follow(
         children
             .spawn(ChildSpec {
                 name: node.to_owned(),
-                program: bins.join(binary),
+                program,
                 args,
                 env: env.clone(),
                 log: dir.join("logs").join(format!("{node}.log")),
@@ -792,6 +802,7 @@ async fn follow(
         wall_secs: t0.elapsed().as_secs_f64(),
         final_cost: monitor.episodes.last().map(|e| e.cost),
         final_success: monitor.episodes.last().and_then(|e| e.success),
+        success_unit: resolved.plant.declared_unit().map(str::to_owned),
         total_transitions: monitor.episodes.last().map_or(0, |e| e.total_transitions),
         from_run: opts.from.as_ref().map(|d| d.display().to_string()),
         episodes: monitor.episodes.clone(),
@@ -840,7 +851,7 @@ mod tests {
     #[test]
     fn monitor_matches_rollouts_to_requests_whatever_the_order() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../experiments/valve.toml");
-        let resolved = resolve(&path, &Overrides::default()).unwrap();
+        let resolved = resolve(&path, &Overrides::default(), &crate::resolve::PassThrough).unwrap();
         let mut m = Monitor::default();
         // In order.
         m.on_request(request(0, 100));

@@ -4,8 +4,8 @@
 //! name = "valve"
 //! seed = 1
 //!
-//! [plant]                 # which plant binary, and its own settings (opaque here)
-//! kind = "valve"
+//! [plant]                 # the plant's program, and its own settings (opaque here)
+//! binary = "sim-valve"
 //!
 //! [protocol]
 //! random_episodes = 1
@@ -16,6 +16,13 @@
 //! action_max = [20.0]     # actions in [-20, 20]
 //! start_mean = [10.0, 0.0]
 //! start_std = [0.2, 1.0]
+//!
+//! [task.success]          # mean |x₀ − 90| over the last 5 states below 3
+//! states = [0]
+//! target = [90.0]
+//! last = 5
+//! measure = "mean_abs"
+//! below = 3.0
 //!
 //! [cost]                  # 1 - exp(-(x - target)ᵀ diag(weights) (x - target) / 2)
 //! target = [90.0, 0.0]
@@ -30,11 +37,19 @@
 //! ```
 //!
 //! Unknown fields are errors everywhere except in `[plant]`, which belongs
-//! to the plant binary (`lab` checks it). [`Experiment::validate`] checks
+//! to the plant binary (`lab` has the plant check it). [`Experiment::validate`] checks
 //! every value once and names the offending field.
+//!
+//! The sections a plant reads too (`[plant]`, `[protocol]`, `[task]` with
+//! `[task.success]`, `[cost]`) are defined once, in the transport-free
+//! `plant-spec` crate, and re-exported here.
 
 use bus::RunName;
 use pilco::gp::MeanKind;
+use plant_spec::{check_vec as spec_check_vec, validate_sections, FieldError};
+pub use plant_spec::{
+    CostSpec, CostWeights, Measure, PlantSection, PlantView, Protocol, SuccessSpec, Task,
+};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use thiserror::Error;
@@ -71,6 +86,19 @@ pub enum ExperimentError {
     },
 }
 
+impl From<FieldError> for ExperimentError {
+    fn from(e: FieldError) -> Self {
+        ExperimentError::Invalid {
+            field: e.field,
+            reason: e.reason,
+        }
+    }
+}
+
+fn check_vec(field: &str, v: &[f64], len: Option<usize>) -> Result<(), ExperimentError> {
+    Ok(spec_check_vec(field, v, len)?)
+}
+
 fn invalid(field: impl Into<String>, reason: impl Into<String>) -> ExperimentError {
     ExperimentError::Invalid {
         field: field.into(),
@@ -100,115 +128,6 @@ pub struct Experiment {
     /// The policy and its optimisation.
     #[serde(default)]
     pub policy: PolicySpec,
-}
-
-/// `[plant]`: which plant binary runs, and a table of its own settings.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PlantSection {
-    /// Plant kind, e.g. `valve` (the `sim-valve` binary).
-    pub kind: String,
-    /// Everything else: the plant's own settings, checked by whoever starts it.
-    #[serde(flatten)]
-    pub settings: toml::Table,
-}
-
-/// `[protocol]`: `random_episodes` random episodes of `random_horizon`
-/// steps (default `horizon`), then `learn_episodes` times {train, optimise,
-/// run}, every learned episode `horizon` steps long (the horizon the policy
-/// is optimised for too).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Protocol {
-    /// Episodes with uniformly random actions (at least 1, unless the run
-    /// starts from another run's data).
-    pub random_episodes: u32,
-    /// Learning iterations, each ending with one episode of the new policy.
-    pub learn_episodes: u32,
-    /// Steps per learned episode `H` (the rollout has `H + 1` states), and
-    /// the prediction horizon of policy optimisation.
-    pub horizon: u32,
-    /// Steps per random episode; default `horizon`.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub random_horizon: Option<u32>,
-}
-
-impl Protocol {
-    /// Steps of a random episode.
-    pub fn random_horizon(&self) -> u32 {
-        self.random_horizon.unwrap_or(self.horizon)
-    }
-
-    /// Steps of an episode of `mode`.
-    pub fn horizon_of(&self, mode: bus::messages::EpisodeMode) -> u32 {
-        match mode {
-            bus::messages::EpisodeMode::Random => self.random_horizon(),
-            _ => self.horizon,
-        }
-    }
-}
-
-/// `[task]`: action bounds and the start state distribution.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Task {
-    /// Actions lie in `[-action_max, action_max]`, one positive bound per
-    /// action dimension (the sine squashing is symmetric).
-    pub action_max: Vec<f64>,
-    /// Mean of the start state, one entry per state dimension.
-    pub start_mean: Vec<f64>,
-    /// Standard deviations of the (diagonal) start state distribution the
-    /// policy is optimised for.
-    pub start_std: Vec<f64>,
-}
-
-/// `[cost]`: a saturating cost `1 - exp(-½ (x - target)ᵀ diag(w) (x - target))`,
-/// or the sum of several with the same target (one `w` per term, e.g. a wide
-/// and a peaked one), optionally with wrapped angle errors.
-///
-/// ```toml
-/// [cost]
-/// target = [90.0, 0.0]
-/// weights = [0.01, 0.0]                          # one term
-/// # weights = [[0.01, 0.0], [0.25, 0.0]]        # or a sum of terms
-/// # wrap_angles = [2]                            # 0-based angle dimensions
-/// ```
-///
-/// For a wrapped angle `θ` with goal `g` the cost sees the chord
-/// `(sin θ − sin g, cos θ − cos g)` instead of `θ − g`, both components
-/// weighted with that dimension's `w`: the squared chord `4 sin²((θ − g)/2)`
-/// equals `(θ − g)²` to fourth order near the goal and is 2π-periodic
-/// (PILCO's trigonometric augmentation, closed form at Gaussian states).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct CostSpec {
-    /// Goal state.
-    pub target: Vec<f64>,
-    /// Diagonal of `W` per term, non-negative (`1/σ_c²` per costed
-    /// dimension, 0 elsewhere).
-    pub weights: CostWeights,
-    /// State dimensions whose error wraps at ±π (0-based, distinct).
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub wrap_angles: Vec<usize>,
-}
-
-/// `cost.weights`: one diagonal, or one per term of a sum.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(untagged)]
-pub enum CostWeights {
-    /// A single saturating cost.
-    One(Vec<f64>),
-    /// A sum of saturating costs.
-    Sum(Vec<Vec<f64>>),
-}
-
-impl CostWeights {
-    /// The diagonals of the terms.
-    pub fn terms(&self) -> Vec<&[f64]> {
-        match self {
-            CostWeights::One(w) => vec![w.as_slice()],
-            CostWeights::Sum(ws) => ws.iter().map(Vec::as_slice).collect(),
-        }
-    }
 }
 
 /// The prior mean of the dynamics GP.
@@ -370,6 +289,16 @@ impl Experiment {
         })
     }
 
+    /// The experiment as a plant sees it (what a plant's resolution reads).
+    pub fn plant_view(&self) -> PlantView {
+        PlantView {
+            plant: self.plant.clone(),
+            protocol: self.protocol.clone(),
+            task: self.task.clone(),
+            cost: self.cost.clone(),
+        }
+    }
+
     /// State dimension (`task.start_mean`).
     pub fn state_dim(&self) -> usize {
         self.task.start_mean.len()
@@ -410,67 +339,10 @@ impl Experiment {
     /// Checks every value; the error names the first bad field.
     pub fn validate(&self) -> Result<(), ExperimentError> {
         RunName::new(&self.name).map_err(|e| invalid("name", e.to_string()))?;
-        if self.plant.kind.trim().is_empty() {
-            return Err(invalid("plant.kind", "is empty"));
-        }
-        let p = &self.protocol;
-        for (field, h) in [
-            ("protocol.horizon", p.horizon),
-            ("protocol.random_horizon", p.random_horizon()),
-        ] {
-            if h == 0 || h > bus::messages::MAX_HORIZON {
-                return Err(invalid(
-                    field,
-                    format!("{h} is not in 1..={}", bus::messages::MAX_HORIZON),
-                ));
-            }
-        }
+        self.plant.validate()?;
+        self.protocol.validate(bus::messages::MAX_HORIZON)?;
+        validate_sections(&self.protocol, &self.task, &self.cost)?;
         let d = self.state_dim();
-        let f = self.action_dim();
-        check_vec("task.start_mean", &self.task.start_mean, None)?;
-        check_vec("task.action_max", &self.task.action_max, None)?;
-        if let Some(i) = self.task.action_max.iter().position(|&u| u <= 0.0) {
-            return Err(invalid(
-                format!("task.action_max[{i}]"),
-                format!("{} is not positive", self.task.action_max[i]),
-            ));
-        }
-        check_vec("task.start_std", &self.task.start_std, Some(d))?;
-        if let Some(i) = self.task.start_std.iter().position(|&s| s < 0.0) {
-            return Err(invalid(format!("task.start_std[{i}]"), "is negative"));
-        }
-        check_vec("cost.target", &self.cost.target, Some(d))?;
-        let terms = self.cost.weights.terms();
-        if terms.is_empty() {
-            return Err(invalid("cost.weights", "has no terms"));
-        }
-        for (k, w) in terms.iter().enumerate() {
-            let field = match self.cost.weights {
-                CostWeights::One(_) => "cost.weights".to_owned(),
-                CostWeights::Sum(_) => format!("cost.weights[{k}]"),
-            };
-            check_vec(&field, w, Some(d))?;
-            if let Some(i) = w.iter().position(|&w| w < 0.0) {
-                return Err(invalid(format!("{field}[{i}]"), "is negative"));
-            }
-            if w.iter().all(|&w| w == 0.0) {
-                return Err(invalid(field, "are all zero: nothing is costed"));
-            }
-        }
-        for (k, &a) in self.cost.wrap_angles.iter().enumerate() {
-            if a >= d {
-                return Err(invalid(
-                    format!("cost.wrap_angles[{k}]"),
-                    format!("{a} is not a state dimension (0..{d})"),
-                ));
-            }
-            if self.cost.wrap_angles[..k].contains(&a) {
-                return Err(invalid(
-                    format!("cost.wrap_angles[{k}]"),
-                    format!("{a} is listed twice"),
-                ));
-            }
-        }
         if self.model.mean == MeanChoice::Identity && d == 0 {
             return Err(invalid("model.mean", "identity needs a state"));
         }
@@ -525,30 +397,8 @@ impl Experiment {
                 format!("is {}, must be 1 to 64", pol.threads),
             ));
         }
-        let _ = f;
         Ok(())
     }
-}
-
-fn check_vec(field: &str, v: &[f64], len: Option<usize>) -> Result<(), ExperimentError> {
-    if v.is_empty() {
-        return Err(invalid(field, "is empty"));
-    }
-    if let Some(len) = len {
-        if v.len() != len {
-            return Err(invalid(
-                field,
-                format!(
-                    "has {} entries, expected {len} (one per state dimension)",
-                    v.len()
-                ),
-            ));
-        }
-    }
-    if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-        return Err(invalid(format!("{field}[{i}]"), "is not finite"));
-    }
-    Ok(())
 }
 
 /// What a derived seed is for.
@@ -590,8 +440,7 @@ mod tests {
 name = "valve"
 seed = 1
 [plant]
-kind = "valve"
-[plant.valve]
+binary = "sim-valve"
 kd = 3.0
 [protocol]
 random_episodes = 1
@@ -629,7 +478,8 @@ weights = [0.01, 0.0]
             (e.state_dim(), e.action_dim(), e.total_episodes()),
             (2, 1, 5)
         );
-        assert!(e.plant.settings.contains_key("valve"));
+        assert_eq!(e.plant.binary, "sim-valve");
+        assert!(e.plant.settings.contains_key("kd"));
         let again = Experiment::from_toml_str(&e.to_toml_string().unwrap(), "again").unwrap();
         assert_eq!(again, e);
     }
@@ -760,6 +610,30 @@ weights = [0.01, 0.0]
         assert!(err.to_string().contains("horizn"), "{err}");
         let err = with("[cost]", "[model]\nmean = \"quadratic\"\n[cost]").unwrap_err();
         assert!(err.to_string().contains("quadratic"), "{err}");
+    }
+
+    #[test]
+    fn the_success_criterion_and_the_plant_binary_are_checked() {
+        let success = "[task.success]\nstates = [0]\ntarget = [90.0]\nlast = 5\nmeasure = \"mean_abs\"\nbelow = 3.0\n[cost]";
+        let e = with("[cost]", success).unwrap();
+        let s = e.task.success.clone().unwrap();
+        assert_eq!(
+            (s.last, s.measure, s.below),
+            (5, Measure::MeanAbs, Some(3.0))
+        );
+        let again = Experiment::from_toml_str(&e.to_toml_string().unwrap(), "again").unwrap();
+        assert_eq!(again, e);
+        let e = with("[cost]", &success.replace("last = 5", "last = 17"));
+        assert_eq!(field_of(e.unwrap_err()), "task.success.last");
+        let e = with("[cost]", &success.replace("states = [0]", "states = [2]"));
+        assert_eq!(field_of(e.unwrap_err()), "task.success.states[0]");
+        let e = with("binary = \"sim-valve\"", "binary = \"\"");
+        assert_eq!(field_of(e.unwrap_err()), "plant.binary");
+        let err = with("binary = \"sim-valve\"", "kind = \"valve\"").unwrap_err();
+        assert!(err.to_string().contains("plant.kind"), "{err}");
+        let view = with("[cost]", success).unwrap().plant_view();
+        view.validate(bus::messages::MAX_HORIZON).unwrap();
+        assert_eq!(view.plant.settings["kd"].as_float(), Some(3.0));
     }
 
     #[test]

@@ -86,7 +86,11 @@
 //! # Dependencies
 //!
 //! The simulation modules do no I/O; [`plant`] adapts them to `bus::Plant`
-//! for the `sim-robotino` binary, and [`paths`] renders path plots. The API
+//! for the `sim-robotino` binary, and [`paths`] renders path plots
+//! (`sim-robotino plot`, which `lab` calls after every episode).
+//! [`resolve`] checks the Robotino's settings in an experiment against the
+//! experiment (`sim-robotino resolve`, the plant's side of `lab`'s
+//! contract, see `plant_spec::contract`). The API
 //! maps onto `bus::Plant`: [`Robotino::reset`]`(seed)` → observation,
 //! [`Robotino::step`]`(action)` → observation and applied action,
 //! [`Robotino::action_bounds`], [`Robotino::dt_secs`], dims 9 / 9;
@@ -112,6 +116,7 @@ pub mod error;
 pub mod kinematics;
 pub mod paths;
 pub mod plant;
+pub mod resolve;
 pub mod robotino;
 
 pub use config::{
@@ -122,8 +127,9 @@ pub use config::{
 pub use cost::TaskCost;
 pub use error::{ConfigError, KinematicsError, RobotinoError};
 pub use kinematics::{wrap_angle, zyx_euler_rad, ArcParams, SMALL_BEND_RAD};
-pub use paths::{plot_episode_paths, PathPlotError, PathPlots};
+pub use paths::{plot_episode_paths, plot_rollouts, PathPlotError, PathPlots};
 pub use plant::{episode_seed, RobotinoPlant};
+pub use resolve::{resolve, resolve_output};
 pub use robotino::{
     Robotino, RobotinoState, StepResult, ACTION_DIM, ACTION_NAMES, BELLOWS, STATE_DIM, STATE_NAMES,
 };

@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result};
 use bus::{Fallback, NodeName, PlantNode, StepTiming, WireFormat, ZenohArgs};
-use clap::Parser;
+use clap::{Parser, Subcommand};
 use sim_robotino::{RobotinoConfig, RobotinoPlant, TargetId};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -24,9 +24,15 @@ use std::time::Duration;
 /// SIGTERM.
 ///
 /// Example: sim-robotino --run mug-1 --mode client --connect tcp/127.0.0.1:7447 --target mug
+///
+/// Example: sim-robotino resolve --experiment experiments/robotino-mug.toml
+///
+/// Example: sim-robotino plot --config runs/r/plant.toml --rollouts runs/r/rollouts.json --out runs/r/paths
 #[derive(Debug, Parser)]
-#[command(name = "sim-robotino", version)]
+#[command(name = "sim-robotino", version, args_conflicts_with_subcommands = true)]
 struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
     #[command(flatten)]
     zenoh: ZenohArgs,
     /// Step on the wall clock every dt (0.5 s) instead of waiting for each
@@ -59,6 +65,65 @@ struct Cli {
     /// Node name (status and liveliness keys).
     #[arg(long, default_value = "sim-robotino")]
     node: NodeName,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Check the Robotino's settings in an experiment file (every key of
+    /// [plant] but `binary`: fields of sim_robotino::RobotinoConfig)
+    /// against its task and cost (action bounds, start state, cost, the
+    /// success target), and print the resolved settings, every field, as
+    /// TOML (`plots = true` and a [settings] table); exit non-zero, naming
+    /// the field, if they do not agree. What `lab` asks the plant before a
+    /// run (plant_spec::contract).
+    Resolve {
+        /// The experiment (TOML).
+        #[arg(long, value_name = "FILE")]
+        experiment: PathBuf,
+    },
+    /// Draw the TCP and base paths of rollouts (top and side view, start
+    /// and goal marked): rollout i as <out>/episode-<first-index + i>.svg
+    /// and .png.
+    Plot {
+        /// Robotino configuration (as for serving; the goal is its target).
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+        /// JSON array of rollouts (objects with `states`, as in a run's
+        /// rollouts.json); `-` reads it from stdin.
+        #[arg(long, value_name = "FILE")]
+        rollouts: PathBuf,
+        /// Directory the plots go to (created if needed).
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+        /// Episode number of the first rollout.
+        #[arg(long, value_name = "N", default_value_t = 0)]
+        first_index: u32,
+    },
+}
+
+fn plot(
+    config: Option<&PathBuf>,
+    rollouts: &std::path::Path,
+    out: &std::path::Path,
+    first: u32,
+) -> Result<()> {
+    let config = load_config(config, None)?;
+    let text = if rollouts.as_os_str() == "-" {
+        std::io::read_to_string(std::io::stdin()).context("reading the rollouts from stdin")?
+    } else {
+        std::fs::read_to_string(rollouts)
+            .with_context(|| format!("reading the rollouts {}", rollouts.display()))?
+    };
+    let rollouts: Vec<plant_spec::PlotRollout> = serde_json::from_str(&text)
+        .with_context(|| format!("parsing the rollouts {}", rollouts.display()))?;
+    for (i, p) in sim_robotino::plot_rollouts(&config, &rollouts, out, first)
+        .context("plotting the paths")?
+        .into_iter()
+        .enumerate()
+    {
+        tracing::debug!(episode = u64::from(first) + i as u64, svg = %p.svg.display(), "path plot written");
+    }
+    Ok(())
 }
 
 /// `--target` values.
@@ -137,7 +202,23 @@ async fn run(cli: Cli) -> Result<()> {
 async fn main() -> ExitCode {
     let cli = Cli::parse();
     bus::cli::init_tracing();
-    match run(cli).await {
+    let result = match &cli.command {
+        Some(Command::Resolve { experiment }) => plant_spec::resolve_file(
+            experiment,
+            bus::messages::MAX_HORIZON,
+            sim_robotino::resolve_output,
+        )
+        .map(|text| print!("{text}"))
+        .map_err(anyhow::Error::from),
+        Some(Command::Plot {
+            config,
+            rollouts,
+            out,
+            first_index,
+        }) => plot(config.as_ref(), rollouts, out, *first_index),
+        None => run(cli).await,
+    };
+    match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {
             eprintln!("sim-robotino: error: {err:#}");
@@ -172,5 +253,32 @@ mod tests {
         assert_eq!(config.cost.target, TargetId::WateringCan);
         assert_eq!(load_config(None, None).unwrap(), RobotinoConfig::default());
         assert!(Cli::try_parse_from(["sim-robotino", "--run", "r", "--fallback", "zero"]).is_err());
+        let cli =
+            Cli::try_parse_from(["sim-robotino", "resolve", "--experiment", "e.toml"]).unwrap();
+        assert!(matches!(cli.command, Some(Command::Resolve { .. })));
+        let cli = Cli::try_parse_from([
+            "sim-robotino",
+            "plot",
+            "--rollouts",
+            "-",
+            "--out",
+            "d",
+            "--first-index",
+            "3",
+        ])
+        .unwrap();
+        assert!(matches!(
+            cli.command,
+            Some(Command::Plot { first_index: 3, .. })
+        ));
+        assert!(Cli::try_parse_from([
+            "sim-robotino",
+            "--run",
+            "r",
+            "resolve",
+            "--experiment",
+            "e"
+        ])
+        .is_err());
     }
 }

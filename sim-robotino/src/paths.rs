@@ -33,6 +33,14 @@ pub enum PathPlotError {
     /// No states to draw.
     #[error("no states to plot")]
     Empty,
+    /// A state without the 9 entries of the Robotino's.
+    #[error("state {index} has {got} entries, the Robotino's have 9")]
+    Dimension {
+        /// Index of the state in its rollout.
+        index: usize,
+        /// Its length.
+        got: usize,
+    },
     /// A state or the goal has a non-finite entry.
     #[error("{what} is not finite")]
     NonFinite {
@@ -56,6 +64,40 @@ pub enum PathPlotError {
         /// The backend's message.
         message: String,
     },
+}
+
+/// What `sim-robotino plot` does: the path plot of every rollout,
+/// `rollouts[i]` as `<out_dir>/episode-<first_index + i>.svg` and `.png`,
+/// aimed at `config`'s goal.
+pub fn plot_rollouts(
+    config: &crate::RobotinoConfig,
+    rollouts: &[plant_spec::PlotRollout],
+    out_dir: &Path,
+    first_index: u32,
+) -> Result<Vec<PathPlots>, PathPlotError> {
+    let mut written = Vec::with_capacity(rollouts.len());
+    for (i, r) in rollouts.iter().enumerate() {
+        let states = r
+            .states
+            .iter()
+            .enumerate()
+            .map(|(index, s)| {
+                <[f64; STATE_DIM]>::try_from(s.as_slice()).map_err(|_| PathPlotError::Dimension {
+                    index,
+                    got: s.len(),
+                })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let index = u64::from(first_index) + i as u64;
+        let name = format!("episode-{index}");
+        written.push(plot_episode_paths(
+            &states,
+            &config.goal().tcp_pose,
+            out_dir,
+            &name,
+        )?);
+    }
+    Ok(written)
 }
 
 /// One panel's data: the TCP and base paths and the goal, projected.

@@ -23,8 +23,14 @@ fn check(file: &str, target: TargetId) {
         .join(file);
     let text = std::fs::read_to_string(&path).unwrap();
     let exp: toml::Table = toml::from_str(&text).unwrap();
-    assert_eq!(exp["plant"]["kind"].as_str(), Some("robotino"), "{file}");
-    let config: RobotinoConfig = exp["plant"]["robotino"].clone().try_into().unwrap();
+    assert_eq!(
+        exp["plant"]["binary"].as_str(),
+        Some("sim-robotino"),
+        "{file}"
+    );
+    let mut settings = exp["plant"].as_table().unwrap().clone();
+    settings.remove("binary");
+    let config: RobotinoConfig = toml::Value::Table(settings).try_into().unwrap();
     config.validate().unwrap();
     assert_eq!(config.cost.target, target, "{file}");
     assert_eq!(

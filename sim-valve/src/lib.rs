@@ -55,6 +55,9 @@
 //! plain: no I/O, no Zenoh, no async. [`plant`] adapts a [`Valve`] to
 //! `bus::Plant`, so the shared plant-node loop serves it over Zenoh; the
 //! `sim-valve` binary (`src/main.rs`) is that loop with a command line.
+//! [`resolve`] checks the valve's settings in an experiment against the
+//! experiment (`sim-valve resolve`, the plant's side of `lab`'s contract,
+//! see `plant_spec::contract`).
 //!
 //! ```
 //! use sim_valve::{Valve, ValveConfig};
@@ -72,6 +75,7 @@ pub mod cost;
 pub mod dynamics;
 pub mod error;
 pub mod plant;
+pub mod resolve;
 pub mod valve;
 
 pub use config::{CostConfig, SuccessConfig, ValveConfig, MAX_SUBSTEPS_PER_STEP};
@@ -79,6 +83,7 @@ pub use cost::{cost, success, SuccessReport};
 pub use dynamics::{advance, ValveState};
 pub use error::{ConfigError, ValveError};
 pub use plant::{episode_seed, ValvePlant};
+pub use resolve::{resolve, resolve_output};
 pub use valve::{StepResult, Valve, ACTION_DIM, STATE_DIM};
 
 #[cfg(test)]

@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result};
 use bus::{Fallback, NodeName, PlantNode, StepTiming, WireFormat, ZenohArgs};
-use clap::Parser;
+use clap::{Parser, Subcommand};
 use sim_valve::{ValveConfig, ValvePlant};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -17,9 +17,13 @@ use std::time::Duration;
 /// `pilco/<run>/alive/<node>` once ready. Stops on Ctrl-C or SIGTERM.
 ///
 /// Example: sim-valve --run valve-1 --mode client --connect tcp/127.0.0.1:7447
+///
+/// Example: sim-valve resolve --experiment experiments/valve.toml
 #[derive(Debug, Parser)]
-#[command(name = "sim-valve", version)]
+#[command(name = "sim-valve", version, args_conflicts_with_subcommands = true)]
 struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
     #[command(flatten)]
     zenoh: ZenohArgs,
     /// Step on the wall clock every dt (0.2 s) instead of waiting for each
@@ -47,6 +51,21 @@ struct Cli {
     /// Node name (status and liveliness keys).
     #[arg(long, default_value = "sim-valve")]
     node: NodeName,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Check the valve's settings in an experiment file (every key of
+    /// [plant] but `binary`: fields of sim_valve::ValveConfig) against its
+    /// protocol, task and cost, and print the resolved settings, every
+    /// field, as TOML (`plots = false` and a [settings] table); exit
+    /// non-zero, naming the field, if they do not fit. What `lab` asks the
+    /// plant before a run (plant_spec::contract).
+    Resolve {
+        /// The experiment (TOML).
+        #[arg(long, value_name = "FILE")]
+        experiment: PathBuf,
+    },
 }
 
 fn load_config(path: Option<&PathBuf>) -> Result<ValveConfig> {
@@ -100,7 +119,17 @@ async fn run(cli: Cli) -> Result<()> {
 async fn main() -> ExitCode {
     let cli = Cli::parse();
     bus::cli::init_tracing();
-    match run(cli).await {
+    let result = match &cli.command {
+        Some(Command::Resolve { experiment }) => plant_spec::resolve_file(
+            experiment,
+            bus::messages::MAX_HORIZON,
+            sim_valve::resolve_output,
+        )
+        .map(|text| print!("{text}"))
+        .map_err(anyhow::Error::from),
+        None => run(cli).await,
+    };
+    match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {
             eprintln!("sim-valve: error: {err:#}");
