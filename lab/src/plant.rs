@@ -273,6 +273,53 @@ pub fn plot_episode(
     }
 }
 
+/// Plots started by [`plot_episode_in_background`] and not yet waited for.
+static PLOTS: std::sync::Mutex<Vec<std::thread::JoinHandle<()>>> =
+    std::sync::Mutex::new(Vec::new());
+
+/// [`plot_episode`] beside the caller (a plot takes the plant's program a
+/// moment; the run's loop must keep reading the bus), its outcome logged,
+/// never fatal. [`wait_for_plots`] waits for every one started.
+pub fn plot_episode_in_background(
+    run_dir: &Path,
+    plant: &ResolvedPlant,
+    plant_toml: &Path,
+    index: u32,
+    states: &[Vec<f64>],
+) {
+    if !(plant.plots() && plant.program().is_some()) {
+        return;
+    }
+    let (run_dir, plant, plant_toml, states) = (
+        run_dir.to_owned(),
+        plant.clone(),
+        plant_toml.to_owned(),
+        states.to_vec(),
+    );
+    let handle = std::thread::spawn(move || {
+        match plot_episode(&run_dir, &plant, &plant_toml, index, &states) {
+            Ok(_) => tracing::debug!(episode = index, "episode plotted"),
+            Err(err) => tracing::warn!(episode = index, reason = %err, "no episode plot"),
+        }
+    });
+    if let Ok(mut plots) = PLOTS.lock() {
+        plots.retain(|h| !h.is_finished());
+        plots.push(handle);
+    }
+}
+
+/// Waits for the plots started by [`plot_episode_in_background`] (each
+/// bounded by [`PLOT_TIMEOUT`]).
+pub fn wait_for_plots() {
+    let plots = match PLOTS.lock() {
+        Ok(mut plots) => std::mem::take(&mut *plots),
+        Err(_) => return,
+    };
+    for h in plots {
+        let _ = h.join();
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

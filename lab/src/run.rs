@@ -383,17 +383,14 @@ struct Bus {
 }
 
 /// The plant's plots of the episode just received (if it plots, e.g. the
-/// Robotino's paths); a plot that cannot be drawn is logged, never fatal.
+/// Robotino's paths), drawn beside the loop; a plot that cannot be drawn is
+/// logged, never fatal.
 fn plot_last_paths(dir: &Path, resolved: &Resolved, monitor: &Monitor) {
     let (Some(e), Some(r)) = (monitor.episodes.last(), monitor.rollouts.last()) else {
         return;
     };
     let plant_toml = dir.join(PLANT_FILE);
-    match crate::plant::plot_episode(dir, &resolved.plant, &plant_toml, e.index, &r.states) {
-        Ok(true) => tracing::debug!(episode = e.index, "episode plotted"),
-        Ok(false) => {}
-        Err(err) => tracing::warn!(episode = e.index, reason = %err, "no episode plot"),
-    }
+    crate::plant::plot_episode_in_background(dir, &resolved.plant, &plant_toml, e.index, &r.states);
 }
 
 fn episode_line(e: &EpisodeSummary, unit: &str) -> String {
@@ -782,6 +779,7 @@ async fn follow(
         }
     }
     bar.finish_and_clear();
+    crate::plant::wait_for_plots();
     let ended = children
         .shutdown(
             &[RUNNER, plant_node, LEARNER, RECORDER],
