@@ -19,10 +19,12 @@
 //!    the run with its exit status and last log lines; so does Ctrl-C.
 //! 5. Stop the children (runner, plant, learner, the recorder last so its
 //!    file is finished), close the session, and write `summary.json`,
-//!    `rollouts.json`, `policies.json`, the learning curve and (Robotino)
-//!    the path plots of every episode in `paths/`.
+//!    `rollouts.json`, `policies.json` and the learning curve. A plant
+//!    that plots (its resolution says so, e.g. the Robotino's path plots)
+//!    draws every episode into `paths/` as it arrives ([`crate::plant`]).
 
 use crate::children::{describe, ChildSpec, Children, SpawnError};
+use crate::plant::PlantBinaries;
 use crate::resolve::{find_experiment, resolve, resolve_with, Overrides, ResolveError, Resolved};
 use crate::results::{self, EpisodeSummary, ResultsError, Summary};
 use bus::{
@@ -47,6 +49,8 @@ pub const RUNNER: &str = "policy-runner";
 pub const LEARNER: &str = "learner";
 /// `lab`'s own node name.
 pub const LAB: &str = "lab";
+/// The plant's resolved settings in the run directory (its `--config`).
+pub const PLANT_FILE: &str = "plant.toml";
 
 /// Why a run failed.
 #[derive(Debug, Error)]
@@ -221,8 +225,9 @@ struct Bus {
     statuses: TypedSubscriber<StatusMsg>,
 }
 
-/// The path plot of the episode just received (Robotino); a plot that
-/// cannot be drawn is logged, never fatal.
+/// The plant's plots of the episode just received (if it plots, e.g. the
+/// Robotino's paths), drawn beside the loop; a plot that cannot be drawn is
+/// logged, never fatal.
 fn plot_paths(dir: &Path, resolved: &Resolved, monitor: &Monitor, e: &EpisodeSummary) {
     let Some(r) = monitor
         .episodes
@@ -232,11 +237,8 @@ fn plot_paths(dir: &Path, resolved: &Resolved, monitor: &Monitor, e: &EpisodeSum
     else {
         return;
     };
-    match results::write_episode_paths(dir, &resolved.plant, e.index, &r.states) {
-        Ok(Some(p)) => tracing::debug!(svg = %p.svg.display(), "path plot written"),
-        Ok(None) => {}
-        Err(err) => tracing::warn!(episode = e.index, reason = %err, "no path plot"),
-    }
+    let plant_toml = dir.join(PLANT_FILE);
+    crate::plant::plot_episode_in_background(dir, &resolved.plant, &plant_toml, e.index, &r.states);
 }
 
 async fn shutdown_signal() {
@@ -257,8 +259,9 @@ async fn shutdown_signal() {
 /// Runs an experiment; see the module docs.
 pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
     let path = find_experiment(&opts.experiment)?;
+    let plants = PlantBinaries::new(bin_dir(&opts)?, opts.no_spawn.clone());
     let resolved = match &opts.from {
-        None => resolve(&path, &opts.overrides)?,
+        None => resolve(&path, &opts.overrides, &plants)?,
         Some(from) => {
             let log = from.join(LOG_FILE);
             if !log.is_file() {
@@ -267,7 +270,7 @@ pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
                     reason: format!("it has no {LOG_FILE} (a run recorded by lab is needed)"),
                 });
             }
-            let mut r = resolve_with(&path, &opts.overrides, false)?;
+            let mut r = resolve_with(&path, &opts.overrides, false, &plants)?;
             // The other run's data replaces the random phase.
             r.experiment.protocol.random_episodes = 0;
             if r.experiment.protocol.learn_episodes == 0 {
@@ -298,7 +301,7 @@ pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
         exp.to_toml_string().map_err(ResolveError::from)?,
     )
     .map_err(io(format!("writing {}", config_path.display())))?;
-    let plant_path = dir.join("plant.toml");
+    let plant_path = dir.join(PLANT_FILE);
     std::fs::write(&plant_path, resolved.plant.to_toml_string()?)
         .map_err(io(format!("writing {}", plant_path.display())))?;
     let dir_name = dir
@@ -442,10 +445,14 @@ async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
         Ok(_) => Vec::new(),
         Err(_) => vec![("RUST_LOG".into(), "info,zenoh=warn".into())],
     };
+    let plant_program = resolved
+        .plant
+        .program()
+        .map_or_else(|| bins.join(resolved.plant.binary()), Path::to_path_buf);
     let specs = [
-        (plant_node, resolved.plant.binary(), plant_args),
-        (RUNNER, "policy-runner", runner_args),
-        (LEARNER, "learner", learner_args),
+        (plant_node, plant_program, plant_args),
+        (RUNNER, bins.join("policy-runner"), runner_args),
+        (LEARNER, bins.join("learner"), learner_args),
     ];
     let mut children = Children::new();
     if opts.record {
@@ -467,7 +474,7 @@ async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
         .await?;
     }
     let mut nodes = Vec::new();
-    for (node, binary, args) in specs {
+    for (node, program, args) in specs {
         nodes.push(NodeName::new(node).map_err(BusError::from)?);
         if opts.no_spawn.iter().any(|n| n == node) {
             continue;
@@ -475,7 +482,7 @@ async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
         children
             .spawn(ChildSpec {
                 name: node.to_owned(),
-                program: bins.join(binary),
+                program,
                 args,
                 env: env.clone(),
                 log: dir.join("logs").join(format!("{node}.log")),
@@ -610,6 +617,7 @@ async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
         }
     }
     bar.finish_and_clear();
+    crate::plant::wait_for_plots();
     let ended = children
         .shutdown(
             &[RUNNER, plant_node, LEARNER, RECORDER],
@@ -630,6 +638,7 @@ async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
         wall_secs: t0.elapsed().as_secs_f64(),
         final_cost: monitor.episodes.last().map(|e| e.cost),
         final_success: monitor.episodes.last().and_then(|e| e.success),
+        success_unit: resolved.plant.declared_unit().map(str::to_owned),
         total_transitions: monitor.episodes.last().map_or(0, |e| e.total_transitions),
         from_run: opts.from.as_ref().map(|d| d.display().to_string()),
         episodes: monitor.episodes.clone(),

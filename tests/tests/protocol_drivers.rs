@@ -12,7 +12,7 @@ use e2e_tests::{
     assert_success, finish, free_port, lab_run, read_json, run_dir, temp_dir, unique_run,
     valve_experiment, RUN_WAIT,
 };
-use lab::resolve::{resolve, Overrides, PlantConfig};
+use lab::resolve::{resolve, Overrides, PlantResolution, ResolveError};
 use learner::offline::{read_run, relearn, same_bits};
 use learner::protocol::{Prepared, Schedule};
 
@@ -43,11 +43,13 @@ async fn every_driver_of_the_protocol_gives_the_same_run() {
     }
 
     // The in-process driver: same requests, rollouts and policies.
-    let resolved = resolve(&experiment, &Overrides::default()).unwrap();
-    let PlantConfig::Valve(valve) = &resolved.plant else {
-        panic!("not the valve")
+    // The valve resolved by its own crate, as `sim-valve resolve` does for lab.
+    let valve_resolver = |e: &learner::Experiment| -> Result<PlantResolution, ResolveError> {
+        Ok((sim_valve::resolve_output(&e.plant_view())?, None))
     };
-    let mut plant = sim_valve::plant::ValvePlant::new(valve.clone(), 0).unwrap();
+    let resolved = resolve(&experiment, &Overrides::default(), &valve_resolver).unwrap();
+    let valve = sim_valve::resolve::config_from_settings(resolved.plant.settings()).unwrap();
+    let mut plant = sim_valve::plant::ValvePlant::new(valve, 0).unwrap();
     let cost = plant.cost_fn();
     let mut plans = Vec::new();
     let (outcome, data) = lab::inprocess::run(

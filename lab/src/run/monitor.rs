@@ -323,7 +323,7 @@ mod tests {
     #[test]
     fn monitor_matches_rollouts_to_requests_whatever_the_order() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../experiments/valve.toml");
-        let resolved = resolve(&path, &Overrides::default()).unwrap();
+        let resolved = resolve(&path, &Overrides::default(), &crate::resolve::PassThrough).unwrap();
         let mut m = Monitor::new(&resolved);
         let req: Vec<EpisodeRequest> = (0..5).map(|i| request(0, i, &resolved)).collect();
         let at = |i: usize, wire: u64| EpisodeRequest {
