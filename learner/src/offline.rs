@@ -220,13 +220,23 @@ impl LoggedRun {
         let Some(text) = &self.experiment_toml else {
             return Err(OfflineError::NoExperiment { path });
         };
-        let exp: Experiment = toml::from_str(text).map_err(|e| OfflineError::Experiment {
+        let parse_error = |message: String| OfflineError::Experiment {
             path: path.clone(),
             source: ExperimentError::Parse {
                 path: path.display().to_string(),
-                message: e.to_string(),
+                message,
             },
-        })?;
+        };
+        let mut doc: toml::Table = toml::from_str(text).map_err(|e| parse_error(e.to_string()))?;
+        if let Some(binary) = plant_spec::upgrade_logged_plant(&mut doc) {
+            tracing::info!(
+                binary,
+                "log from before plants registered themselves: [plant] kind read as binary"
+            );
+        }
+        let exp: Experiment = doc
+            .try_into()
+            .map_err(|e: toml::de::Error| parse_error(e.to_string()))?;
         exp.validate()
             .map_err(|source| OfflineError::Experiment { path, source })?;
         Ok(exp)

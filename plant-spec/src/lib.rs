@@ -31,7 +31,7 @@ pub mod success;
 pub use contract::{resolve_file, PlotRollout, ResolveOutput, PLOT, RESOLVE};
 pub use error::{FieldError, SpecError};
 pub use sections::{
-    check_vec, validate_sections, CostSpec, CostWeights, EpisodeKind, PlantSection, PlantView,
-    Protocol, Task,
+    check_vec, upgrade_logged_plant, validate_sections, CostSpec, CostWeights, EpisodeKind,
+    PlantSection, PlantView, Protocol, Task,
 };
 pub use success::{Measure, SuccessOutcome, SuccessSpec};

@@ -77,6 +77,49 @@ impl TryFrom<toml::Table> for PlantSection {
     }
 }
 
+/// The plant programs of the `[plant] kind`s that runs logged before
+/// plants registered themselves.
+const LEGACY_BINARIES: &[(&str, &str)] = &[("valve", "sim-valve"), ("robotino", "sim-robotino")];
+
+/// Brings a *logged* experiment from before plants registered themselves
+/// up to date, so old runs can still be re-learned and checked bit for bit:
+/// `[plant] kind = "valve"` with its settings in `[plant.valve]` becomes
+/// `[plant] binary = "sim-valve"` with those settings in `[plant]` itself
+/// (and likewise for `robotino`). The learner reads no plant setting, so
+/// the upgrade changes nothing it computes.
+///
+/// Returns the binary the legacy kind was mapped to, or `None` when
+/// `doc` has no legacy `[plant]` (already current, or an unknown kind,
+/// which the section's own parse then refuses with [`LEGACY_KIND`]'s
+/// migration message). Experiment *files* are not upgraded silently: their
+/// authors get that message instead.
+pub fn upgrade_logged_plant(doc: &mut toml::Table) -> Option<&'static str> {
+    let plant = doc.get_mut("plant")?.as_table_mut()?;
+    if plant.contains_key("binary") {
+        return None;
+    }
+    let kind = plant.get("kind")?.as_str()?.to_owned();
+    let (_, binary) = LEGACY_BINARIES.iter().find(|(k, _)| *k == kind)?;
+    plant.remove("kind");
+    let settings = match plant.remove(&kind) {
+        Some(toml::Value::Table(t)) => t,
+        Some(other) => {
+            // Not a settings table: put it back, the parse names it.
+            plant.insert(kind, other);
+            toml::Table::new()
+        }
+        None => toml::Table::new(),
+    };
+    for (key, value) in settings {
+        plant.entry(key).or_insert(value);
+    }
+    plant.insert(
+        "binary".to_owned(),
+        toml::Value::String((*binary).to_owned()),
+    );
+    Some(binary)
+}
+
 impl PlantSection {
     /// `binary` is a usable program name: not empty, no surrounding
     /// whitespace, no NUL, not ending in `/`.
@@ -392,6 +435,30 @@ weights = [0.01, 0.0]
 [model]
 mean = "linear"
 "#;
+
+    #[test]
+    fn a_logged_legacy_plant_is_upgraded_and_a_current_one_left_alone() {
+        let mut doc: toml::Table = toml::from_str(
+            "[plant]\nkind = \"valve\"\n[plant.valve]\ndt = 0.2\nnoise_std = [0.5]\n",
+        )
+        .unwrap();
+        assert_eq!(upgrade_logged_plant(&mut doc), Some("sim-valve"));
+        let plant: PlantSection = doc["plant"].clone().try_into().unwrap();
+        assert_eq!(plant.binary, "sim-valve");
+        assert_eq!(plant.settings.get("dt"), Some(&toml::Value::Float(0.2)));
+        assert!(!plant.settings.contains_key("valve") && !plant.settings.contains_key("kind"));
+        // Current, unknown, or no plant: untouched.
+        for text in [
+            "[plant]\nbinary = \"sim-valve\"\n",
+            "[plant]\nkind = \"pendulum\"\n",
+            "[task]\n",
+        ] {
+            let mut doc: toml::Table = toml::from_str(text).unwrap();
+            let before = doc.clone();
+            assert_eq!(upgrade_logged_plant(&mut doc), None, "{text}");
+            assert_eq!(doc, before);
+        }
+    }
 
     #[test]
     fn a_view_ignores_the_learners_sections_and_keeps_the_plants_settings() {
