@@ -23,21 +23,21 @@
 //!    that plots (its resolution says so, e.g. the Robotino's path plots)
 //!    draws every episode into `paths/` as it arrives ([`crate::plant`]).
 
-use crate::children::{describe, ChildSpec, Children, SpawnError};
+use crate::children::{describe, Children, SpawnError};
 use crate::plant::PlantBinaries;
 use crate::resolve::{find_experiment, resolve, resolve_with, Overrides, ResolveError, Resolved};
 use crate::results::{self, EpisodeSummary, ResultsError, Summary};
 use bus::{
-    declare_alive, open_session, wait_for_alive, BusError, Dims, EpisodeRequest, NodeName,
-    PolicyMsg, RolloutMsg, RunKeys, StatusMsg, TypedSubscriber, ZenohArgs, ZenohMode,
+    declare_alive, open_session, BusError, Dims, EpisodeRequest, NodeName, PolicyMsg, RolloutMsg,
+    RunKeys, StatusMsg, TypedSubscriber, ZenohArgs, ZenohMode,
 };
 use indicatif::{ProgressBar, ProgressStyle};
-use std::ffi::OsString;
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use thiserror::Error;
 
+mod launch;
 mod monitor;
 mod recording;
 use monitor::{episode_line, Monitor};
@@ -378,238 +378,31 @@ struct Run<'a> {
     resume: Option<&'a recording::Resume>,
 }
 
+/// Starts the processes, follows the run to its end, stops them, and
+/// writes the results.
 async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
-    let Run {
-        opts,
-        resolved,
-        dir,
-        keys,
-        session,
-        bus,
-        connect,
-        config_path,
-        plant_path,
-        started,
-        resume,
-    } = run;
-    let exp = &resolved.experiment;
     let t0 = Instant::now();
-    let bins = bin_dir(opts)?;
-    let plant_node = resolved.plant.node();
-    let common = |name: &str| -> Vec<OsString> {
-        let mut args: Vec<OsString> = vec![
-            "--run".into(),
-            keys.run().as_str().into(),
-            "--mode".into(),
-            "client".into(),
-        ];
-        for c in connect {
-            args.push("--connect".into());
-            args.push(c.into());
-        }
-        args.push("--node".into());
-        args.push(name.into());
-        args
-    };
-    let mut plant_args = common(plant_node);
-    plant_args.extend(["--config".into(), plant_path.as_os_str().to_owned()]);
-    if opts.realtime {
-        plant_args.push("--realtime".into());
-    }
-    let mut runner_args = common(RUNNER);
-    runner_args.extend([
-        "--state-dim".into(),
-        exp.state_dim().to_string().into(),
-        "--action-dim".into(),
-        exp.action_dim().to_string().into(),
-    ]);
-    let mut learner_args = common(LEARNER);
-    learner_args.extend([
-        "--experiment".into(),
-        config_path.as_os_str().to_owned(),
-        "--plant-node".into(),
-        plant_node.into(),
-        "--runner-node".into(),
-        RUNNER.into(),
-        "--wait-for".into(),
-        LAB.into(),
-    ]);
-    for node in &opts.wait_for {
-        learner_args.extend(["--wait-for".into(), node.into()]);
-    }
-    learner_args.extend(recording::learner_args(resume, opts.resume_exact));
-    if let Some(from) = &opts.from {
-        learner_args.extend(["--from".into(), from.join(LOG_FILE).into_os_string()]);
-    }
-    let env: Vec<(String, String)> = match std::env::var("RUST_LOG") {
-        Ok(_) => Vec::new(),
-        Err(_) => vec![("RUST_LOG".into(), "info,zenoh=warn".into())],
-    };
-    let plant_program = resolved
-        .plant
-        .program()
-        .map_or_else(|| bins.join(resolved.plant.binary()), Path::to_path_buf);
-    let specs = [
-        (plant_node, plant_program, plant_args),
-        (RUNNER, bins.join("policy-runner"), runner_args),
-        (LEARNER, bins.join("learner"), learner_args),
-    ];
-    let mut children = Children::new();
-    if opts.record {
-        recording::start_recorder(
-            &mut children,
-            session,
-            keys,
-            recording::RecorderStart {
-                program: bins.join("recorder"),
-                args: common(RECORDER),
-                env: env.clone(),
-                dir,
-                config_path,
-                resume,
-                timeout: opts.alive_timeout,
-                spawn: !opts.no_spawn.iter().any(|n| n == RECORDER),
-            },
-        )
-        .await?;
-    }
-    let mut nodes = Vec::new();
-    for (node, program, args) in specs {
-        nodes.push(NodeName::new(node).map_err(BusError::from)?);
-        if opts.no_spawn.iter().any(|n| n == node) {
-            continue;
-        }
-        children
-            .spawn(ChildSpec {
-                name: node.to_owned(),
-                program,
-                args,
-                env: env.clone(),
-                log: dir.join("logs").join(format!("{node}.log")),
-            })
-            .await?;
-    }
-    for node in &opts.wait_for {
-        nodes.push(NodeName::new(node).map_err(BusError::from)?);
-    }
+    let mut started = launch::start(&run).await?;
+    launch::wait_alive(&run, &mut started).await?;
+    let mut children = started.children;
     let learner_spawned = children.is_running(LEARNER);
-
-    let failed = |children: &Children, name: &str, status| LabError::ChildFailed {
-        name: name.to_owned(),
-        status: describe(status),
-        tail: children.tail(name).join("\n"),
-    };
-
-    // Every node alive, or a clear error.
-    let alive = tokio::select! {
-        r = wait_for_alive(session, keys, &nodes, opts.alive_timeout) => r.map_err(|e| match e {
-            BusError::NotAlive { missing, waited } => LabError::NotAlive {
-                missing: missing.join(", "),
-                waited,
-                logs: dir.join("logs").display().to_string(),
-            },
-            other => other.into(),
-        }),
-        exit = children.next_exit() => match exit {
-            Some(exit) => Err(failed(&children, &exit.name, exit.status)),
-            None => Ok(()),
-        },
-        () = shutdown_signal() => Err(LabError::Interrupted(dir.display().to_string())),
-    };
-    if let Err(err) = alive {
-        children
-            .shutdown(
-                &[RUNNER, plant_node, LEARNER, RECORDER],
-                Duration::from_secs(5),
-            )
-            .await;
-        return Err(err);
-    }
-
-    let total = exp.total_episodes() as u64;
-    let bar = ProgressBar::new(total);
-    bar.set_style(
-        ProgressStyle::with_template("{spinner} [{elapsed_precise}] episode {pos}/{len} {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    bar.enable_steady_tick(Duration::from_millis(200));
-    let say = |bar: &ProgressBar, line: String| {
-        if bar.is_hidden() {
-            println!("{line}");
-        } else {
-            bar.println(line);
-        }
-    };
-    say(
-        &bar,
-        format!(
-            "run {} in {} ({} random + {} learned episodes, {} mean, seed {})",
-            keys.run(),
-            dir.display(),
-            exp.protocol.random_episodes,
-            exp.protocol.learn_episodes,
-            exp.model.mean,
-            exp.seed
-        ),
-    );
-
-    let mut monitor = Monitor::new(resolved);
-    if let Some(r) = resume {
-        recording::seed_monitor(&mut monitor, r, resolved);
+    let total = run.resolved.experiment.total_episodes() as u64;
+    let bar = progress_bar(&run, total);
+    let mut monitor = Monitor::new(run.resolved);
+    if let Some(r) = run.resume {
+        recording::seed_monitor(&mut monitor, r, run.resolved);
         bar.set_position(monitor.done() as u64);
     }
-    let show = |bar: &ProgressBar, monitor: &Monitor, e: &EpisodeSummary| {
-        bar.set_position(monitor.done() as u64);
-        say(bar, episode_line(e, resolved.plant.score_unit()));
-        plot_paths(dir, resolved, monitor, e);
-    };
-    let outcome: Result<(), LabError> = loop {
-        let done_without_learner =
-            !learner_spawned && monitor.learner_done && monitor.rollouts.len() as u64 >= total;
-        if done_without_learner {
-            break Ok(());
-        }
-        tokio::select! {
-            // Requests before rollouts when both wait (fewer early rollouts).
-            biased;
-            exit = children.next_exit() => match exit {
-                Some(exit) if exit.name == LEARNER && exit.status.is_some_and(|s| s.success()) => break Ok(()),
-                Some(exit) if exit.name == RECORDER => recording::recorder_died(&children, exit.status, dir),
-                Some(exit) => break Err(failed(&children, &exit.name, exit.status)),
-                None => {
-                    // Nothing of ours is running; only an external learner can finish.
-                    tokio::time::sleep(Duration::from_millis(50)).await;
-                }
-            },
-            request = bus.episodes.recv_valid() => if let Some(r) = request {
-                if let Some(e) = monitor.on_request(r, resolved).cloned() {
-                    show(&bar, &monitor, &e);
-                }
-            },
-            rollout = bus.rollouts.recv_valid() => if let Some(r) = rollout {
-                if let Some(e) = monitor.on_rollout(r, resolved).cloned() {
-                    show(&bar, &monitor, &e);
-                }
-            },
-            policy = bus.policies.recv_valid() => if let Some(p) = policy {
-                monitor.on_policy(p);
-            },
-            status = bus.statuses.recv_valid() => if let Some(s) = status {
-                monitor.on_status(s);
-                bar.set_message(monitor.progress_message());
-            },
-            () = shutdown_signal() => break Err(LabError::Interrupted(dir.display().to_string())),
-        }
-    };
+    let outcome = watch(&run, &mut children, &mut monitor, &bar, learner_spawned).await;
     // The learner has what it needs once it exits; the last rollout may
     // still be on its way to us.
     if outcome.is_ok() {
         let deadline = tokio::time::Instant::now() + Duration::from_secs(5);
         while (monitor.rollouts.len() as u64) < total {
-            match tokio::time::timeout_at(deadline, bus.rollouts.recv_valid()).await {
+            match tokio::time::timeout_at(deadline, run.bus.rollouts.recv_valid()).await {
                 Ok(Some(r)) => {
-                    if let Some(e) = monitor.on_rollout(r, resolved).cloned() {
-                        show(&bar, &monitor, &e);
+                    if let Some(e) = monitor.on_rollout(r, run.resolved).cloned() {
+                        show(&run, &bar, &monitor, &e);
                     }
                 }
                 Ok(None) | Err(_) => break,
@@ -620,7 +413,7 @@ async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
     crate::plant::wait_for_plots();
     let ended = children
         .shutdown(
-            &[RUNNER, plant_node, LEARNER, RECORDER],
+            &launch::stop_order(run.resolved.plant.node()),
             Duration::from_secs(5),
         )
         .await;
@@ -628,22 +421,8 @@ async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
         tracing::debug!(name = %exit.name, status = %describe(exit.status), "stopped");
     }
 
-    let summary = Summary {
-        experiment: exp.name.clone(),
-        run: keys.run().to_string(),
-        seed: exp.seed,
-        mean: exp.model.mean.to_string(),
-        realtime: opts.realtime,
-        started: started.to_rfc3339(),
-        wall_secs: t0.elapsed().as_secs_f64(),
-        final_cost: monitor.episodes.last().map(|e| e.cost),
-        final_success: monitor.episodes.last().and_then(|e| e.success),
-        success_unit: resolved.plant.declared_unit().map(str::to_owned),
-        total_transitions: monitor.episodes.last().map_or(0, |e| e.total_transitions),
-        from_run: opts.from.as_ref().map(|d| d.display().to_string()),
-        episodes: monitor.episodes.clone(),
-    };
-    results::write_all(dir, &summary, &monitor.rollouts, &monitor.policies)?;
+    let summary = summarise(&run, &monitor, t0.elapsed());
+    results::write_all(run.dir, &summary, &monitor.rollouts, &monitor.policies)?;
     outcome?;
     if (monitor.rollouts.len() as u64) < total {
         return Err(LabError::Incomplete {
@@ -652,7 +431,119 @@ async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
         });
     }
     Ok(RunReport {
-        dir: dir.to_owned(),
+        dir: run.dir.to_owned(),
         summary,
     })
+}
+
+/// A line above the progress bar (or on stdout when there is none).
+fn say(bar: &ProgressBar, line: String) {
+    if bar.is_hidden() {
+        println!("{line}");
+    } else {
+        bar.println(line);
+    }
+}
+
+/// The bar over the run's episodes, after the run's opening line.
+fn progress_bar(run: &Run<'_>, total: u64) -> ProgressBar {
+    let exp = &run.resolved.experiment;
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} [{elapsed_precise}] episode {pos}/{len} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.enable_steady_tick(Duration::from_millis(200));
+    say(
+        &bar,
+        format!(
+            "run {} in {} ({} random + {} learned episodes, {} mean, seed {})",
+            run.keys.run(),
+            run.dir.display(),
+            exp.protocol.random_episodes,
+            exp.protocol.learn_episodes,
+            exp.model.mean,
+            exp.seed
+        ),
+    );
+    bar
+}
+
+/// An episode just completed: progress, its line, the plant's plots.
+fn show(run: &Run<'_>, bar: &ProgressBar, monitor: &Monitor, e: &EpisodeSummary) {
+    bar.set_position(monitor.done() as u64);
+    say(bar, episode_line(e, run.resolved.plant.score_unit()));
+    plot_paths(run.dir, run.resolved, monitor, e);
+}
+
+/// Follows the bus until the learner exits 0 (or, with an external
+/// learner, every rollout is in), a child fails, or Ctrl-C.
+async fn watch(
+    run: &Run<'_>,
+    children: &mut Children,
+    monitor: &mut Monitor,
+    bar: &ProgressBar,
+    learner_spawned: bool,
+) -> Result<(), LabError> {
+    let (bus, resolved) = (run.bus, run.resolved);
+    let total = resolved.experiment.total_episodes() as u64;
+    loop {
+        let done_without_learner =
+            !learner_spawned && monitor.learner_done && monitor.rollouts.len() as u64 >= total;
+        if done_without_learner {
+            return Ok(());
+        }
+        tokio::select! {
+            // Requests before rollouts when both wait (fewer early rollouts).
+            biased;
+            exit = children.next_exit() => match exit {
+                Some(exit) if exit.name == LEARNER && exit.status.is_some_and(|s| s.success()) => return Ok(()),
+                Some(exit) if exit.name == RECORDER => recording::recorder_died(children, exit.status, run.dir),
+                Some(exit) => return Err(launch::failed(children, &exit.name, exit.status)),
+                None => {
+                    // Nothing of ours is running; only an external learner can finish.
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                }
+            },
+            request = bus.episodes.recv_valid() => if let Some(r) = request {
+                if let Some(e) = monitor.on_request(r, resolved).cloned() {
+                    show(run, bar, monitor, &e);
+                }
+            },
+            rollout = bus.rollouts.recv_valid() => if let Some(r) = rollout {
+                if let Some(e) = monitor.on_rollout(r, resolved).cloned() {
+                    show(run, bar, monitor, &e);
+                }
+            },
+            policy = bus.policies.recv_valid() => if let Some(p) = policy {
+                monitor.on_policy(p);
+            },
+            status = bus.statuses.recv_valid() => if let Some(s) = status {
+                monitor.on_status(s);
+                bar.set_message(monitor.progress_message());
+            },
+            () = shutdown_signal() => return Err(LabError::Interrupted(run.dir.display().to_string())),
+        }
+    }
+}
+
+/// The run's `summary.json`.
+fn summarise(run: &Run<'_>, monitor: &Monitor, wall: Duration) -> Summary {
+    let exp = &run.resolved.experiment;
+    let last = monitor.episodes.last();
+    Summary {
+        experiment: exp.name.clone(),
+        run: run.keys.run().to_string(),
+        seed: exp.seed,
+        mean: exp.model.mean.to_string(),
+        realtime: run.opts.realtime,
+        started: run.started.to_rfc3339(),
+        wall_secs: wall.as_secs_f64(),
+        final_cost: last.map(|e| e.cost),
+        final_success: last.and_then(|e| e.success),
+        success_unit: run.resolved.plant.declared_unit().map(str::to_owned),
+        total_transitions: last.map_or(0, |e| e.total_transitions),
+        from_run: run.opts.from.as_ref().map(|d| d.display().to_string()),
+        episodes: monitor.episodes.clone(),
+    }
 }

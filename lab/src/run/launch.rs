@@ -1,0 +1,209 @@
+//! Starting a run's processes: their command lines, spawning them (the
+//! recorder first, see `recording.rs`) and waiting for every node's
+//! liveliness token.
+
+use super::{bin_dir, recording, shutdown_signal, LabError, Run, LAB, LEARNER, RUNNER};
+use crate::children::{describe, ChildSpec, Children};
+use bus::{wait_for_alive, BusError, NodeName};
+use std::ffi::OsString;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// The order children are stopped in: the recorder last, so its file
+/// holds everything the others said.
+pub fn stop_order(plant_node: &str) -> [&str; 4] {
+    [RUNNER, plant_node, LEARNER, recording::RECORDER]
+}
+
+/// The flags every child gets: the run, client mode, where to connect, and
+/// its node name.
+fn common_args(run: &Run<'_>, name: &str) -> Vec<OsString> {
+    let mut args: Vec<OsString> = vec![
+        "--run".into(),
+        run.keys.run().as_str().into(),
+        "--mode".into(),
+        "client".into(),
+    ];
+    for c in run.connect {
+        args.push("--connect".into());
+        args.push(c.into());
+    }
+    args.push("--node".into());
+    args.push(name.into());
+    args
+}
+
+/// One child to start: node name, program, arguments.
+struct Launch {
+    node: String,
+    program: PathBuf,
+    args: Vec<OsString>,
+}
+
+/// The plant, the runner and the learner, in the order they are started.
+fn launches(run: &Run<'_>, bins: &Path) -> Vec<Launch> {
+    let (opts, resolved) = (run.opts, run.resolved);
+    let exp = &resolved.experiment;
+    let plant_node = resolved.plant.node();
+
+    let mut plant = common_args(run, plant_node);
+    plant.extend(["--config".into(), run.plant_path.as_os_str().to_owned()]);
+    if opts.realtime {
+        plant.push("--realtime".into());
+    }
+    let mut runner = common_args(run, RUNNER);
+    runner.extend([
+        "--state-dim".into(),
+        exp.state_dim().to_string().into(),
+        "--action-dim".into(),
+        exp.action_dim().to_string().into(),
+    ]);
+    let mut learner = common_args(run, LEARNER);
+    learner.extend([
+        "--experiment".into(),
+        run.config_path.as_os_str().to_owned(),
+        "--plant-node".into(),
+        plant_node.into(),
+        "--runner-node".into(),
+        RUNNER.into(),
+        "--wait-for".into(),
+        LAB.into(),
+    ]);
+    for node in &opts.wait_for {
+        learner.extend(["--wait-for".into(), node.into()]);
+    }
+    learner.extend(recording::learner_args(run.resume, opts.resume_exact));
+    if let Some(from) = &opts.from {
+        learner.extend([
+            "--from".into(),
+            from.join(recording::LOG_FILE).into_os_string(),
+        ]);
+    }
+    let plant_program = resolved
+        .plant
+        .program()
+        .map_or_else(|| bins.join(resolved.plant.binary()), Path::to_path_buf);
+    vec![
+        Launch {
+            node: plant_node.to_owned(),
+            program: plant_program,
+            args: plant,
+        },
+        Launch {
+            node: RUNNER.to_owned(),
+            program: bins.join("policy-runner"),
+            args: runner,
+        },
+        Launch {
+            node: LEARNER.to_owned(),
+            program: bins.join("learner"),
+            args: learner,
+        },
+    ]
+}
+
+/// The children's environment: `RUST_LOG` as given, else `info,zenoh=warn`.
+fn child_env() -> Vec<(String, String)> {
+    match std::env::var("RUST_LOG") {
+        Ok(_) => Vec::new(),
+        Err(_) => vec![("RUST_LOG".into(), "info,zenoh=warn".into())],
+    }
+}
+
+/// The run's processes, started.
+pub struct Started {
+    /// The children `lab` spawned.
+    pub children: Children,
+    /// Every node the run waits for (spawned or not).
+    pub nodes: Vec<NodeName>,
+}
+
+/// Starts the recorder (and waits for it), then the plant, the runner and
+/// the learner, skipping the `--no-spawn` ones.
+pub async fn start(run: &Run<'_>) -> Result<Started, LabError> {
+    let opts = run.opts;
+    let bins = bin_dir(opts)?;
+    let env = child_env();
+    let mut children = Children::new();
+    if opts.record {
+        recording::start_recorder(
+            &mut children,
+            run.session,
+            run.keys,
+            recording::RecorderStart {
+                program: bins.join("recorder"),
+                args: common_args(run, recording::RECORDER),
+                env: env.clone(),
+                dir: run.dir,
+                config_path: run.config_path,
+                resume: run.resume,
+                timeout: opts.alive_timeout,
+                spawn: !opts.no_spawn.iter().any(|n| n == recording::RECORDER),
+            },
+        )
+        .await?;
+    }
+    let mut nodes = Vec::new();
+    for launch in launches(run, &bins) {
+        nodes.push(NodeName::new(&launch.node).map_err(BusError::from)?);
+        if opts.no_spawn.contains(&launch.node) {
+            continue;
+        }
+        children
+            .spawn(ChildSpec {
+                log: run.dir.join("logs").join(format!("{}.log", launch.node)),
+                name: launch.node,
+                program: launch.program,
+                args: launch.args,
+                env: env.clone(),
+            })
+            .await?;
+    }
+    for node in &opts.wait_for {
+        nodes.push(NodeName::new(node).map_err(BusError::from)?);
+    }
+    Ok(Started { children, nodes })
+}
+
+/// A child that ended early, with its status and last log lines.
+pub fn failed(
+    children: &Children,
+    name: &str,
+    status: Option<std::process::ExitStatus>,
+) -> LabError {
+    LabError::ChildFailed {
+        name: name.to_owned(),
+        status: describe(status),
+        tail: children.tail(name).join("\n"),
+    }
+}
+
+/// Waits for every node's liveliness token; on a child's early exit, a
+/// timeout or Ctrl-C stops the children and says why.
+pub async fn wait_alive(run: &Run<'_>, started: &mut Started) -> Result<(), LabError> {
+    let Started { children, nodes } = started;
+    let alive = tokio::select! {
+        r = wait_for_alive(run.session, run.keys, nodes, run.opts.alive_timeout) => r.map_err(|e| match e {
+            BusError::NotAlive { missing, waited } => LabError::NotAlive {
+                missing: missing.join(", "),
+                waited,
+                logs: run.dir.join("logs").display().to_string(),
+            },
+            other => other.into(),
+        }),
+        exit = children.next_exit() => match exit {
+            Some(exit) => Err(failed(children, &exit.name, exit.status)),
+            None => Ok(()),
+        },
+        () = shutdown_signal() => Err(LabError::Interrupted(run.dir.display().to_string())),
+    };
+    if alive.is_err() {
+        children
+            .shutdown(
+                &stop_order(run.resolved.plant.node()),
+                Duration::from_secs(5),
+            )
+            .await;
+    }
+    alive
+}
