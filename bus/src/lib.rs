@@ -190,8 +190,8 @@ pub use codec::{decode, encode, encoding_for};
 pub use liveliness::{AliveEvent, LivelinessWatch};
 #[cfg(feature = "transport")]
 pub use plant::{
-    CostFn, Fallback, Plant, PlantError, PlantNode, PlantNodeBuilder, PlantStats,
-    PlantStatsSnapshot, StepOutcome, StepTiming,
+    serve_plant, CostFn, Fallback, Plant, PlantArgs, PlantError, PlantNode, PlantNodeBuilder,
+    PlantStats, PlantStatsSnapshot, StepOutcome, StepTiming,
 };
 #[cfg(feature = "transport")]
 pub use session::{

@@ -651,3 +651,85 @@ impl<P: Plant> PlantNode<P> {
         }))
     }
 }
+
+/// The flags every plant binary takes (`#[command(flatten)]` them): the
+/// bus, lockstep or real time, the plant seed, the wire format and the
+/// node name. With [`serve_plant`] they are all a bridge's `main` needs
+/// besides its own plant.
+#[derive(Debug, Clone, PartialEq, clap::Args)]
+pub struct PlantArgs {
+    /// The Zenoh session and run namespace.
+    #[command(flatten)]
+    pub zenoh: crate::ZenohArgs,
+    /// Step on the wall clock every dt instead of waiting for each action
+    /// (lockstep, the default, exactly reproducible); a late action is
+    /// replaced by the fallback and counted in the rollout's late_steps.
+    #[arg(long)]
+    pub realtime: bool,
+    /// What replaces a late action in real-time mode.
+    #[arg(long, value_enum, default_value_t = Fallback::HoldLast, requires = "realtime")]
+    pub fallback: Fallback,
+    /// Deadline for an action after its state, milliseconds (real-time mode;
+    /// default one control period).
+    #[arg(long, value_name = "MS", requires = "realtime")]
+    pub action_deadline_ms: Option<u64>,
+    /// Plant seed, mixed with every episode's seed to seed the noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Wire format of the published states and rollouts.
+    #[arg(long, value_enum, default_value_t = WireFormat::Bincode)]
+    pub format: WireFormat,
+    /// Node name (status and liveliness keys); default the program's own
+    /// name.
+    #[arg(long)]
+    pub node: Option<NodeName>,
+}
+
+impl PlantArgs {
+    /// Lockstep, or real time with the fallback and deadline asked for.
+    pub fn timing(&self) -> StepTiming {
+        if self.realtime {
+            StepTiming::RealTime {
+                fallback: self.fallback,
+                action_deadline: self.action_deadline_ms.map(Duration::from_millis),
+            }
+        } else {
+            StepTiming::Lockstep
+        }
+    }
+}
+
+/// Serves `plant` (with per-state cost `cost`) on the bus as `args` say,
+/// under the node name `--node` or `default_node`, until the node ends or
+/// the process gets Ctrl-C or SIGTERM; then closes the session.
+pub async fn serve_plant<P: Plant>(
+    plant: P,
+    cost: impl Fn(&[f64]) -> f64 + Send + Sync + 'static,
+    args: &PlantArgs,
+    default_node: &str,
+) -> Result<(), BusError> {
+    let node_name = match &args.node {
+        Some(n) => n.clone(),
+        None => NodeName::new(default_node)?,
+    };
+    let keys = args.zenoh.keys()?;
+    let session = crate::open_session(&args.zenoh).await?;
+    let timing = args.timing();
+    let mut node = PlantNode::builder(plant, cost)
+        .timing(timing)
+        .format(args.format)
+        .alive_as(node_name.clone())
+        .build(&session, &keys)
+        .await?;
+    tracing::info!(run = %keys.run(), node = %node_name, ?timing, "plant ready");
+    let result = tokio::select! {
+        r = node.run() => r,
+        r = crate::cli::shutdown_signal() => r,
+    };
+    drop(node);
+    let closed = session.close().await.map_err(|e| BusError::Zenoh {
+        context: "closing the Zenoh session".into(),
+        source: e,
+    });
+    result.and(closed)
+}

@@ -1,12 +1,11 @@
 //! `sim-robotino`: the Robotino XT simulator as a plant node on the bus.
 
 use anyhow::{Context, Result};
-use bus::{Fallback, NodeName, PlantNode, StepTiming, WireFormat, ZenohArgs};
+use bus::PlantArgs;
 use clap::{Parser, Subcommand};
 use sim_robotino::{RobotinoConfig, RobotinoPlant, TargetId};
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::Duration;
 
 /// Festo Robotino XT (omni base and two-segment pneumatic continuum arm,
 /// PILCO paper §III-B) served over Zenoh.
@@ -34,19 +33,7 @@ struct Cli {
     #[command(subcommand)]
     command: Option<Command>,
     #[command(flatten)]
-    zenoh: ZenohArgs,
-    /// Step on the wall clock every dt (0.5 s) instead of waiting for each
-    /// action (lockstep, the default, exactly reproducible); a late action is
-    /// replaced by the fallback and counted in the rollout's late_steps.
-    #[arg(long)]
-    realtime: bool,
-    /// What replaces a late action in real-time mode.
-    #[arg(long, value_enum, default_value_t = Fallback::HoldLast, requires = "realtime")]
-    fallback: Fallback,
-    /// Deadline for an action after its state, milliseconds (real-time mode;
-    /// default one control period).
-    #[arg(long, value_name = "MS", requires = "realtime")]
-    action_deadline_ms: Option<u64>,
+    plant: PlantArgs,
     /// Robotino configuration (TOML, fields of sim_robotino::RobotinoConfig;
     /// missing fields take the specification's values, unknown fields are
     /// errors).
@@ -56,15 +43,6 @@ struct Cli {
     /// configuration (default: the configuration's, the mug).
     #[arg(long, value_enum)]
     target: Option<TargetArg>,
-    /// Plant seed, mixed with every episode's seed to seed the noise.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Wire format of the published states and rollouts.
-    #[arg(long, value_enum, default_value_t = WireFormat::Bincode)]
-    format: WireFormat,
-    /// Node name (status and liveliness keys).
-    #[arg(long, default_value = "sim-robotino")]
-    node: NodeName,
 }
 
 #[derive(Debug, Subcommand)]
@@ -166,36 +144,11 @@ fn load_config(path: Option<&PathBuf>, target: Option<TargetArg>) -> Result<Robo
 
 async fn run(cli: Cli) -> Result<()> {
     let config = load_config(cli.config.as_ref(), cli.target)?;
-    let target = config.cost.target;
-    let plant = RobotinoPlant::new(config, cli.seed).context("building the Robotino")?;
+    tracing::info!(target = ?config.cost.target, "robotino");
+    let plant = RobotinoPlant::new(config, cli.plant.seed).context("building the Robotino")?;
     let cost = plant.cost_fn();
-    let timing = if cli.realtime {
-        StepTiming::RealTime {
-            fallback: cli.fallback,
-            action_deadline: cli.action_deadline_ms.map(Duration::from_millis),
-        }
-    } else {
-        StepTiming::Lockstep
-    };
-    let keys = cli.zenoh.keys()?;
-    let session = bus::open_session(&cli.zenoh).await?;
-    let mut node = PlantNode::builder(plant, cost)
-        .timing(timing)
-        .format(cli.format)
-        .alive_as(cli.node.clone())
-        .build(&session, &keys)
-        .await?;
-    tracing::info!(run = %keys.run(), node = %cli.node, ?timing, ?target, "robotino ready");
-    let result = tokio::select! {
-        r = node.run() => r.map_err(anyhow::Error::from),
-        r = bus::cli::shutdown_signal() => r.map_err(anyhow::Error::from),
-    };
-    drop(node);
-    session
-        .close()
-        .await
-        .map_err(|e| anyhow::anyhow!("closing the Zenoh session: {e}"))?;
-    result
+    bus::serve_plant(plant, cost, &cli.plant, "sim-robotino").await?;
+    Ok(())
 }
 
 #[tokio::main]
@@ -245,10 +198,13 @@ mod tests {
             "watering-can",
         ])
         .unwrap();
-        assert!(cli.realtime);
+        assert!(cli.plant.realtime);
         assert_eq!(cli.target, Some(TargetArg::WateringCan));
-        assert_eq!(cli.zenoh.connect, vec!["tcp/127.0.0.1:7447".to_owned()]);
-        assert_eq!(cli.node.as_str(), "sim-robotino");
+        assert_eq!(
+            cli.plant.zenoh.connect,
+            vec!["tcp/127.0.0.1:7447".to_owned()]
+        );
+        assert_eq!(cli.plant.node, None);
         let config = load_config(None, cli.target).unwrap();
         assert_eq!(config.cost.target, TargetId::WateringCan);
         assert_eq!(load_config(None, None).unwrap(), RobotinoConfig::default());

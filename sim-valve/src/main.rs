@@ -1,12 +1,11 @@
 //! `sim-valve`: the throttle valve as a plant node on the bus.
 
 use anyhow::{Context, Result};
-use bus::{Fallback, NodeName, PlantNode, StepTiming, WireFormat, ZenohArgs};
+use bus::PlantArgs;
 use clap::{Parser, Subcommand};
 use sim_valve::{ValveConfig, ValvePlant};
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::Duration;
 
 /// Throttle-valve plant (PILCO paper Eq. 17) served over Zenoh.
 ///
@@ -25,32 +24,11 @@ struct Cli {
     #[command(subcommand)]
     command: Option<Command>,
     #[command(flatten)]
-    zenoh: ZenohArgs,
-    /// Step on the wall clock every dt (0.2 s) instead of waiting for each
-    /// action (lockstep, the default, exactly reproducible); a late action is
-    /// replaced by the fallback and counted in the rollout's late_steps.
-    #[arg(long)]
-    realtime: bool,
-    /// What replaces a late action in real-time mode.
-    #[arg(long, value_enum, default_value_t = Fallback::HoldLast, requires = "realtime")]
-    fallback: Fallback,
-    /// Deadline for an action after its state, milliseconds (real-time mode;
-    /// default one control period).
-    #[arg(long, value_name = "MS", requires = "realtime")]
-    action_deadline_ms: Option<u64>,
+    plant: PlantArgs,
     /// Valve configuration (TOML, fields of sim_valve::ValveConfig; missing
     /// fields take the specification's values, unknown fields are errors).
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
-    /// Plant seed, mixed with every episode's seed to seed the noise.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Wire format of the published states and rollouts.
-    #[arg(long, value_enum, default_value_t = WireFormat::Bincode)]
-    format: WireFormat,
-    /// Node name (status and liveliness keys).
-    #[arg(long, default_value = "sim-valve")]
-    node: NodeName,
 }
 
 #[derive(Debug, Subcommand)]
@@ -84,35 +62,10 @@ fn load_config(path: Option<&PathBuf>) -> Result<ValveConfig> {
 
 async fn run(cli: Cli) -> Result<()> {
     let config = load_config(cli.config.as_ref())?;
-    let plant = ValvePlant::new(config, cli.seed).context("building the valve")?;
+    let plant = ValvePlant::new(config, cli.plant.seed).context("building the valve")?;
     let cost = plant.cost_fn();
-    let timing = if cli.realtime {
-        StepTiming::RealTime {
-            fallback: cli.fallback,
-            action_deadline: cli.action_deadline_ms.map(Duration::from_millis),
-        }
-    } else {
-        StepTiming::Lockstep
-    };
-    let keys = cli.zenoh.keys()?;
-    let session = bus::open_session(&cli.zenoh).await?;
-    let mut node = PlantNode::builder(plant, cost)
-        .timing(timing)
-        .format(cli.format)
-        .alive_as(cli.node.clone())
-        .build(&session, &keys)
-        .await?;
-    tracing::info!(run = %keys.run(), node = %cli.node, ?timing, "valve ready");
-    let result = tokio::select! {
-        r = node.run() => r.map_err(anyhow::Error::from),
-        r = bus::cli::shutdown_signal() => r.map_err(anyhow::Error::from),
-    };
-    drop(node);
-    session
-        .close()
-        .await
-        .map_err(|e| anyhow::anyhow!("closing the Zenoh session: {e}"))?;
-    result
+    bus::serve_plant(plant, cost, &cli.plant, "sim-valve").await?;
+    Ok(())
 }
 
 #[tokio::main]
