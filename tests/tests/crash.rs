@@ -68,7 +68,7 @@ async fn a_crashed_plant_fails_the_run_with_its_status_and_log() {
         done.stderr
     );
     // The last log lines of the plant are part of the report.
-    assert!(done.stderr.contains("valve ready"), "{}", done.stderr);
+    assert!(done.stderr.contains("plant ready"), "{}", done.stderr);
     for (pid, name) in &children {
         let gone = kill(Pid::from_raw(*pid), None).is_err();
         assert!(gone, "{name} ({pid}) outlived lab");
