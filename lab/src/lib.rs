@@ -27,8 +27,9 @@
 //! (naming the field) and nothing starts. The resolved table goes to the
 //! run's `config.toml` under `[plant]` and to its `plant.toml`, which the
 //! program gets as `--config` when `lab` starts it (with the Zenoh flags
-//! `--run`, `--mode client`, `--connect`, `--node <file name>` and, if
-//! asked, `--realtime`). If the resolution says `plots = true`, `lab` runs
+//! `--run`, `--mode client`, `--connect`, `--node <file name>` (or the
+//! name of `lab run --plant-node`) and, if
+//! asked, `--realtime` and `--format json` for `lab run --encoding json`). If the resolution says `plots = true`, `lab` runs
 //! `<binary> plot` after every episode, into `<run dir>/paths/`. Success is
 //! the experiment's declared `[task.success]` (which state entries,
 //! target, window, measure, threshold, unit and scale:

@@ -90,9 +90,24 @@ struct RunArgs {
     /// then on PATH.
     #[arg(long, value_name = "DIR")]
     bin_dir: Option<PathBuf>,
-    /// Seconds to wait for every node's liveliness token.
+    /// Seconds to wait for every node's liveliness token (lab and the
+    /// learner both wait this long).
     #[arg(long, value_name = "SECS", default_value_t = 60)]
     alive_timeout_secs: u64,
+    /// Seconds the learner waits for one episode's rollout (default: the
+    /// learner's, 600).
+    #[arg(long, value_name = "SECS")]
+    episode_timeout_secs: Option<u64>,
+    /// Wire format the plant, the runner and the learner publish in (every
+    /// receiver accepts both; json for a bridge that reads no bincode). The
+    /// plant program is given `--format json`.
+    #[arg(long, value_enum, default_value_t = bus::WireFormat::Bincode)]
+    encoding: bus::WireFormat,
+    /// The plant's node name, given to it as --node and waited for
+    /// (default: its program's file name, e.g. sim-valve); with --no-spawn
+    /// NAME, the name of a plant started elsewhere.
+    #[arg(long, value_name = "NAME")]
+    plant_node: Option<bus::NodeName>,
     /// Run the plant on the wall clock (late actions replaced by a fallback).
     #[arg(long)]
     realtime: bool,
@@ -136,6 +151,9 @@ async fn run(args: RunArgs) -> Result<(), LabError> {
         no_spawn: args.no_spawn,
         bin_dir: args.bin_dir,
         alive_timeout: Duration::from_secs(args.alive_timeout_secs),
+        episode_timeout: args.episode_timeout_secs.map(Duration::from_secs),
+        encoding: args.encoding,
+        plant_node: args.plant_node,
         realtime: args.realtime,
         wait_for: args.wait_for,
         record: !args.no_record,

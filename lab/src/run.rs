@@ -150,8 +150,18 @@ pub struct RunOptions {
     pub no_spawn: Vec<String>,
     /// Where the binaries are (default: next to `lab`).
     pub bin_dir: Option<PathBuf>,
-    /// How long to wait for every node's liveliness token.
+    /// How long to wait for every node's liveliness token (`lab` and the
+    /// learner, which is given it as `--alive-timeout-secs`).
     pub alive_timeout: Duration,
+    /// How long the learner waits for one episode's rollout
+    /// (`--episode-timeout-secs`); `None`: the learner's default.
+    pub episode_timeout: Option<Duration>,
+    /// Wire format the plant, the runner and the learner publish in
+    /// (`--format`); every receiver accepts both.
+    pub encoding: bus::WireFormat,
+    /// The plant's node name (`--node`, and what the learner and `lab`
+    /// wait for); default its program's file name.
+    pub plant_node: Option<NodeName>,
     /// Run the plant in real-time mode.
     pub realtime: bool,
     /// Further nodes (e.g. a recorder) that must be alive before the first
@@ -395,7 +405,10 @@ async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
     let exp = &resolved.experiment;
     let t0 = Instant::now();
     let bins = bin_dir(opts)?;
-    let plant_node = resolved.plant.node();
+    let plant_node = opts
+        .plant_node
+        .as_ref()
+        .map_or(resolved.plant.node(), NodeName::as_str);
     let common = |name: &str| -> Vec<OsString> {
         let mut args: Vec<OsString> = vec![
             "--run".into(),
@@ -411,11 +424,17 @@ async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
         args.push(name.into());
         args
     };
+    let format_args = |args: &mut Vec<OsString>| {
+        if opts.encoding == bus::WireFormat::Json {
+            args.extend(["--format".into(), "json".into()]);
+        }
+    };
     let mut plant_args = common(plant_node);
     plant_args.extend(["--config".into(), plant_path.as_os_str().to_owned()]);
     if opts.realtime {
         plant_args.push("--realtime".into());
     }
+    format_args(&mut plant_args);
     let mut runner_args = common(RUNNER);
     runner_args.extend([
         "--state-dim".into(),
@@ -423,6 +442,7 @@ async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
         "--action-dim".into(),
         exp.action_dim().to_string().into(),
     ]);
+    format_args(&mut runner_args);
     let mut learner_args = common(LEARNER);
     learner_args.extend([
         "--experiment".into(),
@@ -433,7 +453,18 @@ async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
         RUNNER.into(),
         "--wait-for".into(),
         LAB.into(),
+        // The learner waits for the nodes as long as lab does (its own
+        // default, 30 s, would give up first).
+        "--alive-timeout-secs".into(),
+        opts.alive_timeout.as_secs().max(1).to_string().into(),
     ]);
+    format_args(&mut learner_args);
+    if let Some(t) = opts.episode_timeout {
+        learner_args.extend([
+            "--episode-timeout-secs".into(),
+            t.as_secs().max(1).to_string().into(),
+        ]);
+    }
     for node in &opts.wait_for {
         learner_args.extend(["--wait-for".into(), node.into()]);
     }

@@ -211,6 +211,40 @@ pub struct CostSpec {
     pub wrap_angles: Vec<usize>,
 }
 
+impl CostSpec {
+    /// The real cost of one state, `c(x) = Σ_k 1 − exp(−½ Σ_i w_k[i] e_i²)`,
+    /// with `e_i = x[i] − target[i]` and, for a wrapped angle, `e_i²` the
+    /// squared chord `4 sin²((x[i] − target[i]) / 2)`: what a plant puts in
+    /// its rollouts' `step_costs` (docs/protocol.md). NaN if `x` does not
+    /// have one entry per target (so the rollout is refused, not scored).
+    pub fn evaluate(&self, x: &[f64]) -> f64 {
+        if x.len() != self.target.len() {
+            return f64::NAN;
+        }
+        let sq: Vec<f64> = x
+            .iter()
+            .zip(&self.target)
+            .enumerate()
+            .map(|(i, (xi, gi))| {
+                if self.wrap_angles.contains(&i) {
+                    4.0 * ((xi - gi) / 2.0).sin().powi(2)
+                } else {
+                    (xi - gi) * (xi - gi)
+                }
+            })
+            .collect();
+        self.weights
+            .terms()
+            .iter()
+            .map(|w| {
+                let quad: f64 = w.iter().zip(&sq).map(|(w, e)| w * e).sum();
+                // 1 − e^{−q/2} without cancellation near the goal.
+                -(-0.5 * quad).exp_m1()
+            })
+            .sum()
+    }
+}
+
 /// `cost.weights`: one diagonal, or one per term of a sum.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(untagged)]
@@ -372,6 +406,32 @@ impl PlantView {
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
+
+    #[test]
+    fn cost_evaluates_sums_and_chords() {
+        let valve = CostSpec {
+            target: vec![90.0, 0.0],
+            weights: CostWeights::One(vec![0.01, 0.0]),
+            wrap_angles: vec![],
+        };
+        // sim-valve's cost at its start state (sim_valve::cost).
+        let want = 1.0 - (-0.5f64 * 0.01 * 80.0 * 80.0).exp();
+        assert!((valve.evaluate(&[10.0, 3.0]) - want).abs() < 1e-15);
+        assert_eq!(valve.evaluate(&[90.0, 7.0]), 0.0);
+        assert!(valve.evaluate(&[1.0]).is_nan());
+        let pendulum = CostSpec {
+            target: vec![0.0, 0.0],
+            weights: CostWeights::Sum(vec![vec![2.0, 0.3], vec![8.0, 0.0]]),
+            wrap_angles: vec![0],
+        };
+        let (theta, rate) = (3.0f64, 0.5f64);
+        let chord2 = (theta.cos() - 1.0).powi(2) + theta.sin().powi(2);
+        let want = (1.0 - (-0.5 * (2.0 * chord2 + 0.3 * rate * rate)).exp())
+            + (1.0 - (-0.5 * 8.0 * chord2).exp());
+        assert!((pendulum.evaluate(&[theta, rate]) - want).abs() < 1e-14);
+        let turned = pendulum.evaluate(&[theta + std::f64::consts::TAU, rate]);
+        assert!((turned - want).abs() < 1e-12);
+    }
 
     const VIEW: &str = r#"
 name = "x"
