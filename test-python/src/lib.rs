@@ -1,6 +1,8 @@
 //! The Python interpreter of the tests that check our files with
 //! independent Python tools (the `mcap` and `jsonschema` packages pinned in
-//! `test-python/requirements.txt`).
+//! `test-python/requirements.txt`) and of the tests that run the Python
+//! bridge (`bridges/python`, the `pilco_bridge` package, with
+//! `eclipse-zenoh` and `gymnasium`, pinned in the same file).
 //!
 //! A test that needs Python calls [`python`]. It never passes silently
 //! without it:
@@ -9,8 +11,9 @@
 //!    import the pinned packages.
 //! 2. Otherwise a virtualenv under the workspace's target directory,
 //!    `<target>/test-python/venv`, bootstrapped on first use with
-//!    `python3 -m venv` and `pip install -r requirements.txt` (PyPI must be
-//!    reachable then) and reused by later runs. Concurrent test binaries
+//!    `python3 -m venv`, `pip install -r requirements.txt` and
+//!    `pip install --no-deps -e bridges/python` (PyPI must be reachable
+//!    then) and reused by later runs. Concurrent test binaries
 //!    take turns through an exclusive file lock
 //!    (`<target>/test-python/lock`); the virtualenv counts as complete only
 //!    once its stamp file (the requirements it was built with, written by an
@@ -36,7 +39,12 @@ pub const REQUIREMENTS: &str = include_str!("../requirements.txt");
 pub const PYTHON_VAR: &str = "PILCO_PYTHON";
 
 /// The modules the checks import.
-const MODULES: &str = "mcap, jsonschema";
+const MODULES: &str = "mcap, jsonschema, zenoh, gymnasium, pilco_bridge";
+
+/// The Python bridge package, installed editable (`pip install -e`).
+fn bridge_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../bridges/python")
+}
 
 /// Why no usable Python was found: what is missing and how to install it.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -81,8 +89,9 @@ fn pins() -> String {
 
 fn how_to_install() -> String {
     format!(
-        "The Python checks need Python 3 with {pins}. Either set {PYTHON_VAR} to such an \
-         interpreter, e.g.\n    python3 -m venv .venv && .venv/bin/pip install {pins} && \
+        "The Python checks need Python 3 with {pins} and the bridge package (bridges/python). \
+         Either set {PYTHON_VAR} to such an interpreter, e.g.\n    python3 -m venv .venv && \
+         .venv/bin/pip install {pins} && .venv/bin/pip install --no-deps -e bridges/python && \
          export {PYTHON_VAR}=$PWD/.venv/bin/python\nor provide `python3` with its venv module \
          (Debian/Ubuntu: apt install python3-venv) and access to PyPI, so that the tests \
          bootstrap their own virtualenv under target/.",
@@ -102,10 +111,12 @@ fn given(python: OsString) -> Result<PathBuf, Missing> {
     check_imports(&python).map_err(|why| {
         Missing(format!(
             "{PYTHON_VAR}={} is not usable: {why}\nInstall the packages into it with `{} -m pip \
-             install {}`, or unset {PYTHON_VAR} to let the tests bootstrap a virtualenv.",
+             install {}` and `{} -m pip install --no-deps -e bridges/python`, or unset \
+             {PYTHON_VAR} to let the tests bootstrap a virtualenv.",
             python.display(),
             python.display(),
-            pins()
+            pins(),
+            python.display()
         ))
     })?;
     Ok(python)
@@ -183,6 +194,18 @@ fn bootstrap(dir: &Path) -> Result<PathBuf, Missing> {
         ])
         .arg(&requirements))
     .map_err(|e| fail(format!("pip install -r {}: {e}", requirements.display())))?;
+    run(Command::new(&python)
+        .args([
+            "-m",
+            "pip",
+            "install",
+            "--quiet",
+            "--disable-pip-version-check",
+            "--no-deps",
+            "-e",
+        ])
+        .arg(bridge_dir()))
+    .map_err(|e| fail(format!("pip install -e {}: {e}", bridge_dir().display())))?;
     check_imports(&python).map_err(fail)?;
     let tmp = venv.join(".pilco-requirements.tmp");
     fs::write(&tmp, REQUIREMENTS)
@@ -218,12 +241,20 @@ mod tests {
 
     #[test]
     fn the_pins_are_the_ones_ci_installs() {
-        assert_eq!(pins(), "mcap==1.6.0 jsonschema==4.26.0");
+        assert_eq!(
+            pins(),
+            "mcap==1.6.0 jsonschema==4.26.0 eclipse-zenoh==1.10.2 gymnasium==1.4.0 \
+             numpy==2.4.6 pytest==9.2.0"
+        );
         let ci = fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../.ci/run"))
             .unwrap_or_default();
         assert!(
             ci.contains("test-python/requirements.txt"),
             ".ci/run installs test-python/requirements.txt"
+        );
+        assert!(
+            ci.contains("-e bridges/python"),
+            ".ci/run installs the bridge package"
         );
     }
 
@@ -236,7 +267,7 @@ mod tests {
             "{text}"
         );
         assert!(
-            text.contains("pip install mcap==1.6.0 jsonschema==4.26.0"),
+            text.contains("pip install mcap==1.6.0 jsonschema==4.26.0 eclipse-zenoh==1.10.2"),
             "{text}"
         );
     }

@@ -11,10 +11,12 @@ jsonschema and valid JSON Schema text), every message read by
 iter_messages, the metadata records, the bincode StateMsg payloads decoded
 with `struct` against the expected values, and that every message of the
 JSON export decodes with Python's json and validates against its channel's
-schema (with `jsonschema`, if installed). Exits non-zero on any mismatch.
+schema (with `jsonschema`, required), and every schema record is the committed
+docs/schemas/<name>.json. Exits non-zero on any mismatch.
 """
 
 import json
+from pathlib import Path
 import struct
 import sys
 from collections import Counter
@@ -83,11 +85,12 @@ def main():
         check(names["pilco.recording"]["run"] == expected["run"], "pilco.recording run")
         check(names["pilco.recording.end"]["dropped"] == "0", "drops recorded")
 
-    try:
-        import jsonschema
-    except ImportError:
-        jsonschema = None
-        print("note: jsonschema not installed; JSON Schema validation skipped", file=sys.stderr)
+    # Required: a missing validator fails the check, it never skips it.
+    import jsonschema
+
+    # The schema records are the committed docs/schemas (what bridge
+    # authors read), which bus/tests/docs.rs keeps equal to the Rust types.
+    schemas_dir = Path(__file__).resolve().parents[3] / "docs" / "schemas"
 
     with open(exported, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
@@ -95,8 +98,13 @@ def main():
         for schema, channel, message in reader.iter_messages():
             check(channel.message_encoding == "json", f"{channel.topic}: {channel.message_encoding}")
             value = json.loads(message.data)
-            if schema is not None and jsonschema is not None:
-                jsonschema.validate(value, json.loads(schema.data))
+            if schema is not None:
+                record = json.loads(schema.data)
+                committed = schemas_dir / f"{schema.name}.json"
+                check(committed.is_file(), f"{schema.name}: no {committed}")
+                check(record == json.loads(committed.read_text()),
+                      f"{schema.name}: the log's schema record is not {committed}")
+                jsonschema.validate(value, record)
             n += 1
         exported_total = sum(
             c["count"] for c in expected["channels"].values() if c["schema"] is not None
