@@ -1,5 +1,6 @@
 //! Support for the end-to-end tests in `tests/tests/`, which spawn the real
-//! binaries (`lab`, `sim-valve`, `policy-runner`, `learner`, `recorder`).
+//! binaries (`lab`, `sim-valve`, `policy-runner`, `learner`, `recorder`,
+//! `stub-robot`).
 //!
 //! # Finding the binaries
 //!
@@ -7,7 +8,8 @@
 //! these live in other packages. So [`bin_dir`] takes the directory the test
 //! executable was built into (`<target>/<profile>/deps/..`, the directory
 //! cargo puts every binary of that profile in) and, once per test process,
-//! runs `cargo build -p lab -p sim-valve -p policy-runner -p learner -p recorder` with
+//! runs `cargo build -p lab -p sim-valve -p policy-runner -p learner -p recorder
+//! -p bridge-template` (the last for `stub-robot`, the Rust bridge template) with
 //! the same cargo, profile and target directory, so the binaries are never
 //! stale. Set `E2E_NO_BUILD=1` to skip the build (binaries already built);
 //! `E2E_CARGO_ARGS` adds arguments to it (e.g. `--locked`).
@@ -76,6 +78,8 @@ fn build() -> Result<PathBuf, String> {
             "learner",
             "-p",
             "recorder",
+            "-p",
+            "bridge-template",
         ]);
     // `cargo test` gives this process the package's own variables
     // (CARGO_MANIFEST_DIR, CARGO_PKG_*, ...). Build scripts that watch one
