@@ -173,9 +173,10 @@ def test_realtime_late_actions_get_the_fallback(rig_factory):
     _, rollout = rig.rollouts.json(what="the rollout")
     assert rollout["late_steps"] == 3
     assert rollout["actions_applied"] == [[0.5]] * 4
-    # Real time: the states come one period apart on the wall clock.
-    for a, b in zip(ticks, ticks[1:]):
-        assert 0.04 < b - a < 0.2, ticks
+    # Real time: state k is published at its tick k·dt on the wall clock,
+    # never before (after it only by scheduling delays).
+    for k, t in enumerate(ticks):
+        assert k * 0.05 - 1e-3 <= t < k * 0.05 + 0.5, ticks
 
 
 def test_realtime_zero_fallback(rig_factory):
