@@ -86,6 +86,8 @@ fn committed_schemas_match_the_rust_types() {
 /// One worked example: a name (the marker) and the message.
 struct Example {
     name: &'static str,
+    /// The codec's JSON text (fields in declaration order).
+    json_text: String,
     json: Value,
     bincode: Vec<u8>,
     known: KnownType,
@@ -112,6 +114,7 @@ fn example<M: Message>(name: &'static str, msg: M) -> Example {
     );
     Example {
         name,
+        json_text: String::from_utf8(json_bytes.clone()).expect("UTF-8 JSON"),
         json: serde_json::from_slice(&json_bytes).expect("JSON parses"),
         bincode,
         known: KnownType::from_type_name(M::TYPE_NAME).expect("a known type"),
@@ -354,8 +357,6 @@ fn annotate(e: &Example) -> String {
 }
 
 fn rendered(e: &Example) -> String {
-    let json = serde_json::to_string(&e.json).expect("JSON");
-    let pretty = serde_json::to_string_pretty(&e.json).expect("JSON");
     let mut out = String::new();
     let _ = writeln!(
         out,
@@ -363,11 +364,7 @@ fn rendered(e: &Example) -> String {
         e.known.encoding_text(WireFormat::Json),
         e.known.encoding_text(WireFormat::Bincode)
     );
-    if pretty.len() > 100 && pretty.lines().count() < 40 {
-        let _ = writeln!(out, "```json\n{pretty}\n```\n");
-    } else {
-        let _ = writeln!(out, "```json\n{json}\n```\n");
-    }
+    let _ = writeln!(out, "```json\n{}\n```\n", e.json_text);
     let _ = write!(out, "```text\n{}```", annotate(e));
     out
 }
