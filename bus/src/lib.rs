@@ -3,9 +3,11 @@
 //! plant-node loop.
 //!
 //! This crate depends on nothing of `pilco`: controller parameters travel
-//! as plain numbers ([`ControllerParams`]). This page is the protocol
-//! reference for anyone bridging a robot, or writing a node, in another
-//! language.
+//! as plain numbers ([`ControllerParams`]). This page summarises the
+//! protocol; the full reference for anyone bridging a robot, or writing a
+//! node, in another language is `docs/protocol.md` (every message's fields,
+//! units and bincode layout, generated from these types), with the JSON
+//! Schemas in `docs/schemas/` (both checked by `tests/docs.rs`).
 //!
 //! # Features
 //!
