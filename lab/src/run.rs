@@ -150,8 +150,18 @@ pub struct RunOptions {
     pub no_spawn: Vec<String>,
     /// Where the binaries are (default: next to `lab`).
     pub bin_dir: Option<PathBuf>,
-    /// How long to wait for every node's liveliness token.
+    /// How long to wait for every node's liveliness token (`lab` and the
+    /// learner, which is given it as `--alive-timeout-secs`).
     pub alive_timeout: Duration,
+    /// How long the learner waits for one episode's rollout
+    /// (`--episode-timeout-secs`); `None`: the learner's default.
+    pub episode_timeout: Option<Duration>,
+    /// Wire format the plant, the runner and the learner publish in
+    /// (`--format`); every receiver accepts both.
+    pub encoding: bus::WireFormat,
+    /// The plant's node name (`--node`, and what the learner and `lab`
+    /// wait for); default its program's file name.
+    pub plant_node: Option<NodeName>,
     /// Run the plant in real-time mode.
     pub realtime: bool,
     /// Further nodes (e.g. a recorder) that must be alive before the first
@@ -412,10 +422,7 @@ async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
     bar.finish_and_clear();
     crate::plant::wait_for_plots();
     let ended = children
-        .shutdown(
-            &launch::stop_order(run.resolved.plant.node()),
-            Duration::from_secs(5),
-        )
+        .shutdown(&launch::stop_order(&run), Duration::from_secs(5))
         .await;
     for exit in ended {
         tracing::debug!(name = %exit.name, status = %describe(exit.status), "stopped");

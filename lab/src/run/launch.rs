@@ -9,10 +9,25 @@ use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+/// The plant's node name: `--plant-node`, else the plant's resolution's.
+pub fn plant_node<'a>(run: &Run<'a>) -> &'a str {
+    run.opts
+        .plant_node
+        .as_ref()
+        .map_or(run.resolved.plant.node(), NodeName::as_str)
+}
+
 /// The order children are stopped in: the recorder last, so its file
 /// holds everything the others said.
-pub fn stop_order(plant_node: &str) -> [&str; 4] {
-    [RUNNER, plant_node, LEARNER, recording::RECORDER]
+pub fn stop_order<'a>(run: &Run<'a>) -> [&'a str; 4] {
+    [RUNNER, plant_node(run), LEARNER, recording::RECORDER]
+}
+
+/// `--format json` for a child when the run speaks JSON (`--encoding json`).
+fn format_args(run: &Run<'_>, args: &mut Vec<OsString>) {
+    if run.opts.encoding == bus::WireFormat::Json {
+        args.extend(["--format".into(), "json".into()]);
+    }
 }
 
 /// The flags every child gets: the run, client mode, where to connect, and
@@ -44,13 +59,14 @@ struct Launch {
 fn launches(run: &Run<'_>, bins: &Path) -> Vec<Launch> {
     let (opts, resolved) = (run.opts, run.resolved);
     let exp = &resolved.experiment;
-    let plant_node = resolved.plant.node();
+    let plant_node = plant_node(run);
 
     let mut plant = common_args(run, plant_node);
     plant.extend(["--config".into(), run.plant_path.as_os_str().to_owned()]);
     if opts.realtime {
         plant.push("--realtime".into());
     }
+    format_args(run, &mut plant);
     let mut runner = common_args(run, RUNNER);
     runner.extend([
         "--state-dim".into(),
@@ -58,6 +74,7 @@ fn launches(run: &Run<'_>, bins: &Path) -> Vec<Launch> {
         "--action-dim".into(),
         exp.action_dim().to_string().into(),
     ]);
+    format_args(run, &mut runner);
     let mut learner = common_args(run, LEARNER);
     learner.extend([
         "--experiment".into(),
@@ -68,7 +85,18 @@ fn launches(run: &Run<'_>, bins: &Path) -> Vec<Launch> {
         RUNNER.into(),
         "--wait-for".into(),
         LAB.into(),
+        // The learner waits for the nodes as long as lab does (its own
+        // default, 30 s, would give up first).
+        "--alive-timeout-secs".into(),
+        opts.alive_timeout.as_secs().max(1).to_string().into(),
     ]);
+    format_args(run, &mut learner);
+    if let Some(t) = opts.episode_timeout {
+        learner.extend([
+            "--episode-timeout-secs".into(),
+            t.as_secs().max(1).to_string().into(),
+        ]);
+    }
     for node in &opts.wait_for {
         learner.extend(["--wait-for".into(), node.into()]);
     }
@@ -199,10 +227,7 @@ pub async fn wait_alive(run: &Run<'_>, started: &mut Started) -> Result<(), LabE
     };
     if alive.is_err() {
         children
-            .shutdown(
-                &stop_order(run.resolved.plant.node()),
-                Duration::from_secs(5),
-            )
+            .shutdown(&stop_order(run), Duration::from_secs(5))
             .await;
     }
     alive
