@@ -14,15 +14,20 @@
 //! * [`GpModel::moments`] predicts at `x ~ N(mu, Sigma)`, optionally with
 //!   derivatives (see [`moments`]).
 //! * [`train`] fits hyperparameters by maximising the marginal likelihood.
+//! * [`sparse`]: the FITC sparse model ([`SparseGpModel`]) with the same
+//!   means, moments and derivatives, and its training.
 
 pub mod moments;
 pub mod param_derivs;
+pub mod sparse;
 pub mod train;
 
 use faer::Mat;
 use serde::{Deserialize, Serialize};
 
 use crate::linalg::{Cholesky, LinalgError};
+
+pub use sparse::{Inducing, SparseGpModel};
 
 pub use moments::{
     moment_match, moment_match_with_cache, moment_match_with_cache_threads,

@@ -353,12 +353,12 @@ pub fn sample_std(v: &[f64]) -> f64 {
     (ss / (n - 1) as f64).sqrt()
 }
 
-fn column(m: &Mat<f64>, c: usize) -> Vec<f64> {
+pub(crate) fn column(m: &Mat<f64>, c: usize) -> Vec<f64> {
     (0..m.nrows()).map(|i| m[(i, c)]).collect()
 }
 
 /// `log std(X_d)` per input column (0 for a constant column).
-fn log_input_std(inputs: &Mat<f64>) -> Vec<f64> {
+pub(crate) fn log_input_std(inputs: &Mat<f64>) -> Vec<f64> {
     (0..inputs.ncols())
         .map(|c| {
             let s = sample_std(&column(inputs, c));
@@ -371,7 +371,7 @@ fn log_input_std(inputs: &Mat<f64>) -> Vec<f64> {
         .collect()
 }
 
-fn check_output(mean: MeanKind, output: usize, d: usize) -> Result<(), GpError> {
+pub(crate) fn check_output(mean: MeanKind, output: usize, d: usize) -> Result<(), GpError> {
     if mean == MeanKind::Identity && output >= d {
         return Err(GpError::IdentityNeedsStateInputs { e: output + 1, d });
     }
@@ -585,37 +585,9 @@ impl NlmlProblem {
                 "mean_prior_scale must be finite and > 0, got {scale}"
             )));
         }
-        let d = self.d;
-        let r: Vec<f64> = (0..self.n)
-            .map(|i| {
-                if output < d {
-                    targets[i] - inputs[(i, output)]
-                } else {
-                    targets[i]
-                }
-            })
-            .collect();
-        let mut sr = sample_std(&r);
-        if !(sr > 0.0 && sr.is_finite()) {
-            sr = sample_std(targets);
-        }
-        if !(sr > 0.0 && sr.is_finite()) {
-            sr = 1.0;
-        }
-        self.prior_centre = (0..d)
-            .map(|c| if c == output { 1.0 } else { 0.0 })
-            .collect();
-        self.prior_precision = (0..d)
-            .map(|c| {
-                let sx = sample_std(&column(inputs, c));
-                if sx > 0.0 {
-                    let tau = scale * sr / sx;
-                    1.0 / (tau * tau)
-                } else {
-                    0.0
-                }
-            })
-            .collect();
+        let (centre, precision) = mean_prior(inputs, targets, output, scale);
+        self.prior_centre = centre;
+        self.prior_precision = precision;
         Ok(self)
     }
 
@@ -737,31 +709,100 @@ impl NlmlProblem {
             grad[2 * d + 2] = gb;
         }
 
-        let mut penalty = 0.0;
-        if let Some(pen) = &self.penalty {
-            let pw = pen.power;
-            let lls = pen.ls_curb.ln();
-            for c in 0..d {
-                let u = (theta[c] - self.log_std_x[c]) / lls;
-                penalty += u.powi(pw);
-                grad[c] += f64::from(pw) * u.powi(pw - 1) / lls;
-            }
-            let lsnr = pen.snr_curb.ln();
-            let u = (theta[d] - theta[d + 1]) / lsnr;
-            penalty += u.powi(pw);
-            let gs = f64::from(pw) * u.powi(pw - 1) / lsnr;
-            grad[d] += gs;
-            grad[d + 1] -= gs;
-        }
-        if self.mean == MeanKind::Linear && !self.prior_precision.is_empty() {
-            for c in 0..d {
-                let dev = theta[d + 2 + c] - self.prior_centre[c];
-                penalty += 0.5 * self.prior_precision[c] * dev * dev;
-                grad[d + 2 + c] += self.prior_precision[c] * dev;
-            }
-        }
+        let penalty = penalty_and_grad(
+            theta,
+            d,
+            self.mean,
+            &self.log_std_x,
+            self.penalty.as_ref(),
+            &self.prior_centre,
+            &self.prior_precision,
+            grad,
+        );
         Ok(NlmlValue { nlml, penalty })
     }
+}
+
+/// The centre and precision per weight of the Gaussian prior of
+/// [`NlmlProblem::with_mean_prior`] (`scale` already checked).
+pub(crate) fn mean_prior(
+    inputs: &Mat<f64>,
+    targets: &[f64],
+    output: usize,
+    scale: f64,
+) -> (Vec<f64>, Vec<f64>) {
+    let (n, d) = (inputs.nrows(), inputs.ncols());
+    let r: Vec<f64> = (0..n)
+        .map(|i| {
+            if output < d {
+                targets[i] - inputs[(i, output)]
+            } else {
+                targets[i]
+            }
+        })
+        .collect();
+    let mut sr = sample_std(&r);
+    if !(sr > 0.0 && sr.is_finite()) {
+        sr = sample_std(targets);
+    }
+    if !(sr > 0.0 && sr.is_finite()) {
+        sr = 1.0;
+    }
+    let centre = (0..d)
+        .map(|c| if c == output { 1.0 } else { 0.0 })
+        .collect();
+    let precision = (0..d)
+        .map(|c| {
+            let sx = sample_std(&column(inputs, c));
+            if sx > 0.0 {
+                let tau = scale * sr / sx;
+                1.0 / (tau * tau)
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    (centre, precision)
+}
+
+/// The `hypCurb` penalty and the mean prior at θ (layout in the module doc),
+/// their gradient added to `grad`; shared by the full and the sparse
+/// (FITC) objectives.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn penalty_and_grad(
+    theta: &[f64],
+    d: usize,
+    mean: MeanKind,
+    log_std_x: &[f64],
+    penalty: Option<&HypPenalty>,
+    prior_centre: &[f64],
+    prior_precision: &[f64],
+    grad: &mut [f64],
+) -> f64 {
+    let mut value = 0.0;
+    if let Some(pen) = penalty {
+        let pw = pen.power;
+        let lls = pen.ls_curb.ln();
+        for c in 0..d {
+            let u = (theta[c] - log_std_x[c]) / lls;
+            value += u.powi(pw);
+            grad[c] += f64::from(pw) * u.powi(pw - 1) / lls;
+        }
+        let lsnr = pen.snr_curb.ln();
+        let u = (theta[d] - theta[d + 1]) / lsnr;
+        value += u.powi(pw);
+        let gs = f64::from(pw) * u.powi(pw - 1) / lsnr;
+        grad[d] += gs;
+        grad[d + 1] -= gs;
+    }
+    if mean == MeanKind::Linear && !prior_precision.is_empty() {
+        for c in 0..d {
+            let dev = theta[d + 2 + c] - prior_centre[c];
+            value += 0.5 * prior_precision[c] * dev * dev;
+            grad[d + 2 + c] += prior_precision[c] * dev;
+        }
+    }
+    value
 }
 
 /// Negative log marginal likelihood (and penalty) of one output at θ, with
