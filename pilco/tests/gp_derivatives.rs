@@ -21,133 +21,12 @@
 
 mod common;
 
-use common::random::{normal, random_gp, random_spd};
-use faer::Mat;
-use pilco::gp::{GaussianInput, GpModel, MeanKind, MomentOptions, Moments, VarianceKind};
+use common::finite_diff::check_moment_derivatives;
+use common::random::{random_gp, random_spd};
+use pilco::gp::{MeanKind, MomentOptions, VarianceKind};
 use proptest::prelude::*;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-
-const H: f64 = 1e-3;
-const REL_TOL: f64 = 1e-6;
-const ABS_FLOOR: f64 = 1e-8;
-
-/// Flatten (M, vec(S), vec(V)) of a prediction.
-fn outputs(m: &Moments) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
-    let e = m.mean.len();
-    let d = m.v.nrows();
-    let s = (0..e * e).map(|k| m.cov[(k % e, k / e)]).collect();
-    let v = (0..d * e).map(|k| m.v[(k % d, k / d)]).collect();
-    (m.mean.clone(), s, v)
-}
-
-fn compare(name: &str, analytic: &Mat<f64>, fd: &Mat<f64>) -> Result<(), TestCaseError> {
-    let mut num = 0.0_f64;
-    let mut den = 0.0_f64;
-    for j in 0..fd.ncols() {
-        for i in 0..fd.nrows() {
-            num = num.max((analytic[(i, j)] - fd[(i, j)]).abs());
-            den = den.max(fd[(i, j)].abs());
-        }
-    }
-    let err = num / den.max(ABS_FLOOR / REL_TOL);
-    prop_assert!(
-        err <= REL_TOL,
-        "{name}: relative error {err:e} (max |FD| = {den:e})"
-    );
-    Ok(())
-}
-
-fn check_model(model: &GpModel, seed: u64, variance: VarianceKind) -> Result<(), TestCaseError> {
-    let d = model.input_dim();
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mu: Vec<f64> = (0..d).map(|_| 0.7 * normal(&mut rng)).collect();
-    let sigma = random_spd(&mut rng, d, 0.2, 0.01);
-    let opts = MomentOptions {
-        variance,
-        derivatives: true,
-    };
-    let plain = MomentOptions {
-        variance,
-        derivatives: false,
-    };
-    let base = model
-        .moments(&GaussianInput::new(mu.clone(), sigma.clone()), opts)
-        .unwrap();
-    let dv = base.derivs.as_ref().unwrap();
-    let e = base.mean.len();
-
-    let eval = |mu: &[f64], s: &Mat<f64>| {
-        outputs(
-            &model
-                .moments(&GaussianInput::new(mu.to_vec(), s.clone()), plain)
-                .unwrap(),
-        )
-    };
-    let mut fd_m_mu = Mat::<f64>::zeros(e, d);
-    let mut fd_s_mu = Mat::<f64>::zeros(e * e, d);
-    let mut fd_v_mu = Mat::<f64>::zeros(d * e, d);
-    // Five-point central stencil: (-f(+2h) + 8 f(+h) - 8 f(-h) + f(-2h)) / 12h.
-    let stencil = |f: &dyn Fn(f64) -> (Vec<f64>, Vec<f64>, Vec<f64>)| {
-        let (p2, p1, m1, m2) = (f(2.0 * H), f(H), f(-H), f(-2.0 * H));
-        let comb = |a: &[f64], b: &[f64], c: &[f64], d: &[f64]| -> Vec<f64> {
-            (0..a.len())
-                .map(|r| (-a[r] + 8.0 * b[r] - 8.0 * c[r] + d[r]) / (12.0 * H))
-                .collect::<Vec<f64>>()
-        };
-        (
-            comb(&p2.0, &p1.0, &m1.0, &m2.0),
-            comb(&p2.1, &p1.1, &m1.1, &m2.1),
-            comb(&p2.2, &p1.2, &m1.2, &m2.2),
-        )
-    };
-    for l in 0..d {
-        let g = stencil(&|h: f64| {
-            let mut p = mu.clone();
-            p[l] += h;
-            eval(&p, &sigma)
-        });
-        for (fd, xs) in [
-            (&mut fd_m_mu, &g.0),
-            (&mut fd_s_mu, &g.1),
-            (&mut fd_v_mu, &g.2),
-        ] {
-            for r in 0..xs.len() {
-                fd[(r, l)] = xs[r];
-            }
-        }
-    }
-    let mut fd_m_s = Mat::<f64>::zeros(e, d * d);
-    let mut fd_s_s = Mat::<f64>::zeros(e * e, d * d);
-    let mut fd_v_s = Mat::<f64>::zeros(d * e, d * d);
-    for l in 0..d {
-        for k in 0..d {
-            let g = stencil(&|h: f64| {
-                let mut p = sigma.clone();
-                p[(k, l)] += 0.5 * h;
-                p[(l, k)] += 0.5 * h;
-                eval(&mu, &p)
-            });
-            let col = k + d * l;
-            for (fd, xs) in [
-                (&mut fd_m_s, &g.0),
-                (&mut fd_s_s, &g.1),
-                (&mut fd_v_s, &g.2),
-            ] {
-                for r in 0..xs.len() {
-                    fd[(r, col)] = xs[r];
-                }
-            }
-        }
-    }
-    compare("dM/dmu", &dv.dm_dmu, &fd_m_mu)?;
-    compare("dS/dmu", &dv.ds_dmu, &fd_s_mu)?;
-    compare("dV/dmu", &dv.dv_dmu, &fd_v_mu)?;
-    compare("dM/dSigma", &dv.dm_dsigma, &fd_m_s)?;
-    compare("dS/dSigma", &dv.ds_dsigma, &fd_s_s)?;
-    compare("dV/dSigma", &dv.dv_dsigma, &fd_v_s)?;
-    Ok(())
-}
 
 fn mean_kind() -> impl Strategy<Value = MeanKind> {
     prop_oneof![
@@ -176,7 +55,12 @@ proptest! {
         let e = if mean == MeanKind::Identity { e.min(d) } else { e };
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let model = random_gp(&mut rng, n, d, e, mean);
-        check_model(&model, seed.wrapping_add(1), variance)?;
+        check_moment_derivatives(
+            d,
+            &|i, o| model.moments(i, o).unwrap(),
+            seed.wrapping_add(1),
+            variance,
+        )?;
     }
 }
 

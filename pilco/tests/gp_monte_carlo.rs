@@ -20,53 +20,13 @@
 
 mod common;
 
+use common::monte_carlo::check_moments_against_monte_carlo;
 use common::random::{normal, random_gp, random_spd};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par};
 use pilco::gp::{GaussianInput, GpModel, MeanKind, MomentOptions};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-
-const SAMPLES: usize = 1_000_000;
-const BATCH: usize = 2_000;
-const SIGMAS: f64 = 4.0;
-
-/// Accumulates sums and sums of squares of per-sample terms.
-struct Stat {
-    sum: Vec<f64>,
-    sq: Vec<f64>,
-}
-impl Stat {
-    fn new(k: usize) -> Self {
-        Self {
-            sum: vec![0.0; k],
-            sq: vec![0.0; k],
-        }
-    }
-    fn add(&mut self, i: usize, v: f64) {
-        self.sum[i] += v;
-        self.sq[i] += v * v;
-    }
-    fn mean_se(&self, i: usize, n: usize) -> (f64, f64) {
-        let m = self.sum[i] / n as f64;
-        let var = (self.sq[i] / n as f64 - m * m).max(0.0) * n as f64 / (n as f64 - 1.0);
-        (m, (var / n as f64).sqrt())
-    }
-}
-
-fn sample_inputs(rng: &mut ChaCha8Rng, mu: &[f64], chol: &Mat<f64>, out: &mut Mat<f64>) {
-    let d = mu.len();
-    for s in 0..out.nrows() {
-        let z: Vec<f64> = (0..d).map(|_| normal(rng)).collect();
-        for r in 0..d {
-            let mut v = mu[r];
-            for c in 0..=r {
-                v += chol[(r, c)] * z[c];
-            }
-            out[(s, r)] = v;
-        }
-    }
-}
 
 /// Posterior means (B x E) and latent variances (B x E) at a batch of inputs,
 /// with the kernel distances, `K_x (K + σ²I)^-1` and `K_x β` as matrix products.
@@ -150,76 +110,8 @@ fn run_case(seed: u64, n: usize, d: usize, e: usize) {
             MomentOptions::FULL,
         )
         .unwrap();
-    let chol = pilco::linalg::Cholesky::new_exact(sigma.as_ref(), "Sigma")
-        .unwrap()
-        .l;
-
-    // One pass. S is estimated as the sample covariance, written with the
-    // analytic mean as centring constant c (an exact identity:
-    // mean[(m_a-c_a)(m_b-c_b)] - (M̂_a-c_a)(M̂_b-c_b) is the sample covariance
-    // for any c); the standard error is that of the per-sample term.
-    let c = pred.mean.clone();
-    let mut stat_m = Stat::new(e);
-    let mut stat_s = Stat::new(e * e);
-    let mut stat_c = Stat::new(d * e);
-    let mut xs = Mat::<f64>::zeros(BATCH, d);
-    let mut srng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
-    for _ in 0..SAMPLES / BATCH {
-        sample_inputs(&mut srng, &mu, &chol, &mut xs);
-        let (means, vars) = batch_predict(&model, &xs);
-        for s in 0..BATCH {
-            for a in 0..e {
-                stat_m.add(a, means[(s, a)]);
-                for b in 0..e {
-                    let mut t = (means[(s, a)] - c[a]) * (means[(s, b)] - c[b]);
-                    if a == b {
-                        t += vars[(s, a)];
-                    }
-                    stat_s.add(a + e * b, t);
-                }
-                for k in 0..d {
-                    stat_c.add(k + d * a, (xs[(s, k)] - mu[k]) * means[(s, a)]);
-                }
-            }
-        }
-    }
-    let m_hat: Vec<f64> = (0..e).map(|a| stat_m.sum[a] / SAMPLES as f64).collect();
-    for a in 0..e {
-        for b in 0..e {
-            stat_s.sum[a + e * b] -= SAMPLES as f64 * (m_hat[a] - c[a]) * (m_hat[b] - c[b]);
-        }
-    }
-
-    let mut worst = 0.0_f64;
-    let mut check = |name: String, est: (f64, f64), analytic: f64| {
-        let z = (analytic - est.0).abs() / est.1;
-        worst = worst.max(z);
-        assert!(
-            z <= SIGMAS,
-            "{name}: analytic {analytic:.8} vs MC {:.8} ± {:.2e} (SE): {z:.2} SE",
-            est.0,
-            est.1
-        );
-    };
-    for a in 0..e {
-        check(format!("M[{a}]"), stat_m.mean_se(a, SAMPLES), pred.mean[a]);
-        for b in 0..e {
-            check(
-                format!("S[{a},{b}]"),
-                stat_s.mean_se(a + e * b, SAMPLES),
-                pred.cov[(a, b)],
-            );
-        }
-        for k in 0..d {
-            check(
-                format!("C[{k},{a}]"),
-                stat_c.mean_se(k + d * a, SAMPLES),
-                pred.io_cov[(k, a)],
-            );
-        }
-    }
-    // Cross-output covariances must be genuinely non-zero for the test to mean something.
-    assert!(pred.cov[(0, 1)].abs() > 10.0 * stat_s.mean_se(e, SAMPLES).1);
+    let worst =
+        check_moments_against_monte_carlo(&pred, &mu, &sigma, seed, |xs| batch_predict(&model, xs));
     eprintln!("n={n} D={d} E={e}: worst deviation {worst:.2} standard errors");
 }
 

@@ -2,7 +2,7 @@
 //! Random GP problems for Monte Carlo and finite-difference tests.
 
 use faer::Mat;
-use pilco::gp::{fixed_mean_params, GpModel, MeanKind, OutputHyper};
+use pilco::gp::{fixed_mean_params, GpModel, Inducing, MeanKind, OutputHyper, SparseGpModel};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -54,4 +54,26 @@ pub fn random_gp(rng: &mut ChaCha8Rng, n: usize, d: usize, e: usize, mean: MeanK
         })
         .collect();
     GpModel::new(x, y, mean, hypers).expect("random GP")
+}
+
+/// A FITC model on the data and hyperparameters of [`random_gp`], with `m`
+/// shared inducing inputs drawn around the data (standard normal, not at
+/// the training inputs) and the ridge `ridge` on `K_mm`.
+pub fn random_sparse(
+    rng: &mut ChaCha8Rng,
+    (n, m, d, e): (usize, usize, usize, usize),
+    mean: MeanKind,
+    ridge: f64,
+) -> SparseGpModel {
+    let gp = random_gp(rng, n, d, e, mean);
+    let u = Mat::from_fn(m, d, |_, _| normal(rng));
+    SparseGpModel::new(
+        gp.inputs().clone(),
+        gp.targets().clone(),
+        mean,
+        gp.hypers().to_vec(),
+        Inducing::Shared(u),
+        ridge,
+    )
+    .expect("random sparse GP")
 }
