@@ -25,15 +25,20 @@
 //! (the default [`Dynamics::moments_with_cache`]) takes the
 //! transposed-Jacobian path; it is checked too.
 
+//! Half of the random problems (by seed) run on the FITC sparse model
+//! built on the same data and hyperparameters
+//! (`common::random::full_or_sparse`): propagation and its gradients are
+//! the same code on either model.
+
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
 
-use common::random::{normal, random_gp, random_spd};
+use common::random::{full_or_sparse, normal, random_gp, random_spd};
 use faer::{Col, Mat, MatRef};
 use pilco::controller::{Controller, LinearController, RbfController, Squashed};
 use pilco::cost::{Cost, SaturatingCost, SaturatingSum};
-use pilco::gp::{GaussianInput, GpError, GpModel, MeanKind, Moments};
+use pilco::gp::{DynamicsModel, GaussianInput, GpError, MeanKind, Moments};
 use pilco::propagate::{
     AugmentedCost, CostedStates, Dynamics, Horizon, PlantSpec, PlantStructure, Propagator,
 };
@@ -46,7 +51,7 @@ const GRAD_TOL: f64 = 1e-10;
 const VALUE_TOL: f64 = 1e-11;
 
 /// A model that hides its cache: the sweep falls back to its Jacobians.
-struct NoCache<'a>(&'a GpModel);
+struct NoCache<'a>(&'a DynamicsModel);
 
 impl Dynamics for NoCache<'_> {
     fn input_dim(&self) -> usize {
@@ -68,7 +73,7 @@ impl Dynamics for NoCache<'_> {
 struct Problem {
     what: String,
     structure: PlantStructure,
-    gp: GpModel,
+    gp: DynamicsModel,
     ctrl: Box<dyn Controller>,
     cost: Box<dyn Cost>,
     initial: GaussianInput,
@@ -210,7 +215,8 @@ fn random_problem(seed: u64) -> Problem {
     )
     .unwrap();
     let n = rng.gen_range(10..25);
-    let gp = random_gp(&mut rng, n, dyni.len() + f, d, mean);
+    let gp = full_or_sparse(random_gp(&mut rng, n, dyni.len() + f, d, mean), seed);
+    let kind = gp.kind();
     let (ctrl_kind, ctrl) = random_controller(&mut rng, poli.len(), f);
     let (cost_kind, cost) = random_cost(&mut rng, d, &angles);
     let m0: Vec<f64> = (0..d).map(|_| 0.5 * normal(&mut rng)).collect();
@@ -219,7 +225,7 @@ fn random_problem(seed: u64) -> Problem {
     Problem {
         what: format!(
             "seed {seed}: D={d} F={f} angles={angles:?} poli={poli:?} dyni={dyni:?} \
-             difi={difi:?} {mean:?} GP, {ctrl_kind} controller, {cost_kind} cost, {horizon:?}"
+             difi={difi:?} {mean:?} {kind} GP, {ctrl_kind} controller, {cost_kind} cost, {horizon:?}"
         ),
         structure,
         gp,
@@ -286,7 +292,8 @@ fn shaped_problem(seed: u64, shape: Shape) -> Problem {
     } = shape;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let structure = PlantStructure::direct(d).unwrap();
-    let gp = random_gp(&mut rng, n, d + f, d, mean);
+    let gp = full_or_sparse(random_gp(&mut rng, n, d + f, d, mean), seed);
+    let kind = gp.kind();
     let u_max: Vec<f64> = (0..f).map(|_| rng.gen_range(0.5..3.0)).collect();
     let ctrl: Box<dyn Controller> = match (linear, squash) {
         (true, sq) => {
@@ -314,7 +321,7 @@ fn shaped_problem(seed: u64, shape: Shape) -> Problem {
     let horizon = random_horizon(&mut rng, max_steps);
     Problem {
         what: format!(
-            "seed {seed}: direct D={d} F={f} n={n} nc={nc} {ctrl_kind} controller, {mean:?} GP, \
+            "seed {seed}: direct D={d} F={f} n={n} nc={nc} {ctrl_kind} controller, {mean:?} {kind} GP, \
              {horizon:?}"
         ),
         structure,

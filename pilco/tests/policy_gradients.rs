@@ -36,15 +36,20 @@
 //! Jacobians (`dm_{t+1}/dθ = ∂m/∂m dm_t/dθ + ∂m/∂S dS_t/dθ + ∂m/∂θ`, ...)
 //! to 1e-10 relative: both are analytic, in a different order of sums.
 
+//! Half of the random problems (by seed) run on the FITC sparse model
+//! built on the same data and hyperparameters
+//! (`common::random::full_or_sparse`): propagation and its gradients are
+//! the same code on either model.
+
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
 
-use common::random::{normal, random_gp, random_spd};
+use common::random::{full_or_sparse, normal, random_gp, random_spd};
 use faer::{Col, Mat};
 use pilco::controller::{Controller, LinearController, RbfController, Squashed};
 use pilco::cost::{Cost, SaturatingCost, SaturatingSum};
-use pilco::gp::{GaussianInput, GpModel, MeanKind};
+use pilco::gp::{DynamicsModel, GaussianInput, MeanKind};
 use pilco::linalg::vec_index;
 use pilco::propagate::{
     AugmentedCost, CostedStates, Horizon, PlantSpec, PlantStructure, Propagator, StateTangent,
@@ -61,7 +66,7 @@ const ABS_FLOOR: f64 = 1e-8;
 struct Problem {
     what: String,
     structure: PlantStructure,
-    gp: GpModel,
+    gp: DynamicsModel,
     ctrl: Box<dyn Controller>,
     cost: Box<dyn Cost>,
     initial: GaussianInput,
@@ -190,7 +195,8 @@ fn random_problem(seed: u64) -> Problem {
     )
     .unwrap();
     let n = rng.gen_range(10..25);
-    let gp = random_gp(&mut rng, n, dyni.len() + f, d, mean);
+    let gp = full_or_sparse(random_gp(&mut rng, n, dyni.len() + f, d, mean), seed);
+    let kind = gp.kind();
     let (ctrl_kind, ctrl) = random_controller(&mut rng, poli.len(), f);
     let (cost_kind, cost) = random_cost(&mut rng, d, &angles);
     let m0: Vec<f64> = (0..d).map(|_| 0.5 * normal(&mut rng)).collect();
@@ -212,7 +218,7 @@ fn random_problem(seed: u64) -> Problem {
     Problem {
         what: format!(
             "seed {seed}: D={d} F={f} angles={angles:?} poli={poli:?} dyni={dyni:?} \
-             difi={difi:?} {mean} GP, {ctrl_kind} controller, {cost_kind} cost, {horizon:?}"
+             difi={difi:?} {mean} {kind} GP, {ctrl_kind} controller, {cost_kind} cost, {horizon:?}"
         ),
         structure,
         gp,
@@ -465,14 +471,18 @@ proptest! {
 }
 
 /// The random problems really cover every combination the tests claim:
-/// each controller, cost, mean and costing kind, angles and differences.
+/// each controller, cost, mean (on the full and the sparse model) and
+/// costing kind, angles and differences.
 #[test]
 fn the_random_problems_cover_every_kind() {
     let descriptions: Vec<String> = (0..200).map(|s| random_problem(s).what).collect();
     for needle in [
-        "zero GP",
-        "identity GP",
-        "linear GP",
+        "zero full GP",
+        "identity full GP",
+        "linear full GP",
+        "zero sparse GP",
+        "identity sparse GP",
+        "linear sparse GP",
         "controller, ",
         "squashed linear",
         "squashed rbf",

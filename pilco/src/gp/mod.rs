@@ -29,6 +29,9 @@ use crate::linalg::{Cholesky, LinalgError};
 
 pub use sparse::{Inducing, SparseGpModel};
 
+mod dynamics_model;
+pub use dynamics_model::DynamicsModel;
+
 pub use moments::{
     moment_match, moment_match_with_cache, moment_match_with_cache_threads,
     moment_match_with_param_cache, GaussianInput, GpParts, MomentCache, MomentDerivatives,

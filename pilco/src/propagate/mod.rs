@@ -84,8 +84,8 @@ use faer::MatRef;
 use crate::controller::ControllerError;
 use crate::cost::CostError;
 use crate::gp::{
-    moment_match, moment_match_with_cache, moment_match_with_cache_threads, GpError, GpModel,
-    MomentCache, MomentOptions, Moments, VarianceKind,
+    moment_match, moment_match_with_cache_threads, DynamicsModel, GpError, GpModel, GpParts,
+    MomentCache, MomentOptions, Moments, SparseGpModel, VarianceKind,
 };
 use crate::squash::SquashError;
 
@@ -190,54 +190,82 @@ pub trait Dynamics {
     }
 }
 
-/// A [`GpModel`] predicts with the full variance (PILCO's `gp0d`).
-impl Dynamics for GpModel {
-    fn input_dim(&self) -> usize {
-        GpModel::input_dim(self)
-    }
-    fn output_dim(&self) -> usize {
-        GpModel::output_dim(self)
-    }
-    fn moments(
-        &self,
-        mean: &[f64],
-        cov: MatRef<'_, f64>,
-        derivatives: bool,
-    ) -> Result<Moments, GpError> {
-        let opts = MomentOptions {
-            variance: VarianceKind::Full,
-            derivatives,
-        };
-        moment_match(&self.parts(), mean, cov, opts)
-    }
-    fn moments_with_cache(
-        &self,
-        mean: &[f64],
-        cov: MatRef<'_, f64>,
-    ) -> Result<(Moments, Option<MomentCache>), GpError> {
-        let opts = MomentOptions {
-            variance: VarianceKind::Full,
-            derivatives: false,
-        };
-        let (m, cache) = moment_match_with_cache(&self.parts(), mean, cov, opts)?;
-        Ok((m, Some(cache)))
-    }
-    /// Over output pairs on `threads` scoped threads
-    /// ([`moment_match_with_cache_threads`]).
-    fn moments_with_cache_threads(
-        &self,
-        mean: &[f64],
-        cov: MatRef<'_, f64>,
-        threads: usize,
-    ) -> Result<(Moments, Option<MomentCache>), GpError> {
-        let opts = MomentOptions {
-            variance: VarianceKind::Full,
-            derivatives: false,
-        };
-        let (m, cache) = moment_match_with_cache_threads(&self.parts(), mean, cov, opts, threads)?;
-        Ok((m, Some(cache)))
-    }
+/// [`Dynamics::moments`] of a GP given by its parts, with the full
+/// variance (PILCO's `gp0d` for the full GP, `gp1d` for the sparse one).
+fn parts_moments(
+    parts: &GpParts<'_>,
+    mean: &[f64],
+    cov: MatRef<'_, f64>,
+    derivatives: bool,
+) -> Result<Moments, GpError> {
+    let opts = MomentOptions {
+        variance: VarianceKind::Full,
+        derivatives,
+    };
+    moment_match(parts, mean, cov, opts)
 }
+
+/// [`Dynamics::moments_with_cache_threads`] of a GP given by its parts:
+/// the output pairs on `threads` scoped threads
+/// ([`moment_match_with_cache_threads`]).
+fn parts_moments_with_cache(
+    parts: &GpParts<'_>,
+    mean: &[f64],
+    cov: MatRef<'_, f64>,
+    threads: usize,
+) -> Result<(Moments, Option<MomentCache>), GpError> {
+    let opts = MomentOptions {
+        variance: VarianceKind::Full,
+        derivatives: false,
+    };
+    let (m, cache) = moment_match_with_cache_threads(parts, mean, cov, opts, threads)?;
+    Ok((m, Some(cache)))
+}
+
+/// The [`Dynamics`] of a model whose moments are those of its
+/// [`GpParts`] with the full variance.
+macro_rules! dynamics_from_parts {
+    ($model:ty) => {
+        impl Dynamics for $model {
+            fn input_dim(&self) -> usize {
+                <$model>::input_dim(self)
+            }
+            fn output_dim(&self) -> usize {
+                <$model>::output_dim(self)
+            }
+            fn moments(
+                &self,
+                mean: &[f64],
+                cov: MatRef<'_, f64>,
+                derivatives: bool,
+            ) -> Result<Moments, GpError> {
+                parts_moments(&self.parts(), mean, cov, derivatives)
+            }
+            fn moments_with_cache(
+                &self,
+                mean: &[f64],
+                cov: MatRef<'_, f64>,
+            ) -> Result<(Moments, Option<MomentCache>), GpError> {
+                parts_moments_with_cache(&self.parts(), mean, cov, 1)
+            }
+            fn moments_with_cache_threads(
+                &self,
+                mean: &[f64],
+                cov: MatRef<'_, f64>,
+                threads: usize,
+            ) -> Result<(Moments, Option<MomentCache>), GpError> {
+                parts_moments_with_cache(&self.parts(), mean, cov, threads)
+            }
+        }
+    };
+}
+
+// A [`GpModel`] predicts with the full variance (PILCO's `gp0d`), a
+// [`SparseGpModel`] with FITC's (PILCO's `gp1d`), a [`DynamicsModel`] with
+// whichever it holds: the same moment-matching code on each one's parts.
+dynamics_from_parts!(GpModel);
+dynamics_from_parts!(SparseGpModel);
+dynamics_from_parts!(DynamicsModel);
 
 impl<T: Dynamics + ?Sized> Dynamics for &T {
     fn input_dim(&self) -> usize {

@@ -2,7 +2,9 @@
 //! Random GP problems for Monte Carlo and finite-difference tests.
 
 use faer::Mat;
-use pilco::gp::{fixed_mean_params, GpModel, Inducing, MeanKind, OutputHyper, SparseGpModel};
+use pilco::gp::{
+    fixed_mean_params, DynamicsModel, GpModel, Inducing, MeanKind, OutputHyper, SparseGpModel,
+};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -76,4 +78,31 @@ pub fn random_sparse(
         ridge,
     )
     .expect("random sparse GP")
+}
+
+/// `gp` as a [`DynamicsModel`]: for half of the `seed`s, the FITC model on
+/// its data and hyperparameters with `max(2, n / 2)` shared inducing inputs
+/// around the data and a ridge of 1e-3 (which bounds cond(K_mm), and so
+/// |β|, at the level the full GP's finite-difference budgets assume, see
+/// `sparse_moments.rs`); the full GP otherwise. The draws come from a stream
+/// of their own, so the full-GP problems of a seed are unchanged.
+pub fn full_or_sparse(gp: GpModel, seed: u64) -> DynamicsModel {
+    let mut rng = <ChaCha8Rng as rand::SeedableRng>::seed_from_u64(seed ^ 0x5ba2_5e00);
+    if !rng.gen_bool(0.5) {
+        return DynamicsModel::Full(gp);
+    }
+    let (n, d) = (gp.n(), gp.input_dim());
+    let m = (n / 2).max(2);
+    let u = Mat::from_fn(m, d, |_, _| normal(&mut rng));
+    DynamicsModel::Sparse(
+        SparseGpModel::new(
+            gp.inputs().clone(),
+            gp.targets().clone(),
+            gp.mean_kind(),
+            gp.hypers().to_vec(),
+            Inducing::Shared(u),
+            1e-3,
+        )
+        .expect("random sparse GP"),
+    )
 }
