@@ -268,6 +268,11 @@ pub struct ModelSpec {
     /// Absent: no bounds.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub noise_std_min: Option<Vec<f64>>,
+    /// Switch to the FITC sparse GP ([`pilco::gp::SparseGpModel`]) once
+    /// the data exceed a size: `sparse = { inducing = M, above = N }`.
+    /// Absent: always the full GP.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sparse: Option<SparseSpec>,
 }
 
 impl Default for ModelSpec {
@@ -278,7 +283,41 @@ impl Default for ModelSpec {
             train_line_searches: 300,
             mean_prior_scale: None,
             noise_std_min: None,
+            sparse: None,
         }
+    }
+}
+
+/// `[model] sparse = { ... }`: when and how the learner uses the FITC
+/// sparse model ([`pilco::gp::sparse::train::train_sparse`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SparseSpec {
+    /// Inducing inputs `M` (shared by the outputs), at least 1.
+    pub inducing: usize,
+    /// The sparse model is used when the dataset has more than `above`
+    /// transitions (at least `inducing`); the full GP otherwise.
+    pub above: usize,
+    /// Line searches of the joint FITC refinement of the hyperparameters
+    /// and inducing inputs (0: none, the hyperparameters of the full GP on
+    /// a subset and the initial inducing inputs). Default 5: at n = 2000,
+    /// M = 300, E = 9 one evaluation costs ~1.5 s (docs/sparse.md).
+    #[serde(default = "default_sparse_line_searches")]
+    pub line_searches: usize,
+    /// The hyperparameters are first trained on the full GP of a seeded
+    /// subset of this many transitions (at least 2). Default: `above`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hyper_subset: Option<usize>,
+}
+
+fn default_sparse_line_searches() -> usize {
+    5
+}
+
+impl SparseSpec {
+    /// Whether a dataset of `n` transitions is trained sparse.
+    pub fn applies(&self, n: usize) -> bool {
+        n > self.above
     }
 }
 
@@ -494,6 +533,29 @@ impl Experiment {
                 ));
             }
         }
+        if let Some(sp) = &self.model.sparse {
+            if sp.inducing == 0 {
+                return Err(invalid("model.sparse.inducing", "must be at least 1"));
+            }
+            if sp.above < sp.inducing {
+                return Err(invalid(
+                    "model.sparse.above",
+                    format!(
+                        "must be at least model.sparse.inducing ({}), got {}: \
+                         a sparse model needs fewer inducing inputs than data",
+                        sp.inducing, sp.above
+                    ),
+                ));
+            }
+            if let Some(k) = sp.hyper_subset {
+                if k < 2 {
+                    return Err(invalid(
+                        "model.sparse.hyper_subset",
+                        format!("must be at least 2, got {k}"),
+                    ));
+                }
+            }
+        }
         let pol = &self.policy;
         if pol.controller == ControllerChoice::Rbf && pol.centres == 0 {
             return Err(invalid("policy.centres", "must be at least 1"));
@@ -592,6 +654,26 @@ weights = [0.01, 0.0]
             ExperimentError::Invalid { field, .. } => field,
             other => panic!("not a field error: {other}"),
         }
+    }
+
+    #[test]
+    fn robotino_long_switches_to_the_sparse_model_above_300_transitions() {
+        let text = include_str!("../../experiments/robotino-long.toml");
+        let e = Experiment::from_toml_str(text, "robotino-long.toml").unwrap();
+        e.validate_standalone().unwrap();
+        let sp = e.model.sparse.clone().unwrap();
+        assert_eq!((sp.inducing, sp.above), (250, 300));
+        let (r, h) = (
+            e.protocol.random_episodes as usize,
+            e.protocol.horizon as usize,
+        );
+        let first = r * e.protocol.random_horizon.map_or(h, |v| v as usize);
+        let sizes: Vec<usize> = (0..e.protocol.learn_episodes as usize)
+            .map(|k| first + k * h)
+            .collect();
+        assert_eq!((sizes[0], sizes[15]), (120, 420));
+        let sparse_from = sizes.iter().position(|&n| sp.applies(n)).unwrap();
+        assert_eq!(sparse_from, 10);
     }
 
     #[test]
@@ -697,6 +779,28 @@ weights = [0.01, 0.0]
             assert!(err.to_string().contains(&format!("is {bad}")), "{err}");
             assert_eq!(field_of(err), "policy.threads", "{bad}");
         }
+        for (bad, field) in [
+            ("{ inducing = 0, above = 10 }", "model.sparse.inducing"),
+            ("{ inducing = 50, above = 10 }", "model.sparse.above"),
+            (
+                "{ inducing = 5, above = 10, hyper_subset = 1 }",
+                "model.sparse.hyper_subset",
+            ),
+        ] {
+            let e = with("[cost]", &format!("[model]\nsparse = {bad}\n[cost]"));
+            assert_eq!(field_of(e.unwrap_err()), field, "{bad}");
+        }
+        assert!(with("[cost]", "[model]\nsparse = { inducing = 5 }\n[cost]").is_err());
+        let ok = with(
+            "[cost]",
+            "[model]\nsparse = { inducing = 200, above = 300 }\n[cost]",
+        )
+        .unwrap();
+        let sp = ok.model.sparse.clone().unwrap();
+        assert_eq!((sp.inducing, sp.above, sp.line_searches), (200, 300, 5));
+        assert!(!sp.applies(300) && sp.applies(301));
+        let again = Experiment::from_toml_str(&ok.to_toml_string().unwrap(), "again").unwrap();
+        assert_eq!(again.model.sparse, ok.model.sparse);
         let ok = with("[cost]", "[policy]\nthreads = 2\n[cost]").unwrap();
         assert_eq!(ok.policy.threads, 2);
         let again = Experiment::from_toml_str(&ok.to_toml_string().unwrap(), "again").unwrap();

@@ -24,15 +24,15 @@
 //! policies.
 
 use crate::dataset::Dataset;
-use crate::experiment::{ControllerChoice, CostSpec, Experiment};
+use crate::experiment::{ControllerChoice, CostSpec, Experiment, SparseSpec};
 use faer::{Col, Mat};
 use pilco::controller::{
     Controller as PilcoController, ControllerError, LinearController, RbfController, Squashed,
 };
 use pilco::cost::{Cost, CostError, CostMoments, SaturatingCost, SaturatingSum};
+use pilco::gp::sparse::train::{train_sparse, SparseTrainOptions};
 use pilco::gp::train::{train, TrainOptions};
-use pilco::gp::GpModel;
-use pilco::gp::{GaussianInput, GpError, MeanKind};
+use pilco::gp::{DynamicsModel, GaussianInput, GpError, MeanKind};
 use pilco::optim::{minimize, Objective, OptimOptions};
 use pilco::propagate::{AugmentedCost, PropagateError};
 use policy_wire::Controller;
@@ -77,6 +77,9 @@ pub struct LearnConfig {
     pub mean: MeanKind,
     /// GP training options (the seed is set per iteration).
     pub train: TrainOptions,
+    /// When and how to train the FITC sparse model instead of the full GP
+    /// (`[model] sparse`); `None`: always the full GP.
+    pub sparse: Option<SparseSpec>,
     /// Controller family.
     pub controller: ControllerChoice,
     /// RBF centres.
@@ -128,6 +131,7 @@ impl LearnConfig {
         Ok(LearnConfig {
             mean: exp.model.mean.kind(),
             train,
+            sparse: exp.model.sparse.clone(),
             controller: exp.policy.controller,
             centres: exp.policy.centres,
             init_lengthscales: exp.policy.init_lengthscales.clone(),
@@ -249,8 +253,12 @@ pub struct Improvement {
     pub predicted_j: f64,
     /// Predicted `J` of the starting controller of the winning run.
     pub initial_j: f64,
-    /// Total nlml of the trained model.
+    /// Total nlml of the trained model (FITC's for the sparse model).
     pub nlml: f64,
+    /// Which model was trained: `"full"` or `"sparse"` (FITC).
+    pub model_kind: &'static str,
+    /// Inducing inputs of the sparse model (`None` for the full GP).
+    pub inducing: Option<usize>,
     /// Transitions trained on.
     pub transitions: usize,
     /// Seconds spent training.
@@ -268,6 +276,16 @@ pub struct Improvement {
 }
 
 impl Improvement {
+    /// Which model was trained, for status lines and summaries:
+    /// `"full GP"`, `"sparse GP (FITC, M = 200)"`, or `"no model"`.
+    pub fn model_description(&self) -> String {
+        match (self.model_kind, self.inducing) {
+            ("sparse", Some(m)) => format!("sparse GP (FITC, M = {m})"),
+            ("full", _) => "full GP".to_owned(),
+            (other, _) => format!("{other} model"),
+        }
+    }
+
     /// The record of an iteration that failed with `reason` and kept
     /// `controller` (the previous policy): no prediction, no timings.
     pub fn kept(controller: Controller, transitions: usize, reason: &ImproveError) -> Self {
@@ -276,6 +294,8 @@ impl Improvement {
             predicted_j: f64::NAN,
             initial_j: f64::NAN,
             nlml: f64::NAN,
+            model_kind: "none",
+            inducing: None,
             transitions,
             train_secs: 0.0,
             optimise_secs: 0.0,
@@ -388,7 +408,7 @@ struct RunOutcome {
 
 fn optimise_one<C: PilcoController>(
     config: &LearnConfig,
-    model: &GpModel,
+    model: &DynamicsModel,
     controller: C,
     start: usize,
     progress: &mut dyn FnMut(Progress),
@@ -426,7 +446,7 @@ fn optimise_one<C: PilcoController>(
 
 fn optimise_any(
     config: &LearnConfig,
-    model: &GpModel,
+    model: &DynamicsModel,
     controller: Controller,
     start: usize,
     progress: &mut dyn FnMut(Progress),
@@ -465,8 +485,34 @@ pub fn improve(
         seed: train_seed,
         ..config.train.clone()
     };
-    let (model, report) = train(inputs, targets, config.mean, &options)
-        .map_err(|source| ImproveError::Train { n, source })?;
+    let (model, report) = match &config.sparse {
+        Some(sp) if sp.applies(n) => {
+            let opts = SparseTrainOptions {
+                inducing: sp.inducing,
+                hyper_subset: sp.hyper_subset.unwrap_or(sp.above),
+                line_searches: sp.line_searches,
+                threads: config.threads,
+                seed: train_seed,
+                base: options,
+                ..SparseTrainOptions::default()
+            };
+            let (m, r) = train_sparse(inputs, targets, config.mean, &opts)
+                .map_err(|source| ImproveError::Train { n, source })?;
+            (DynamicsModel::Sparse(m), r)
+        }
+        _ => {
+            let (m, r) = train(inputs, targets, config.mean, &options)
+                .map_err(|source| ImproveError::Train { n, source })?;
+            (DynamicsModel::Full(m), r)
+        }
+    };
+    tracing::debug!(
+        model = model.kind(),
+        inducing = ?model.inducing(),
+        n,
+        secs = report.elapsed_secs,
+        "dynamics model trained"
+    );
     let nlml = report.total_nlml();
     let train_secs = t0.elapsed().as_secs_f64();
     progress(Progress::Trained { nlml });
@@ -527,6 +573,8 @@ pub fn improve(
         predicted_j: out.j,
         initial_j: out.initial_j,
         nlml,
+        model_kind: model.kind(),
+        inducing: model.inducing(),
         transitions: n,
         train_secs,
         optimise_secs: t1.elapsed().as_secs_f64(),
@@ -549,18 +597,18 @@ mod search {
     use super::LearnCost;
     use super::{LearnConfig, SearchFailure};
     use pilco::controller::Controller;
-    use pilco::gp::GpModel;
+    use pilco::gp::DynamicsModel;
     use pilco::policy_search::PolicySearch;
 
     fn fail(e: impl std::fmt::Display) -> SearchFailure {
         SearchFailure(e.to_string())
     }
 
-    pub(super) struct Search<'a, C>(PolicySearch<&'a GpModel, &'a LearnCost, C>);
+    pub(super) struct Search<'a, C>(PolicySearch<&'a DynamicsModel, &'a LearnCost, C>);
 
     impl<'a, C: Controller> Search<'a, C> {
         pub(super) fn new(
-            model: &'a GpModel,
+            model: &'a DynamicsModel,
             config: &'a LearnConfig,
             controller: C,
         ) -> Result<Self, SearchFailure> {
@@ -648,6 +696,34 @@ mod tests {
             .unwrap();
         }
         (config, data)
+    }
+
+    #[test]
+    fn the_sparse_model_is_used_above_the_switch_over_and_said_so() {
+        // 24 transitions: full GP at `above = 24`, FITC with 10 inducing
+        // inputs at `above = 23`.
+        let (mut config, data) = small_valve_problem();
+        assert_eq!(data.len(), 24);
+        let mut quiet = |_: Progress| {};
+        config.sparse = Some(SparseSpec {
+            inducing: 10,
+            above: 24,
+            line_searches: 5,
+            hyper_subset: None,
+        });
+        let full = improve(&config, &data, None, 1, 2, &mut quiet).unwrap();
+        assert_eq!((full.model_kind, full.inducing), ("full", None));
+        assert_eq!(full.model_description(), "full GP");
+        config.sparse = Some(SparseSpec {
+            inducing: 10,
+            above: 23,
+            line_searches: 5,
+            hyper_subset: None,
+        });
+        let sparse = improve(&config, &data, None, 1, 2, &mut quiet).unwrap();
+        assert_eq!((sparse.model_kind, sparse.inducing), ("sparse", Some(10)));
+        assert_eq!(sparse.model_description(), "sparse GP (FITC, M = 10)");
+        assert!(sparse.predicted_j.is_finite() && sparse.nlml.is_finite());
     }
 
     #[test]

@@ -149,10 +149,11 @@ fn from_mcap(cli: &Cli, log: &std::path::Path) -> Result<()> {
             (None, _) => "not in the log".to_owned(),
         };
         println!(
-            "policy v{}: predicted J {:.6}, nlml {:.3}, {} transitions, {:.1} s: {verdict}",
+            "policy v{}: predicted J {:.6}, nlml {:.3}, {} on {} transitions, {:.1} s: {verdict}",
             r.policy.version,
             r.improvement.predicted_j,
             r.improvement.nlml,
+            r.improvement.model_description(),
             r.improvement.transitions,
             r.improvement.train_secs + r.improvement.optimise_secs
         );

@@ -296,6 +296,8 @@ impl LearnerNode {
                         version = policy.version,
                         predicted_j = improvement.predicted_j,
                         nlml = improvement.nlml,
+                        model = %improvement.model_description(),
+                        transitions = improvement.transitions,
                         train_secs = improvement.train_secs,
                         optimise_secs = improvement.optimise_secs,
                         status = %improvement.status,
@@ -563,7 +565,12 @@ impl LearnerNode {
                         secs: improvement.optimise_secs,
                     },
                 ],
-                message: format!("optimised: {}", improvement.status),
+                message: format!(
+                    "{} on {} transitions; optimised: {}",
+                    improvement.model_description(),
+                    improvement.transitions,
+                    improvement.status
+                ),
             };
             self.put_status(&status).await;
         }

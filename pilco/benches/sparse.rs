@@ -9,9 +9,10 @@
 //! * `sparse/fitc_nlml_grad/n2000_m300`: one evaluation of the FITC nlml
 //!   with its gradient w.r.t. θ and the inducing inputs, one output;
 //! * `sparse/train/n2000_m300`: one [`train_sparse`] with the defaults
-//!   (hyperparameters on a 300-point subset, 30 L-BFGS line searches of the
+//!   (hyperparameters on a 200-point subset, 5 L-BFGS line searches of the
 //!   joint refinement of θ and the 300 x 18 inducing inputs), on the
-//!   Robotino-like data.
+//!   Robotino-like data (`examples/sparse_train_time.rs` times other
+//!   budgets).
 //!
 //! The sparse model's moment matching runs the full GP's code on its M
 //! support points, so at M = 300 it costs what the full GP costs at n = 300.

@@ -427,12 +427,16 @@ impl Default for SparseTrainOptions {
         Self {
             inducing: 200,
             ridge: DEFAULT_RIDGE,
-            hyper_subset: 300,
-            line_searches: 30,
+            hyper_subset: 200,
+            line_searches: 5,
             optimise_inducing: true,
             threads: 1,
             seed: 0,
-            base: TrainOptions::default(),
+            base: TrainOptions {
+                max_line_searches: 100,
+                max_evals: 1000,
+                ..TrainOptions::default()
+            },
         }
     }
 }
