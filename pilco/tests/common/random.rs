@@ -2,7 +2,9 @@
 //! Random GP problems for Monte Carlo and finite-difference tests.
 
 use faer::Mat;
-use pilco::gp::{fixed_mean_params, GpModel, MeanKind, OutputHyper};
+use pilco::gp::{
+    fixed_mean_params, DynamicsModel, GpModel, Inducing, MeanKind, OutputHyper, SparseGpModel,
+};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -54,4 +56,53 @@ pub fn random_gp(rng: &mut ChaCha8Rng, n: usize, d: usize, e: usize, mean: MeanK
         })
         .collect();
     GpModel::new(x, y, mean, hypers).expect("random GP")
+}
+
+/// A FITC model on the data and hyperparameters of [`random_gp`], with `m`
+/// shared inducing inputs drawn around the data (standard normal, not at
+/// the training inputs) and the ridge `ridge` on `K_mm`.
+pub fn random_sparse(
+    rng: &mut ChaCha8Rng,
+    (n, m, d, e): (usize, usize, usize, usize),
+    mean: MeanKind,
+    ridge: f64,
+) -> SparseGpModel {
+    let gp = random_gp(rng, n, d, e, mean);
+    let u = Mat::from_fn(m, d, |_, _| normal(rng));
+    SparseGpModel::new(
+        gp.inputs().clone(),
+        gp.targets().clone(),
+        mean,
+        gp.hypers().to_vec(),
+        Inducing::Shared(u),
+        ridge,
+    )
+    .expect("random sparse GP")
+}
+
+/// `gp` as a [`DynamicsModel`]: for half of the `seed`s, the FITC model on
+/// its data and hyperparameters with `max(2, n / 2)` shared inducing inputs
+/// around the data and a ridge of 1e-3 (which bounds cond(K_mm), and so
+/// |β|, at the level the full GP's finite-difference budgets assume, see
+/// `sparse_moments.rs`); the full GP otherwise. The draws come from a stream
+/// of their own, so the full-GP problems of a seed are unchanged.
+pub fn full_or_sparse(gp: GpModel, seed: u64) -> DynamicsModel {
+    let mut rng = <ChaCha8Rng as rand::SeedableRng>::seed_from_u64(seed ^ 0x5ba2_5e00);
+    if !rng.gen_bool(0.5) {
+        return DynamicsModel::Full(gp);
+    }
+    let (n, d) = (gp.n(), gp.input_dim());
+    let m = (n / 2).max(2);
+    let u = Mat::from_fn(m, d, |_, _| normal(&mut rng));
+    DynamicsModel::Sparse(
+        SparseGpModel::new(
+            gp.inputs().clone(),
+            gp.targets().clone(),
+            gp.mean_kind(),
+            gp.hypers().to_vec(),
+            Inducing::Shared(u),
+            1e-3,
+        )
+        .expect("random sparse GP"),
+    )
 }
