@@ -10,6 +10,9 @@
 //!   progress, results).
 //! * [`results`]: `summary.json`, `rollouts.json`, `policies.json`, the
 //!   learning curve (SVG and PNG).
+//! * [`study`]: what a study of prior means over seeds computes from its
+//!   runs: box-plot statistics and the paired Wilcoxon signed-rank test,
+//!   the figures (SVG and PNG) and `report.md`.
 //!
 //! Depends on `bus` (wire contract), `learner` (the experiment schema) and
 //! `plant-spec` (the sections a plant reads, the success criterion, the
@@ -61,6 +64,7 @@ pub mod plant;
 pub mod resolve;
 pub mod results;
 pub mod run;
+pub mod study;
 
 pub use plant::PlantBinaries;
 pub use resolve::{
