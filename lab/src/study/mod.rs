@@ -26,8 +26,8 @@
 //!   real cost, the baseline mean (`linear`) against each other mean, over
 //!   the seeds both finished.
 
-// TMPFIG
-// TMPREP
+pub mod figures;
+pub mod report;
 pub mod stats;
 
 use serde::{Deserialize, Serialize};
@@ -171,7 +171,7 @@ pub(crate) mod fixture {
                         index: i as u32,
                         cost: c,
                         success: Some(c < 7.0),
-                        predicted_j: (i > 0).then_some(c * 0.8),
+                        predicted_j: (i > 0).then_some(c * 0.75),
                         wall_secs: Some(1.0 + i as f64),
                     })
                     .collect();
