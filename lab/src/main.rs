@@ -2,6 +2,10 @@
 
 use anyhow::Result;
 use clap::{Args, Parser, Subcommand};
+use lab::study::runner::{
+    default_jobs, parse_means, parse_seeds, run_study, write_report, Launcher, Study, StudyError,
+    StudyRequest,
+};
 use lab::{LabError, Overrides, RunOptions};
 use learner::MeanChoice;
 use std::path::PathBuf;
@@ -35,6 +39,51 @@ enum Command {
     ///
     /// Example: lab run robotino-can --from runs/robotino-mug-20261213-171049
     Run(RunArgs),
+    /// Run an experiment once per prior mean and seed (each a full `lab
+    /// run`, its own processes and run folder), J at a time, and write
+    /// studies/<name>-<time>/ with study.json, report.md and the figures
+    /// (box plots of the real cost per episode, success rate, predicted J
+    /// against real cost).
+    ///
+    /// A failed run is recorded and the study goes on; Ctrl-C stops every
+    /// run cleanly, and --resume <study dir> runs only what is missing.
+    ///
+    /// Example: lab study valve --seeds 1-20 --means linear,identity,zero
+    ///
+    /// Example: lab study robotino-mug --seeds 1-4 --means linear,identity --then robotino-can
+    Study(StudyArgs),
+}
+
+#[derive(Debug, Args)]
+struct StudyArgs {
+    /// Experiment name (experiments/<name>.toml) or path to a TOML file.
+    #[arg(required_unless_present = "resume")]
+    experiment: Option<String>,
+    /// Seeds: comma-separated seeds and inclusive ranges (e.g. 1-20 or 1,3,5-7).
+    #[arg(long, default_value = "1-20", conflicts_with = "resume")]
+    seeds: String,
+    /// Prior means, comma-separated (linear, identity, zero).
+    #[arg(
+        long,
+        default_value = "linear,identity,zero",
+        conflicts_with = "resume"
+    )]
+    means: String,
+    /// Runs at a time (default: the cores over the experiment's [policy] threads).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=64))]
+    jobs: Option<u32>,
+    /// A second experiment run --from each finished run (e.g. robotino-can).
+    #[arg(long, value_name = "EXPERIMENT", conflicts_with = "resume")]
+    then: Option<String>,
+    /// Directory the study directory is created in.
+    #[arg(long, value_name = "DIR", default_value = "studies")]
+    out: PathBuf,
+    /// Run what is missing of the study in this directory.
+    #[arg(long, value_name = "STUDY_DIR", conflicts_with = "experiment")]
+    resume: Option<PathBuf>,
+    /// Where the binaries are (default: next to lab); passed to every run.
+    #[arg(long, value_name = "DIR")]
+    bin_dir: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -71,6 +120,10 @@ struct RunArgs {
     /// Directory the run directory is created in.
     #[arg(long, value_name = "DIR", default_value = "runs")]
     out: PathBuf,
+    /// Name of the run directory under --out (default
+    /// <experiment>-<UTC time>; -2, -3, ... is appended if it exists).
+    #[arg(long, value_name = "NAME", conflicts_with = "resume", value_parser = dir_name)]
+    dir_name: Option<String>,
     /// Join an existing Zenoh network (e.g. tcp/HOST:7447) instead of
     /// embedding a router; repeatable.
     #[arg(long, value_name = "ENDPOINT")]
@@ -102,6 +155,18 @@ struct RunArgs {
     wait_for: Vec<String>,
 }
 
+/// A run directory name: one path component, not `.` or `..`.
+fn dir_name(s: &str) -> Result<String, String> {
+    let ok = !s.is_empty() && s != "." && s != ".." && !s.contains(['/', '\\', '\0']);
+    if ok {
+        Ok(s.to_owned())
+    } else {
+        Err(format!(
+            "{s:?} is not a directory name (one path component)"
+        ))
+    }
+}
+
 fn init_tracing() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
@@ -130,6 +195,7 @@ async fn run(args: RunArgs) -> Result<(), LabError> {
             mean: args.mean,
         },
         out: args.out,
+        dir_name: args.dir_name,
         run: args.run,
         connect: args.connect,
         listen: args.listen,
@@ -160,20 +226,86 @@ async fn run(args: RunArgs) -> Result<(), LabError> {
     Ok(())
 }
 
+async fn study(args: StudyArgs) -> Result<(), StudyError> {
+    let mut study = match &args.resume {
+        Some(dir) => Study::open(dir)?,
+        None => {
+            let experiment = args.experiment.as_deref().unwrap_or_default();
+            let experiment = lab::resolve::find_experiment(experiment)?;
+            let then = args
+                .then
+                .as_deref()
+                .map(lab::resolve::find_experiment)
+                .transpose()?;
+            let exp = learner::Experiment::load(&experiment)?;
+            let request = StudyRequest {
+                experiment,
+                then,
+                seeds: parse_seeds(&args.seeds)?,
+                means: parse_means(&args.means)?,
+                jobs: args.jobs.map_or_else(|| default_jobs(&exp), |j| j as usize),
+            };
+            Study::create(&args.out, request)?
+        }
+    };
+    if let (Some(_), Some(j)) = (&args.resume, args.jobs) {
+        study.request.jobs = j as usize;
+    }
+    let lab = std::env::current_exe().map_err(|e| StudyError::File {
+        path: "lab".into(),
+        reason: format!("locating the lab binary: {e}"),
+    })?;
+    let mut extra = Vec::new();
+    if let Some(dir) = &args.bin_dir {
+        extra.extend(["--bin-dir".into(), dir.clone().into_os_string()]);
+    }
+    println!(
+        "study {}: {} means x {} seeds{}, {} at a time",
+        study.dir.display(),
+        study.request.means.len(),
+        study.request.seeds.len(),
+        if study.request.then.is_some() {
+            " (and --then)"
+        } else {
+            ""
+        },
+        study.request.jobs
+    );
+    let file = run_study(&study, &Launcher { lab, extra }).await?;
+    let written = write_report(&study.dir, &file)?;
+    let failed = file
+        .runs
+        .iter()
+        .filter(|r| r.status != lab::study::runner::RunStatus::Done)
+        .count();
+    println!(
+        "{} runs ({failed} not done); report {} ({} files)",
+        file.runs.len(),
+        study.dir.join("report.md").display(),
+        written.len()
+    );
+    Ok(())
+}
+
 #[tokio::main]
 async fn main() -> ExitCode {
     let cli = Cli::parse();
     init_tracing();
-    let result = match cli.command {
-        Command::Run(args) => run(args).await,
+    let result: Result<(), (bool, String)> = match cli.command {
+        Command::Run(args) => run(args)
+            .await
+            .map_err(|e| (matches!(e, LabError::Interrupted(_)), e.to_string())),
+        Command::Study(args) => study(args)
+            .await
+            .map_err(|e| (matches!(e, StudyError::Interrupted(_)), e.to_string())),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
-        Err(err @ LabError::Interrupted(_)) => {
+        Err((true, err)) => {
             eprintln!("lab: {err}");
             ExitCode::from(130)
         }
-        Err(err) => {
+        Err((false, err)) => {
             eprintln!("lab: error: {err}");
             ExitCode::FAILURE
         }

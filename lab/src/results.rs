@@ -3,7 +3,7 @@
 
 use bus::{EpisodeMode, PolicyMsg, RolloutMsg};
 use plotters::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::path::Path;
 use thiserror::Error;
 
@@ -29,7 +29,7 @@ fn write_err(path: &Path, reason: impl ToString) -> ResultsError {
 }
 
 /// Learning timings of the iteration before an episode, from the learner's status.
-#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct LearnTimings {
     /// GP training, seconds.
     pub train_secs: Option<f64>,
@@ -44,7 +44,7 @@ pub struct LearnTimings {
 }
 
 /// One episode in `summary.json`.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeSummary {
     /// Episode index.
     pub index: u32,
@@ -75,7 +75,7 @@ pub struct EpisodeSummary {
 }
 
 /// `summary.json`.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
     /// Experiment name.
     pub experiment: String,

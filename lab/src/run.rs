@@ -140,6 +140,9 @@ pub struct RunOptions {
     pub overrides: Overrides,
     /// Parent directory of the run directory.
     pub out: PathBuf,
+    /// The run directory's name under `out` (default
+    /// `<experiment>-<UTC time>`; `-2`, `-3`, ... is appended if taken).
+    pub dir_name: Option<String>,
     /// Run namespace (default: the run directory's name and `lab`'s pid).
     pub run: Option<String>,
     /// Join an existing Zenoh network instead of embedding a router.
@@ -287,7 +290,7 @@ pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
     let base = format!("{}-{}", exp.name, started.format("%Y%m%d-%H%M%S"));
     let dir = match &opts.resume {
         Some(dir) => dir.clone(),
-        None => create_run_dir(&opts.out, &base)?,
+        None => create_run_dir(&opts.out, opts.dir_name.as_deref().unwrap_or(&base))?,
     };
     let resume = match &opts.resume {
         Some(_) => Some(recording::prepare_resume(&dir, &resolved)?),

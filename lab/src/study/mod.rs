@@ -28,6 +28,7 @@
 
 pub mod figures;
 pub mod report;
+pub mod runner;
 pub mod stats;
 
 use serde::{Deserialize, Serialize};
