@@ -212,8 +212,9 @@ pub fn comparison_words(c: &Comparison) -> String {
         "`{b}` against `{o}`, real cost of episode {e}: n = {} paired seeds{zeros}; \
          W⁺ = {}, W⁻ = {}, two-sided p = {} ({}): {verdict}.{diff}{floor}",
         w.n,
-        w.w_plus,
-        w.w_minus,
+        // + 0.0: a rank sum of nothing prints as 0, not -0.
+        w.w_plus + 0.0,
+        w.w_minus + 0.0,
         p_text(w.p_value),
         w.method.describe(),
     )
