@@ -456,5 +456,15 @@ weights = [0.01, 0.0]
             assert_eq!(r.plant.node(), binary, "{name}");
             assert_eq!(r.plant.score_unit(), unit, "{name}");
         }
+        // Every experiment in the repository resolves and declares its
+        // success criterion (a file left in an old form fails here).
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                let r = resolve(&path, &Overrides::default(), &PassThrough)
+                    .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                assert!(r.plant.declared_unit().is_some(), "{}", path.display());
+            }
+        }
     }
 }
