@@ -88,16 +88,25 @@ async fn a_study_runs_every_mean_and_seed_and_resumes_what_is_missing() {
     for (mean, seed, status, costs) in &got {
         assert_eq!(status, "done", "{mean} seed {seed}");
         assert_eq!(costs.len(), 2, "{mean} seed {seed}: 1 random + 1 learned");
-        assert!(dir.join(format!("runs/{mean}-seed{seed}/log.mcap")).is_file());
+        assert!(dir
+            .join(format!("runs/{mean}-seed{seed}/log.mcap"))
+            .is_file());
     }
     // Different seeds, different random episodes.
     assert_ne!(got[0].3[0].to_bits(), got[1].3[0].to_bits());
     let report = std::fs::read_to_string(dir.join("report.md")).unwrap();
-    assert!(report.contains("Wilcoxon") && report.contains("| linear | 1 | 2 |"), "{report}");
+    assert!(
+        report.contains("Wilcoxon") && report.contains("| linear | 1 | 2 |"),
+        "{report}"
+    );
     for f in ["cost-boxplot", "success-rate", "predicted-vs-real"] {
         for ext in ["svg", "png"] {
             let p = dir.join(format!("figures/{f}.{ext}"));
-            assert!(std::fs::metadata(&p).unwrap().len() > 1000, "{}", p.display());
+            assert!(
+                std::fs::metadata(&p).unwrap().len() > 1000,
+                "{}",
+                p.display()
+            );
         }
     }
 
@@ -118,7 +127,10 @@ async fn a_study_runs_every_mean_and_seed_and_resumes_what_is_missing() {
         assert_eq!((&a.0, a.1, &a.2), (&b.0, b.1, &b.2));
         assert_eq!(bits(&a.3), bits(&b.3), "{} seed {}", a.0, a.1);
     }
-    assert!(dir.join("runs/zero-seed2.attempt-1").is_dir(), "the lost run was kept aside");
+    assert!(
+        dir.join("runs/zero-seed2.attempt-1").is_dir(),
+        "the lost run was kept aside"
+    );
     let kept_after = std::fs::metadata(&kept_log).unwrap().modified().unwrap();
     assert_eq!(kept_before, kept_after, "a finished run was rerun");
 }
