@@ -484,6 +484,43 @@ pub struct NlmlProblem {
     gl: Vec<f64>,
 }
 
+/// The checks every marginal-likelihood objective (the full GP's
+/// [`NlmlProblem`], the sparse model's `FitcProblem`) makes of one
+/// output's training problem: data present, one target per input row, the
+/// output fits the mean, the penalty valid, inputs and targets finite.
+/// Returns `(n, d)`.
+pub(crate) fn check_problem(
+    inputs: &Mat<f64>,
+    targets: &[f64],
+    mean: MeanKind,
+    output: usize,
+    penalty: Option<&HypPenalty>,
+) -> Result<(usize, usize), GpError> {
+    let (n, d) = (inputs.nrows(), inputs.ncols());
+    if n == 0 {
+        return Err(GpError::NoData);
+    }
+    if d == 0 {
+        return Err(GpError::Dimension("zero input dimension".into()));
+    }
+    if targets.len() != n {
+        return Err(GpError::Dimension(format!(
+            "{} targets for {n} input rows",
+            targets.len()
+        )));
+    }
+    check_output(mean, output, d)?;
+    if let Some(p) = penalty {
+        p.validate()?;
+    }
+    crate::linalg::check_finite(inputs.as_ref(), "training inputs")
+        .map_err(|e| GpError::NonFinite(e.to_string()))?;
+    if targets.iter().any(|v| !v.is_finite()) {
+        return Err(GpError::NonFinite("training targets".into()));
+    }
+    Ok((n, d))
+}
+
 impl NlmlProblem {
     /// Set up the objective of output `output` with targets `targets`
     /// (that output's column, length n).
@@ -494,28 +531,7 @@ impl NlmlProblem {
         output: usize,
         penalty: Option<HypPenalty>,
     ) -> Result<Self, GpError> {
-        let (n, d) = (inputs.nrows(), inputs.ncols());
-        if n == 0 {
-            return Err(GpError::NoData);
-        }
-        if d == 0 {
-            return Err(GpError::Dimension("zero input dimension".into()));
-        }
-        if targets.len() != n {
-            return Err(GpError::Dimension(format!(
-                "{} targets for {n} input rows",
-                targets.len()
-            )));
-        }
-        check_output(mean, output, d)?;
-        if let Some(p) = &penalty {
-            p.validate()?;
-        }
-        crate::linalg::check_finite(inputs.as_ref(), "training inputs")
-            .map_err(|e| GpError::NonFinite(e.to_string()))?;
-        if targets.iter().any(|v| !v.is_finite()) {
-            return Err(GpError::NonFinite("training targets".into()));
-        }
+        let (n, d) = check_problem(inputs, targets, mean, output, penalty.as_ref())?;
         let mut xt = vec![0.0; n * d];
         for i in 0..n {
             for c in 0..d {

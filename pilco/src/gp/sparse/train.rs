@@ -54,7 +54,7 @@ use rand_chacha::ChaCha8Rng;
 use super::fitc::{self, row_major};
 use super::{initial_inducing, Inducing, SparseGpModel, DEFAULT_RIDGE};
 use crate::gp::train::{
-    check_output, column, hyper_from_theta, log_input_std, mean_prior, penalty_and_grad,
+    check_problem, column, hyper_from_theta, log_input_std, mean_prior, penalty_and_grad,
     theta_from_hyper, theta_len, train, HypPenalty, NlmlValue, OutputTrainReport, TrainOptions,
     TrainReport,
 };
@@ -97,32 +97,11 @@ impl FitcProblem {
         penalty: Option<HypPenalty>,
         ridge: f64,
     ) -> Result<Self, GpError> {
-        let (n, d) = (inputs.nrows(), inputs.ncols());
-        if n == 0 {
-            return Err(GpError::NoData);
-        }
-        if d == 0 {
-            return Err(GpError::Dimension("zero input dimension".into()));
-        }
-        if targets.len() != n {
-            return Err(GpError::Dimension(format!(
-                "{} targets for {n} input rows",
-                targets.len()
-            )));
-        }
-        check_output(mean, output, d)?;
-        if let Some(p) = &penalty {
-            p.validate()?;
-        }
+        let (n, d) = check_problem(inputs, targets, mean, output, penalty.as_ref())?;
         if !(ridge.is_finite() && ridge >= 0.0) {
             return Err(GpError::InvalidOptions(format!(
                 "the ridge on K_mm must be finite and >= 0, got {ridge}"
             )));
-        }
-        crate::linalg::check_finite(inputs.as_ref(), "training inputs")
-            .map_err(|e| GpError::NonFinite(e.to_string()))?;
-        if targets.iter().any(|v| !v.is_finite()) {
-            return Err(GpError::NonFinite("training targets".into()));
         }
         let xt = row_major(inputs.as_ref());
         let xbar: Vec<f64> = (0..d)
