@@ -16,9 +16,12 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+
+use common::random::{random_theta, regression_data};
 use faer::Mat;
 use pilco::gp::sparse::train::FitcProblem;
-use pilco::gp::train::{sample_std, theta_len, HypPenalty};
+use pilco::gp::train::HypPenalty;
 use pilco::gp::MeanKind;
 use proptest::prelude::*;
 use rand::{Rng, SeedableRng};
@@ -43,28 +46,8 @@ fn case(seed: u64, mean: MeanKind) -> Case {
     let d = rng.gen_range(1..=4);
     let m = rng.gen_range(1..=8);
     let output = rng.gen_range(0..d);
-    let x = Mat::from_fn(n, d, |_, _| rng.gen_range(-2.0..2.0));
-    let w: Vec<f64> = (0..d).map(|_| rng.gen_range(-1.5..1.5)).collect();
-    let y: Vec<f64> = (0..n)
-        .map(|i| {
-            let s: f64 = (0..d).map(|c| w[c] * x[(i, c)]).sum();
-            s.sin() + 0.5 * x[(i, output)] + 0.3 + 0.05 * rng.gen_range(-1.0..1.0)
-        })
-        .collect();
-    let mut theta = Vec::with_capacity(theta_len(mean, d));
-    for c in 0..d {
-        let col: Vec<f64> = (0..n).map(|i| x[(i, c)]).collect();
-        theta.push(sample_std(&col).ln() + rng.gen_range(-1.5..1.5));
-    }
-    let lsf = rng.gen_range(-1.0..1.0);
-    theta.push(lsf);
-    theta.push(lsf - rng.gen_range(0.5..3.0));
-    if mean == MeanKind::Linear {
-        for _ in 0..d {
-            theta.push(rng.gen_range(-1.0..1.0));
-        }
-        theta.push(rng.gen_range(-1.0..1.0));
-    }
+    let (x, y) = regression_data(&mut rng, n, d, output);
+    let theta = random_theta(&mut rng, &x, mean, 1.5, 0.5..3.0);
     let u = (0..m * d).map(|_| rng.gen_range(-2.0..2.0)).collect();
     Case {
         x,

@@ -4,8 +4,11 @@
 // Test helpers outside #[test] functions: unwrap is their assertion.
 #![allow(clippy::unwrap_used)]
 
+mod common;
+
+use common::random::{random_theta, regression_data};
 use faer::Mat;
-use pilco::gp::train::{nlml_and_grad, sample_std, theta_len, HypPenalty};
+use pilco::gp::train::{nlml_and_grad, sample_std, HypPenalty};
 use pilco::gp::MeanKind;
 use proptest::prelude::*;
 use rand::{Rng, SeedableRng};
@@ -36,31 +39,11 @@ fn case(seed: u64, mean: MeanKind) -> (Mat<f64>, Vec<f64>, usize, Vec<f64>) {
     let n = rng.gen_range(5..=24);
     let d = rng.gen_range(1..=4);
     let output = rng.gen_range(0..d);
-    let x = Mat::from_fn(n, d, |_, _| rng.gen_range(-2.0..2.0));
-    let w: Vec<f64> = (0..d).map(|_| rng.gen_range(-1.5..1.5)).collect();
-    let y: Vec<f64> = (0..n)
-        .map(|i| {
-            let s: f64 = (0..d).map(|c| w[c] * x[(i, c)]).sum();
-            s.sin() + 0.5 * x[(i, output)] + 0.3 + 0.05 * rng.gen_range(-1.0..1.0)
-        })
-        .collect();
-    let mut theta = Vec::with_capacity(theta_len(mean, d));
-    for c in 0..d {
-        let col: Vec<f64> = (0..n).map(|i| x[(i, c)]).collect();
-        // Length scales within ±5 of log std(X_d): up to 1.09 curb widths
-        // (log 100 = 4.6), where the penalty and its derivatives are large.
-        theta.push(sample_std(&col).ln() + rng.gen_range(-5.0..5.0));
-    }
-    let lsf = rng.gen_range(-1.0..1.0);
-    theta.push(lsf);
+    let (x, y) = regression_data(&mut rng, n, d, output);
+    // Length scales within ±5 of log std(X_d): up to 1.09 curb widths
+    // (log 100 = 4.6), where the penalty and its derivatives are large.
     // σ_f/σ_n between e^0.5 and e^4 (cond(K + σ_n² I) ≤ 1 + n e⁸ ≈ 7e4).
-    theta.push(lsf - rng.gen_range(0.5..4.0));
-    if mean == MeanKind::Linear {
-        for _ in 0..d {
-            theta.push(rng.gen_range(-1.0..1.0));
-        }
-        theta.push(rng.gen_range(-1.0..1.0));
-    }
+    let theta = random_theta(&mut rng, &x, mean, 5.0, 0.5..4.0);
     (x, y, output, theta)
 }
 

@@ -226,40 +226,7 @@ impl GpModel {
         let (n, d) = (inputs.nrows(), inputs.ncols());
         let e = targets.ncols();
         validate_data(&inputs, &targets)?;
-        if mean == MeanKind::Identity && e > d {
-            return Err(GpError::IdentityNeedsStateInputs { e, d });
-        }
-        if hypers.len() != e {
-            return Err(GpError::Dimension(format!(
-                "{} hyperparameter sets for {e} outputs",
-                hypers.len()
-            )));
-        }
-        for (o, h) in hypers.iter().enumerate() {
-            if h.log_lengthscales.len() != d || h.mean_weights.len() != d {
-                return Err(GpError::Dimension(format!(
-                    "output {o}: {} length scales and {} mean weights for D = {d}",
-                    h.log_lengthscales.len(),
-                    h.mean_weights.len()
-                )));
-            }
-            let finite = h.log_lengthscales.iter().all(|v| v.is_finite())
-                && h.mean_weights.iter().all(|v| v.is_finite())
-                && h.log_signal_std.is_finite()
-                && h.log_noise_std.is_finite()
-                && h.mean_bias.is_finite();
-            if !finite {
-                return Err(GpError::NonFinite(format!("hyperparameters of output {o}")));
-            }
-            if mean != MeanKind::Linear {
-                let (a, b) = fixed_mean_params(mean, o, d);
-                if a != h.mean_weights || b != h.mean_bias {
-                    return Err(GpError::Dimension(format!(
-                        "output {o}: mean parameters differ from the fixed {mean} mean"
-                    )));
-                }
-            }
-        }
+        check_hypers(mean, &hypers, d, e)?;
         let mut posts = Vec::with_capacity(e);
         for (o, h) in hypers.iter().enumerate() {
             let mut k = kernel_matrix(&inputs, h);
@@ -377,5 +344,49 @@ pub fn validate_data(inputs: &Mat<f64>, targets: &Mat<f64>) -> Result<(), GpErro
         .map_err(|e| GpError::NonFinite(e.to_string()))?;
     crate::linalg::check_finite(targets.as_ref(), "training targets")
         .map_err(|e| GpError::NonFinite(e.to_string()))?;
+    Ok(())
+}
+/// Checks hyperparameters against the data shapes and the mean family: the
+/// rule [`GpModel::new`] and the sparse model's constructor share.
+pub(crate) fn check_hypers(
+    mean: MeanKind,
+    hypers: &[OutputHyper],
+    d: usize,
+    e: usize,
+) -> Result<(), GpError> {
+    if mean == MeanKind::Identity && e > d {
+        return Err(GpError::IdentityNeedsStateInputs { e, d });
+    }
+    if hypers.len() != e {
+        return Err(GpError::Dimension(format!(
+            "{} hyperparameter sets for {e} outputs",
+            hypers.len()
+        )));
+    }
+    for (o, h) in hypers.iter().enumerate() {
+        if h.log_lengthscales.len() != d || h.mean_weights.len() != d {
+            return Err(GpError::Dimension(format!(
+                "output {o}: {} length scales and {} mean weights for D = {d}",
+                h.log_lengthscales.len(),
+                h.mean_weights.len()
+            )));
+        }
+        let finite = h.log_lengthscales.iter().all(|v| v.is_finite())
+            && h.mean_weights.iter().all(|v| v.is_finite())
+            && h.log_signal_std.is_finite()
+            && h.log_noise_std.is_finite()
+            && h.mean_bias.is_finite();
+        if !finite {
+            return Err(GpError::NonFinite(format!("hyperparameters of output {o}")));
+        }
+        if mean != MeanKind::Linear {
+            let (a, b) = fixed_mean_params(mean, o, d);
+            if a != h.mean_weights || b != h.mean_bias {
+                return Err(GpError::Dimension(format!(
+                    "output {o}: mean parameters differ from the fixed {mean} mean"
+                )));
+            }
+        }
+    }
     Ok(())
 }

@@ -106,3 +106,54 @@ pub fn full_or_sparse(gp: GpModel, seed: u64) -> DynamicsModel {
         .expect("random sparse GP"),
     )
 }
+
+/// Training data for one output's marginal likelihood: `n x d` inputs
+/// uniform in [-2, 2] and targets `sin(wᵀx) + 0.5 x_output + 0.3` plus
+/// uniform noise of half-width 0.05 (a nonlinear trend the linear mean can
+/// take part of).
+pub fn regression_data(
+    rng: &mut ChaCha8Rng,
+    n: usize,
+    d: usize,
+    output: usize,
+) -> (Mat<f64>, Vec<f64>) {
+    let x = Mat::from_fn(n, d, |_, _| rng.gen_range(-2.0..2.0));
+    let w: Vec<f64> = (0..d).map(|_| rng.gen_range(-1.5..1.5)).collect();
+    let y = (0..n)
+        .map(|i| {
+            let s: f64 = (0..d).map(|c| w[c] * x[(i, c)]).sum();
+            s.sin() + 0.5 * x[(i, output)] + 0.3 + 0.05 * rng.gen_range(-1.0..1.0)
+        })
+        .collect();
+    (x, y)
+}
+
+/// A training parameter vector θ for `x` (the layout of
+/// `pilco::gp::train::theta_len`): log length scales within `±ls_spread` of
+/// the log std of each input column, log σ_f in [-1, 1], log σ_n below it by
+/// `snr_gap` (log σ_f/σ_n), and for the linear mean weights and bias in
+/// [-1, 1].
+pub fn random_theta(
+    rng: &mut ChaCha8Rng,
+    x: &Mat<f64>,
+    mean: MeanKind,
+    ls_spread: f64,
+    snr_gap: std::ops::Range<f64>,
+) -> Vec<f64> {
+    let (n, d) = (x.nrows(), x.ncols());
+    let mut theta = Vec::with_capacity(pilco::gp::train::theta_len(mean, d));
+    for c in 0..d {
+        let col: Vec<f64> = (0..n).map(|i| x[(i, c)]).collect();
+        theta.push(pilco::gp::train::sample_std(&col).ln() + rng.gen_range(-ls_spread..ls_spread));
+    }
+    let lsf = rng.gen_range(-1.0..1.0);
+    theta.push(lsf);
+    theta.push(lsf - rng.gen_range(snr_gap));
+    if mean == MeanKind::Linear {
+        for _ in 0..d {
+            theta.push(rng.gen_range(-1.0..1.0));
+        }
+        theta.push(rng.gen_range(-1.0..1.0));
+    }
+    theta
+}

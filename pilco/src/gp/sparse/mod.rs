@@ -46,7 +46,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::moments::{GpParts, OutputParts};
-use super::{fixed_mean_params, validate_data, GpError, MeanKind, OutputHyper};
+use super::{check_hypers, validate_data, GpError, MeanKind, OutputHyper};
 use fitc::row_major;
 
 /// PILCO's ridge on `K_mm` (`gp1d.m`, `fitc.m`).
@@ -103,51 +103,6 @@ pub struct SparseGpModel {
     ridge: f64,
     posts: Vec<SparsePosterior>,
     lsq_cache: Vec<Vec<f64>>,
-}
-
-/// Check hyperparameters against the data shapes and the mean family (the
-/// checks of [`GpModel::new`](super::GpModel::new)).
-pub(crate) fn check_hypers(
-    mean: MeanKind,
-    hypers: &[OutputHyper],
-    d: usize,
-    e: usize,
-) -> Result<(), GpError> {
-    if mean == MeanKind::Identity && e > d {
-        return Err(GpError::IdentityNeedsStateInputs { e, d });
-    }
-    if hypers.len() != e {
-        return Err(GpError::Dimension(format!(
-            "{} hyperparameter sets for {e} outputs",
-            hypers.len()
-        )));
-    }
-    for (o, h) in hypers.iter().enumerate() {
-        if h.log_lengthscales.len() != d || h.mean_weights.len() != d {
-            return Err(GpError::Dimension(format!(
-                "output {o}: {} length scales and {} mean weights for D = {d}",
-                h.log_lengthscales.len(),
-                h.mean_weights.len()
-            )));
-        }
-        let finite = h.log_lengthscales.iter().all(|v| v.is_finite())
-            && h.mean_weights.iter().all(|v| v.is_finite())
-            && h.log_signal_std.is_finite()
-            && h.log_noise_std.is_finite()
-            && h.mean_bias.is_finite();
-        if !finite {
-            return Err(GpError::NonFinite(format!("hyperparameters of output {o}")));
-        }
-        if mean != MeanKind::Linear {
-            let (a, b) = fixed_mean_params(mean, o, d);
-            if a != h.mean_weights || b != h.mean_bias {
-                return Err(GpError::Dimension(format!(
-                    "output {o}: mean parameters differ from the fixed {mean} mean"
-                )));
-            }
-        }
-    }
-    Ok(())
 }
 
 /// Residual targets `y_e - m_e(X)` of output `e`.
