@@ -1,4 +1,5 @@
-//! Process plumbing every node binary shares: logging and shutdown.
+//! Process plumbing every node binary shares: logging, shutdown and the
+//! `--format` flag of every program that publishes ([`FormatArg`]).
 //!
 //! ```no_run
 //! # async fn run() -> Result<(), bus::BusError> { Ok(()) }
@@ -11,8 +12,23 @@
 //! # Ok(()) }
 //! ```
 
+use crate::codec::WireFormat;
 use crate::error::BusError;
 use tracing_subscriber::EnvFilter;
+
+/// The `--format` flag of every program that publishes messages (the
+/// plants through [`crate::PlantArgs`], `policy-runner`, `learner`, and
+/// `lab`, which hands it to the processes it starts):
+/// `#[command(flatten)]` it. The recorder publishes nothing of its own
+/// (`recorder replay` republishes the recorded bytes as they were).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::Args)]
+pub struct FormatArg {
+    /// Wire format of the messages published: bincode, or json for a
+    /// bridge or tool that reads no bincode (every receiver accepts both).
+    // `--encoding`: lab's earlier name of the flag.
+    #[arg(long, alias = "encoding", value_enum, default_value_t = WireFormat::Bincode)]
+    pub format: WireFormat,
+}
 
 /// Filter used when `RUST_LOG` is unset or unparsable: quiet.
 pub const DEFAULT_LOG_FILTER: &str = "warn";

@@ -676,9 +676,9 @@ pub struct PlantArgs {
     /// Plant seed, mixed with every episode's seed to seed the noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Wire format of the published states and rollouts.
-    #[arg(long, value_enum, default_value_t = WireFormat::Bincode)]
-    pub format: WireFormat,
+    // Wire format of the published states and rollouts (`--format`).
+    #[command(flatten)]
+    pub format: crate::cli::FormatArg,
     /// Node name (status and liveliness keys); default the program's own
     /// name.
     #[arg(long)]
@@ -717,7 +717,7 @@ pub async fn serve_plant<P: Plant>(
     let timing = args.timing();
     let mut node = PlantNode::builder(plant, cost)
         .timing(timing)
-        .format(args.format)
+        .format(args.format.format)
         .alive_as(node_name.clone())
         .build(&session, &keys)
         .await?;

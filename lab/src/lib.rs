@@ -32,7 +32,7 @@
 //! program gets as `--config` when `lab` starts it (with the Zenoh flags
 //! `--run`, `--mode client`, `--connect`, `--node <file name>` (or the
 //! name of `lab run --plant-node`) and, if
-//! asked, `--realtime` and `--format json` for `lab run --encoding json`). If the resolution says `plots = true`, `lab` runs
+//! asked, `--realtime` and `--format json` for `lab run --format json`). If the resolution says `plots = true`, `lab` runs
 //! `<binary> plot` after every episode, into `<run dir>/paths/`. Success is
 //! the experiment's declared `[task.success]` (which state entries,
 //! target, window, measure, threshold, unit and scale:
@@ -72,4 +72,4 @@ pub use resolve::{
     find_experiment, resolve, Overrides, PassThrough, PlantResolver, ResolveError, Resolved,
     ResolvedPlant,
 };
-pub use run::{run, LabError, RunOptions, RunReport};
+pub use run::{run, LabError, RunOptions, RunReport, StallLimits};

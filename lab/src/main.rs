@@ -151,11 +151,22 @@ struct RunArgs {
     /// learner's, 600).
     #[arg(long, value_name = "SECS")]
     episode_timeout_secs: Option<u64>,
-    /// Wire format the plant, the runner and the learner publish in (every
-    /// receiver accepts both; json for a bridge that reads no bincode). The
-    /// plant program is given `--format json`.
-    #[arg(long, value_enum, default_value_t = bus::WireFormat::Bincode)]
-    encoding: bus::WireFormat,
+    /// Milliseconds a node may owe the run its next message (the plant a
+    /// state or rollout, the runner an action, the idle learner a request)
+    /// before lab names it on the progress output.
+    #[arg(long, value_name = "MS", default_value_t = 1500,
+          value_parser = clap::value_parser!(u64).range(1..))]
+    silent_notice_ms: u64,
+    /// Seconds a node may stay silent (e.g. an unplugged plant) before lab
+    /// stops the run with an error naming it; the run waits this long for
+    /// the node to come back.
+    #[arg(long, value_name = "SECS", default_value_t = 120,
+          value_parser = clap::value_parser!(u64).range(1..))]
+    silent_limit_secs: u64,
+    // `--format`: the wire format the plant, the runner and the learner
+    // publish in; each is given `--format json` for json.
+    #[command(flatten)]
+    format: bus::cli::FormatArg,
     /// The plant's node name, given to it as --node and waited for
     /// (default: its program's file name, e.g. sim-valve); with --no-spawn
     /// NAME, the name of a plant started elsewhere.
@@ -218,7 +229,11 @@ async fn run(args: RunArgs) -> Result<(), LabError> {
         bin_dir: args.bin_dir,
         alive_timeout: Duration::from_secs(args.alive_timeout_secs),
         episode_timeout: args.episode_timeout_secs.map(Duration::from_secs),
-        encoding: args.encoding,
+        stall: lab::StallLimits {
+            notice: Duration::from_millis(args.silent_notice_ms),
+            limit: Duration::from_secs(args.silent_limit_secs),
+        },
+        encoding: args.format.format,
         plant_node: args.plant_node,
         realtime: args.realtime,
         wait_for: args.wait_for,

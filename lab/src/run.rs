@@ -16,7 +16,11 @@
 //!    phase).
 //! 4. Wait for their liveliness tokens; then follow the run, showing
 //!    progress, until the learner exits 0. A child that exits early fails
-//!    the run with its exit status and last log lines; so does Ctrl-C.
+//!    the run with its exit status and last log lines; so does Ctrl-C. A
+//!    node that owes the run its next message (a state, an action, a
+//!    rollout, a request) for longer than `--silent-notice-ms` is named on
+//!    the progress output, and its return too; one silent for
+//!    `--silent-limit-secs` fails the run, named (`run/stall.rs`).
 //! 5. Stop the children (runner, plant, learner, the recorder last so its
 //!    file is finished), close the session, and write `summary.json`,
 //!    `rollouts.json`, `policies.json` and the learning curve. A plant
@@ -28,8 +32,9 @@ use crate::plant::PlantBinaries;
 use crate::resolve::{find_experiment, resolve, resolve_with, Overrides, ResolveError, Resolved};
 use crate::results::{self, EpisodeSummary, ResultsError, Summary};
 use bus::{
-    declare_alive, open_session, BusError, Dims, EpisodeRequest, NodeName, PolicyMsg, RolloutMsg,
-    RunKeys, StatusMsg, TypedSubscriber, ZenohArgs, ZenohMode,
+    declare_alive, open_session, ActionMsg, BusError, Dims, EpisodeRequest, LivelinessWatch,
+    NodeName, PolicyMsg, RolloutMsg, RunKeys, StateMsg, StatusMsg, TypedSubscriber, ZenohArgs,
+    ZenohMode,
 };
 use indicatif::{ProgressBar, ProgressStyle};
 use std::net::TcpListener;
@@ -40,8 +45,10 @@ use thiserror::Error;
 mod launch;
 mod monitor;
 mod recording;
+mod stall;
 use monitor::{episode_line, Monitor};
 pub use recording::{resume_config, LOG_FILE, RECORDER};
+pub use stall::StallLimits;
 
 /// Node names of the processes `lab` starts.
 pub const RUNNER: &str = "policy-runner";
@@ -102,6 +109,21 @@ pub enum LabError {
         /// Rollouts expected.
         expected: usize,
     },
+    /// A node owed the run its next message for too long.
+    #[error(
+        "{node} silent for {waited:.1?} (the limit, --silent-limit-secs), waiting for {owes}; \
+         see the logs in {logs}"
+    )]
+    Silent {
+        /// The silent node.
+        node: String,
+        /// What the run waited for from it.
+        owes: String,
+        /// How long it was silent.
+        waited: Duration,
+        /// The log directory.
+        logs: String,
+    },
     /// Stopped by Ctrl-C or SIGTERM.
     #[error("interrupted; partial results in {0}")]
     Interrupted(String),
@@ -159,6 +181,9 @@ pub struct RunOptions {
     /// How long the learner waits for one episode's rollout
     /// (`--episode-timeout-secs`); `None`: the learner's default.
     pub episode_timeout: Option<Duration>,
+    /// How long a node may owe the run its next message before `lab` says
+    /// so, and before it stops the run (see `run/stall.rs`).
+    pub stall: StallLimits,
     /// Wire format the plant, the runner and the learner publish in
     /// (`--format`); every receiver accepts both.
     pub encoding: bus::WireFormat,
@@ -236,6 +261,8 @@ struct Bus {
     rollouts: TypedSubscriber<RolloutMsg>,
     policies: TypedSubscriber<PolicyMsg>,
     statuses: TypedSubscriber<StatusMsg>,
+    states: TypedSubscriber<StateMsg>,
+    actions: TypedSubscriber<ActionMsg>,
 }
 
 /// The plant's plots of the episode just received (if it plots, e.g. the
@@ -348,6 +375,8 @@ pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
         rollouts: TypedSubscriber::declare(&session, keys.rollout(), dims).await?,
         policies: TypedSubscriber::declare(&session, keys.policy(), dims).await?,
         statuses: TypedSubscriber::declare(&session, keys.status_all(), dims).await?,
+        states: TypedSubscriber::declare(&session, keys.state(), dims).await?,
+        actions: TypedSubscriber::declare(&session, keys.action(), dims).await?,
     };
     let lab_node = NodeName::new(LAB).map_err(BusError::from)?;
     let alive = declare_alive(&session, &keys, &lab_node).await?;
@@ -486,8 +515,41 @@ fn show(run: &Run<'_>, bar: &ProgressBar, monitor: &Monitor, e: &EpisodeSummary)
     plot_paths(run.dir, run.resolved, monitor, e);
 }
 
+/// What a stall verdict means for the run: a line on the progress output,
+/// or the error that stops it.
+fn report_stall(run: &Run<'_>, bar: &ProgressBar, verdict: stall::Verdict) -> Result<(), LabError> {
+    match verdict {
+        stall::Verdict::Quiet => {}
+        stall::Verdict::Silent(s) => {
+            let secs = s.since.elapsed().as_secs_f64();
+            tracing::warn!(node = %s.node, owes = %s.owes, secs, "node silent");
+            say(
+                bar,
+                format!("{} silent for {secs:.1} s, waiting for {}", s.node, s.owes),
+            );
+        }
+        stall::Verdict::Back { node, after } => {
+            tracing::info!(%node, secs = after.as_secs_f64(), "node back");
+            say(
+                bar,
+                format!("{node} back after {:.1} s", after.as_secs_f64()),
+            );
+        }
+        stall::Verdict::TooLong(s) => {
+            return Err(LabError::Silent {
+                node: s.node,
+                owes: s.owes,
+                waited: s.since.elapsed(),
+                logs: run.dir.join("logs").display().to_string(),
+            })
+        }
+    }
+    Ok(())
+}
+
 /// Follows the bus until the learner exits 0 (or, with an external
-/// learner, every rollout is in), a child fails, or Ctrl-C.
+/// learner, every rollout is in), a child fails, a node stays silent past
+/// the limit (`run/stall.rs`), or Ctrl-C.
 async fn watch(
     run: &Run<'_>,
     children: &mut Children,
@@ -497,6 +559,16 @@ async fn watch(
 ) -> Result<(), LabError> {
     let (bus, resolved) = (run.bus, run.resolved);
     let total = resolved.experiment.total_episodes() as u64;
+    let roles = stall::Roles {
+        plant: launch::plant_node(run).to_owned(),
+        runner: RUNNER.to_owned(),
+        learner: LEARNER.to_owned(),
+    };
+    let mut stalls = stall::StallWatch::new(roles, Instant::now());
+    let mut reporter = stall::Reporter::new(run.opts.stall);
+    let mut alive = LivelinessWatch::declare(run.session, run.keys).await?;
+    let mut tick = tokio::time::interval(Duration::from_millis(100));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
         let done_without_learner =
             !learner_spawned && monitor.learner_done && monitor.rollouts.len() as u64 >= total;
@@ -516,12 +588,15 @@ async fn watch(
                 }
             },
             request = bus.episodes.recv_valid() => if let Some(r) = request {
+                stalls.on_request(&r, Instant::now());
                 if let Some(e) = monitor.on_request(r, resolved).cloned() {
+                    stalls.on_answered(e.wire_episode, Instant::now());
                     show(run, bar, monitor, &e);
                 }
             },
             rollout = bus.rollouts.recv_valid() => if let Some(r) = rollout {
                 if let Some(e) = monitor.on_rollout(r, resolved).cloned() {
+                    stalls.on_answered(e.wire_episode, Instant::now());
                     show(run, bar, monitor, &e);
                 }
             },
@@ -529,8 +604,23 @@ async fn watch(
                 monitor.on_policy(p);
             },
             status = bus.statuses.recv_valid() => if let Some(s) = status {
+                stalls.on_status(&s, Instant::now());
                 monitor.on_status(s);
                 bar.set_message(monitor.progress_message());
+            },
+            state = bus.states.recv_valid() => if let Some(s) = state {
+                stalls.on_state(&s, Instant::now());
+            },
+            action = bus.actions.recv_valid() => if let Some(a) = action {
+                stalls.on_action(&a, Instant::now());
+            },
+            event = alive.recv() => if let Some(event) = event {
+                stalls.on_alive(&event, Instant::now());
+            },
+            _ = tick.tick() => {
+                if !monitor.learner_done {
+                    report_stall(run, bar, reporter.judge(stalls.silence(), Instant::now()))?;
+                }
             },
             () = shutdown_signal() => return Err(LabError::Interrupted(run.dir.display().to_string())),
         }

@@ -1,7 +1,8 @@
 //! `learner`: runs an experiment's learning protocol over the bus.
 
 use anyhow::Result;
-use bus::{NodeName, WireFormat, ZenohArgs};
+use bus::cli::FormatArg;
+use bus::{NodeName, ZenohArgs};
 use clap::Parser;
 use learner::{Experiment, LearnerNode, MeanChoice, NodeConfig};
 use std::path::PathBuf;
@@ -89,9 +90,9 @@ struct Cli {
     /// How long one episode may take, seconds.
     #[arg(long, value_name = "SECS", default_value_t = 600)]
     episode_timeout_secs: u64,
-    /// Wire format of the published messages.
-    #[arg(long, value_enum, default_value_t = WireFormat::Bincode)]
-    format: WireFormat,
+    // Wire format of the published messages (`--format`).
+    #[command(flatten)]
+    format: FormatArg,
     /// Node name (status and liveliness keys).
     #[arg(long, default_value = "learner")]
     node: NodeName,
@@ -229,7 +230,7 @@ async fn run(cli: Cli) -> Result<()> {
     config.wait_for = cli.wait_for;
     config.alive_timeout = Duration::from_secs(cli.alive_timeout_secs);
     config.episode_timeout = Duration::from_secs(cli.episode_timeout_secs);
-    config.format = cli.format;
+    config.format = cli.format.format;
     let session = bus::open_session(&cli.zenoh).await?;
     let mut node = LearnerNode::start(session.clone(), keys, config, exp).await?;
     let end = tokio::select! {

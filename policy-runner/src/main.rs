@@ -1,7 +1,8 @@
 //! `policy-runner`: answers every plant state with the current policy's action.
 
 use anyhow::Result;
-use bus::{Dims, NodeName, WireFormat, ZenohArgs};
+use bus::cli::FormatArg;
+use bus::{Dims, NodeName, ZenohArgs};
 use clap::Parser;
 use policy_runner::{Runner, RunnerConfig};
 use std::process::ExitCode;
@@ -29,9 +30,9 @@ struct Cli {
     /// Plant action dimension (unchecked if not given).
     #[arg(long, value_name = "N")]
     action_dim: Option<usize>,
-    /// Wire format of the published actions (JSON for bridges that prefer it).
-    #[arg(long, value_enum, default_value_t = WireFormat::Bincode)]
-    format: WireFormat,
+    // Wire format of the published actions (`--format`).
+    #[command(flatten)]
+    format: FormatArg,
     /// Delay every answer by this many milliseconds (to test real-time mode).
     #[arg(long, value_name = "MS")]
     slow_ms: Option<u64>,
@@ -46,7 +47,7 @@ struct Cli {
 async fn run(cli: Cli) -> Result<()> {
     let keys = cli.zenoh.keys()?;
     let mut config = RunnerConfig::new(cli.node.clone());
-    config.format = cli.format;
+    config.format = cli.format.format;
     config.dims = Dims {
         state_dim: cli.state_dim,
         action_dim: cli.action_dim,

@@ -23,7 +23,7 @@ pub fn stop_order<'a>(run: &Run<'a>) -> [&'a str; 4] {
     [RUNNER, plant_node(run), LEARNER, recording::RECORDER]
 }
 
-/// `--format json` for a child when the run speaks JSON (`--encoding json`).
+/// `--format json` for a child when the run speaks JSON (`lab run --format json`).
 fn format_args(run: &Run<'_>, args: &mut Vec<OsString>) {
     if run.opts.encoding == bus::WireFormat::Json {
         args.extend(["--format".into(), "json".into()]);

@@ -90,7 +90,7 @@ def serve_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--action-deadline-ms", type=float, default=None, metavar="MS")
     p.add_argument("--format", choices=("json",), default="json",
                    help="wire format of what the plant publishes: JSON only (lab passes "
-                        "--format json for `lab run --encoding json`)")
+                        "--format json for `lab run --format json`)")
     return p
 
 
