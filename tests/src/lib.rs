@@ -9,7 +9,7 @@
 //! executable was built into (`<target>/<profile>/deps/..`, the directory
 //! cargo puts every binary of that profile in) and, once per test process,
 //! runs `cargo build -p lab -p sim-valve -p policy-runner -p learner -p recorder
-//! -p bridge-template` (the last for `stub-robot`, the Rust bridge template) with
+//! -p sim-robotino -p bridge-template` (the last for `stub-robot`, the Rust bridge template) with
 //! the same cargo, profile and target directory, so the binaries are never
 //! stale. Set `E2E_NO_BUILD=1` to skip the build (binaries already built);
 //! `E2E_CARGO_ARGS` adds arguments to it (e.g. `--locked`).
@@ -79,6 +79,8 @@ fn build() -> Result<PathBuf, String> {
             "-p",
             "recorder",
             "-p",
+            "sim-robotino",
+            "-p",
             "bridge-template",
         ]);
     // `cargo test` gives this process the package's own variables
@@ -142,24 +144,57 @@ pub fn unique_run(test: &str) -> String {
     format!("e2e-{test}-{}-{nanos}", std::process::id())
 }
 
-/// `experiments/valve.toml` with whole lines `key = ...` replaced by
-/// `key = value`, written to `dir/name.toml`. Panics if a key is missing, so
-/// a test never silently runs the unchanged file.
-pub fn valve_experiment(dir: &Path, name: &str, set: &[(&str, &str)]) -> PathBuf {
-    let text = std::fs::read_to_string(workspace().join("experiments").join("valve.toml"))
-        .expect("read experiments/valve.toml");
+/// `text` with whole lines `key = ...` replaced by `key = value`. Panics
+/// if a key is missing, so a test never silently runs the unchanged text.
+pub fn set_lines(text: &str, set: &[(&str, &str)]) -> String {
     let mut lines: Vec<String> = text.lines().map(str::to_owned).collect();
     for (key, value) in set {
         let prefix = format!("{key} =");
         let line = lines
             .iter_mut()
             .find(|l| l.starts_with(&prefix))
-            .unwrap_or_else(|| panic!("experiments/valve.toml has no line `{key} = ...`"));
+            .unwrap_or_else(|| panic!("no line `{key} = ...`"));
         *line = format!("{key} = {value}");
     }
+    lines.join("\n") + "\n"
+}
+
+/// `experiments/<base>.toml` changed by [`set_lines`], written to
+/// `dir/name.toml`.
+pub fn experiment_with(base: &str, dir: &Path, name: &str, set: &[(&str, &str)]) -> PathBuf {
+    let file = workspace().join("experiments").join(format!("{base}.toml"));
+    let text = std::fs::read_to_string(&file)
+        .unwrap_or_else(|e| panic!("reading {}: {e}", file.display()));
     let path = dir.join(format!("{name}.toml"));
-    std::fs::write(&path, lines.join("\n") + "\n").expect("write the experiment");
+    std::fs::write(&path, set_lines(&text, set)).expect("write the experiment");
     path
+}
+
+/// `experiments/valve.toml` changed by [`set_lines`], written to
+/// `dir/name.toml`.
+pub fn valve_experiment(dir: &Path, name: &str, set: &[(&str, &str)]) -> PathBuf {
+    experiment_with("valve", dir, name, set)
+}
+
+/// The log's channels of `suffix`: their MCAP and Zenoh encodings.
+pub fn encodings(log: &runlog::LogFile, suffix: &str) -> Vec<(String, Option<String>)> {
+    log.channels()
+        .expect("channels")
+        .into_iter()
+        .filter(|c| c.topic.ends_with(suffix))
+        .map(|c| (c.message_encoding, c.zenoh_encoding))
+        .collect()
+}
+
+/// Asserts the log's channel of `suffix` holds only JSON samples of
+/// `type_name`.
+pub fn assert_json_channel(log: &runlog::LogFile, suffix: &str, type_name: &str) {
+    let want = format!("application/json;pilco/{type_name}/v1");
+    assert_eq!(
+        encodings(log, suffix),
+        vec![("json".to_owned(), Some(want))],
+        "{suffix} holds only JSON samples"
+    );
 }
 
 /// A `lab run` command: embedded router on `tcp/127.0.0.1:<port>`, run
@@ -268,6 +303,15 @@ pub async fn client(port: u16, run: &str) -> Session {
         .await
         .expect("opening the test session in time")
         .expect("opening the test session")
+}
+
+/// A subscriber of run `run`'s valve states (2-D state, 1-D action) in
+/// `session`.
+pub async fn valve_states(session: &Session, run: &str) -> bus::TypedSubscriber<bus::StateMsg> {
+    let keys = bus::RunKeys::for_run(run).expect("run keys");
+    bus::TypedSubscriber::declare(session, keys.state(), bus::Dims::new(2, 1))
+        .await
+        .expect("state subscriber")
 }
 
 /// Spawns `policy-runner` as a client of the router on `port`.

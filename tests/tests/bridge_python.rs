@@ -11,14 +11,14 @@
 //! * Gymnasium's Pendulum-v1 through the adapter (`pilco-gym`, found on
 //!   `PATH` as a user's install would be) with `experiments/pendulum.toml`
 //!   cut to a few episodes, every process publishing JSON
-//!   (`lab run --encoding json`).
+//!   (`lab run --format json`).
 
 #![allow(clippy::expect_used, clippy::unwrap_used)]
 
 use bus::{ActionMsg, PolicyMsg, RolloutMsg, StateMsg};
 use e2e_tests::{
-    assert_success, finish, free_port, lab_run, read_json, run_dir, temp_dir, unique_run,
-    valve_experiment, workspace, RUN_WAIT,
+    assert_json_channel, assert_success, encodings, finish, free_port, lab_run, read_json, run_dir,
+    set_lines, temp_dir, unique_run, valve_experiment, workspace, RUN_WAIT,
 };
 use runlog::LogFile;
 use std::path::{Path, PathBuf};
@@ -48,39 +48,6 @@ fn path_with(dir: &Path) -> std::ffi::OsString {
         paths.extend(std::env::split_paths(&p));
     }
     std::env::join_paths(paths).expect("join PATH")
-}
-
-/// `text` with whole lines `key = ...` replaced; panics on a missing key.
-fn set_lines(text: &str, set: &[(&str, &str)]) -> String {
-    let mut lines: Vec<String> = text.lines().map(str::to_owned).collect();
-    for (key, value) in set {
-        let prefix = format!("{key} =");
-        let line = lines
-            .iter_mut()
-            .find(|l| l.starts_with(&prefix))
-            .unwrap_or_else(|| panic!("no line `{key} = ...`"));
-        *line = format!("{key} = {value}");
-    }
-    lines.join("\n") + "\n"
-}
-
-/// The log's channels of `suffix`: their MCAP and Zenoh encodings.
-fn encodings(log: &LogFile, suffix: &str) -> Vec<(String, Option<String>)> {
-    log.channels()
-        .expect("channels")
-        .into_iter()
-        .filter(|c| c.topic.ends_with(suffix))
-        .map(|c| (c.message_encoding, c.zenoh_encoding))
-        .collect()
-}
-
-fn assert_json_channel(log: &LogFile, suffix: &str, type_name: &str) {
-    let want = format!("application/json;pilco/{type_name}/v1");
-    assert_eq!(
-        encodings(log, suffix),
-        vec![("json".to_owned(), Some(want))],
-        "{suffix} holds only JSON samples"
-    );
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -174,7 +141,7 @@ async fn gym_pendulum_runs_through_the_adapter_in_json() {
     let out = tmp.path().join("runs");
     let run = unique_run("gym-pendulum");
     let child = lab_run(&experiment, &out, &run, free_port())
-        .args(["--encoding", "json"])
+        .args(["--format", "json"])
         .env("PATH", path_with(&scripts_dir(&python)))
         .spawn()
         .expect("spawn lab");
@@ -197,7 +164,7 @@ async fn gym_pendulum_runs_through_the_adapter_in_json() {
     log.require_finished(false).expect("a finished log");
     assert_json_channel(&log, "/state", "StateMsg");
     assert_json_channel(&log, "/rollout", "RolloutMsg");
-    // `--encoding json` reached the runner and the learner too.
+    // `--format json` reached the runner and the learner too.
     assert_json_channel(&log, "/action", "ActionMsg");
     assert_json_channel(&log, "/policy", "PolicyMsg");
     assert_json_channel(&log, "/episode", "EpisodeRequest");

@@ -5,10 +5,10 @@
 #![allow(clippy::expect_used, clippy::unwrap_used)] // test code: panics are the assertions
 
 use bus::zenoh::sample::SampleKind;
-use bus::{Dims, RunKeys, StateMsg, TypedSubscriber};
+use bus::RunKeys;
 use e2e_tests::{
     assert_success, client, finish, free_port, lab_run, read_json, run_dir, spawn_runner, temp_dir,
-    unique_run, valve_experiment, wait_listening, EVENT_WAIT, RUN_WAIT,
+    unique_run, valve_experiment, valve_states, wait_listening, EVENT_WAIT, RUN_WAIT,
 };
 
 #[tokio::test(flavor = "multi_thread")]
@@ -33,9 +33,7 @@ async fn a_restarted_runner_catches_up_and_the_run_completes() {
 
     let session = client(port, &run).await;
     let keys = RunKeys::for_run(&run).expect("run keys");
-    let states = TypedSubscriber::<StateMsg>::declare(&session, keys.state(), Dims::new(2, 1))
-        .await
-        .expect("state subscriber");
+    let states = valve_states(&session, &run).await;
     let liveliness = session
         .liveliness()
         .declare_subscriber(keys.alive(&"policy-runner".parse().expect("node")))
