@@ -1,5 +1,11 @@
 //! Process plumbing every node binary shares: logging and shutdown.
 //!
+//! A node started by a supervisor (`lab`) with [`PARENT_PID_ENV`] set
+//! follows it: [`shutdown_signal`] asks the kernel for a SIGTERM when the
+//! parent dies (`PR_SET_PDEATHSIG`) and resolves at once if the parent is
+//! already gone, so whatever kills the supervisor (SIGKILL included), its
+//! nodes stop the way a SIGTERM stops them: cleanly, files finished.
+//!
 //! ```no_run
 //! # async fn run() -> Result<(), bus::BusError> { Ok(()) }
 //! # #[tokio::main] async fn main() -> Result<(), bus::BusError> {
@@ -46,8 +52,39 @@ pub fn init_tracing() {
     }
 }
 
+/// Environment variable a supervisor sets to its pid: the node then stops
+/// (as on SIGTERM) when that process dies.
+pub const PARENT_PID_ENV: &str = "PILCO_PARENT_PID";
+
+/// Whether the supervising parent named by [`PARENT_PID_ENV`] is gone.
+///
+/// With the variable set, arranges a SIGTERM for this process when its
+/// parent dies, then checks that the parent is still the one named (it
+/// may have died before the request: the race `PR_SET_PDEATHSIG` leaves
+/// open). Call it after a SIGTERM handler is installed. Without the
+/// variable: `Ok(false)`, nothing arranged.
+///
+/// The kernel sends the signal when the *thread* that spawned the process
+/// ends; a supervisor spawns from threads that live as long as it does.
+pub fn parent_gone() -> Result<bool, BusError> {
+    let Ok(value) = std::env::var(PARENT_PID_ENV) else {
+        return Ok(false);
+    };
+    let parent: i32 = value.trim().parse().map_err(|_| BusError::Parent {
+        reason: format!("{PARENT_PID_ENV}={value:?} is not a process id"),
+    })?;
+    nix::sys::prctl::set_pdeathsig(nix::sys::signal::Signal::SIGTERM).map_err(|e| {
+        BusError::Parent {
+            reason: format!("asking for a SIGTERM when the parent dies: {e}"),
+        }
+    })?;
+    Ok(nix::unistd::getppid().as_raw() != parent)
+}
+
 /// Resolves on the first SIGINT (Ctrl-C) or SIGTERM received after the
-/// call; fails only if a signal handler cannot be installed.
+/// call, or at once if the supervisor named by [`PARENT_PID_ENV`] is gone
+/// (its death is then delivered as a SIGTERM, see [`parent_gone`]); fails
+/// only if a signal handler cannot be installed or the variable is bad.
 ///
 /// Both handlers are installed before the first await, so a signal that
 /// arrives while the caller's other `select!` branch runs is not lost.
@@ -61,6 +98,10 @@ pub async fn shutdown_signal() -> Result<(), BusError> {
     };
     let mut int = install(SignalKind::interrupt(), "SIGINT")?;
     let mut term = install(SignalKind::terminate(), "SIGTERM")?;
+    if parent_gone()? {
+        tracing::info!("the supervising parent is gone, shutting down");
+        return Ok(());
+    }
     tokio::select! {
         _ = int.recv() => tracing::info!("SIGINT received, shutting down"),
         _ = term.recv() => tracing::info!("SIGTERM received, shutting down"),

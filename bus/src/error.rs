@@ -72,4 +72,10 @@ pub enum BusError {
         #[source]
         source: std::io::Error,
     },
+    /// The supervising parent (`PILCO_PARENT_PID`) cannot be followed.
+    #[error("following the supervising parent: {reason}")]
+    Parent {
+        /// What is wrong.
+        reason: String,
+    },
 }

@@ -5,7 +5,9 @@
 //!   experiment, with the plant's settings resolved by the plant.
 //! * [`plant`]: asking a plant's program (`resolve`, `plot`).
 //! * [`children`]: child processes in their own process groups, stderr
-//!   captured, stopped in order, never orphaned.
+//!   captured, stopped in order, never orphaned: each gets `lab`'s pid
+//!   (`bus::cli::PARENT_PID_ENV`) and stops as on SIGTERM when `lab` dies,
+//!   however it dies.
 //! * [`run`]: `lab run` from start to finish (embedded router, liveliness,
 //!   progress, results).
 //! * [`results`]: `summary.json`, `rollouts.json`, `policies.json`, the

@@ -291,7 +291,12 @@ async fn record(args: RecordArgs) -> Result<()> {
     let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
         .context("installing the SIGTERM handler")?;
     let duration = args.duration.map(Duration::from_secs_f64);
-    let why = tokio::select! {
+    // Started by lab: stop (as on SIGTERM) when lab dies.
+    let parent_gone = bus::cli::parent_gone()?;
+    let why = if parent_gone {
+        "the supervising parent is gone"
+    } else {
+        tokio::select! {
         r = tokio::signal::ctrl_c() => {
             r.context("waiting for SIGINT")?;
             "SIGINT"
@@ -304,6 +309,7 @@ async fn record(args: RecordArgs) -> Result<()> {
                 None => std::future::pending().await,
             }
         } => "--duration elapsed",
+        }
     };
     tracing::info!("stopping: {why}");
     let stats = handle.stop(why).await;

@@ -1,6 +1,7 @@
 //! A child that crashes fails the run: `lab` exits non-zero naming the
 //! child, its exit status and its last log lines, and leaves no process
-//! behind.
+//! behind. A `lab` that is itself SIGKILLed leaves no child behind either:
+//! each stops as on SIGTERM (the recorder finishing its file).
 
 #![allow(clippy::expect_used, clippy::unwrap_used)] // test code: panics are the assertions
 
@@ -27,12 +28,25 @@ fn children_of(pid: u32) -> Vec<(i32, String)> {
     out
 }
 
-#[tokio::test(flavor = "multi_thread")]
-async fn a_crashed_plant_fails_the_run_with_its_status_and_log() {
+/// Whether `pid` is gone (a zombie waiting for a reaper counts as gone).
+fn gone(pid: i32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        // `pid (comm) S ...`: the state follows the last ')'.
+        Ok(stat) => stat
+            .rsplit_once(')')
+            .is_some_and(|(_, rest)| rest.trim_start().starts_with(['Z', 'X'])),
+        Err(_) => true,
+    }
+}
+
+/// A lab run held before its first episode (by `--wait-for tester`) with
+/// every child up: lab, its output directory and lab's
+/// four children.
+async fn held_run(name: &str) -> (tokio::process::Child, tempfile::TempDir, Vec<(i32, String)>) {
     let tmp = temp_dir();
-    let experiment = valve_experiment(tmp.path(), "crash", &[("learn_episodes", "1")]);
+    let experiment = valve_experiment(tmp.path(), name, &[("learn_episodes", "1")]);
     let out = temp_dir();
-    let run = unique_run("crash");
+    let run = unique_run(name);
     let port = free_port();
     let mut cmd = lab_run(&experiment, out.path(), &run, port);
     // Hold the run before its first episode, so the kill lands while every
@@ -43,7 +57,7 @@ async fn a_crashed_plant_fails_the_run_with_its_status_and_log() {
     wait_listening(port).await;
     let session = client(port, &run).await;
     let keys = RunKeys::for_run(&run).unwrap();
-    let nodes: Vec<NodeName> = ["sim-valve", "policy-runner", "learner"]
+    let nodes: Vec<NodeName> = ["recorder", "sim-valve", "policy-runner", "learner"]
         .iter()
         .map(|n| n.parse().unwrap())
         .collect();
@@ -53,6 +67,44 @@ async fn a_crashed_plant_fails_the_run_with_its_status_and_log() {
     let children = children_of(lab_pid);
     // The plant, the runner, the learner and the recorder.
     assert_eq!(children.len(), 4, "{children:?}");
+    (lab, out, children)
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_sigkilled_lab_leaves_no_child_behind_and_the_log_finished() {
+    let (mut lab, out, children) = held_run("lab-killed").await;
+    let lab_pid = lab.id().expect("lab pid");
+    kill(Pid::from_raw(lab_pid as i32), Signal::SIGKILL).expect("kill lab");
+    let status = lab.wait().await.expect("wait for lab");
+    assert!(!status.success());
+    let started = std::time::Instant::now();
+    let stopped = tokio::time::timeout(EVENT_WAIT, async {
+        while !children.iter().all(|(pid, _)| gone(*pid)) {
+            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+    let left: Vec<&(i32, String)> = children.iter().filter(|(pid, _)| !gone(*pid)).collect();
+    assert!(stopped.is_ok(), "outlived lab: {left:?}");
+    let took = started.elapsed();
+    assert!(
+        took < std::time::Duration::from_secs(5),
+        "the children took {took:?} to stop after lab died"
+    );
+    // The recorder stopped as on SIGTERM: its file is finished.
+    let log = e2e_tests::run_dir(out.path()).join("log.mcap");
+    let file = runlog::LogFile::open(&log).expect("open the log");
+    assert!(
+        file.unfinished().is_none(),
+        "the recorder left {} unfinished",
+        log.display()
+    );
+    assert!(file.summary().is_some());
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_crashed_plant_fails_the_run_with_its_status_and_log() {
+    let (lab, _out, children) = held_run("crash").await;
     let plant = children
         .iter()
         .find(|(_, name)| name == "sim-valve")

@@ -130,12 +130,18 @@ fn launches(run: &Run<'_>, bins: &Path) -> Vec<Launch> {
     ]
 }
 
-/// The children's environment: `RUST_LOG` as given, else `info,zenoh=warn`.
+/// The children's environment: `RUST_LOG` as given, else `info,zenoh=warn`;
+/// and `lab`'s pid ([`bus::cli::PARENT_PID_ENV`]), so that every node stops
+/// cleanly when `lab` dies, whatever kills it.
 fn child_env() -> Vec<(String, String)> {
-    match std::env::var("RUST_LOG") {
-        Ok(_) => Vec::new(),
-        Err(_) => vec![("RUST_LOG".into(), "info,zenoh=warn".into())],
+    let mut env = vec![(
+        bus::cli::PARENT_PID_ENV.to_owned(),
+        std::process::id().to_string(),
+    )];
+    if std::env::var("RUST_LOG").is_err() {
+        env.push(("RUST_LOG".into(), "info,zenoh=warn".into()));
     }
+    env
 }
 
 /// The run's processes, started.
