@@ -32,6 +32,11 @@ enum Command {
     /// --help` for what is in it) unless --no-record. An interrupted run
     /// continues with --resume <run dir>: from its log, the completed
     /// episodes are kept and the experiment goes on from the next one.
+    /// A recorder that dies mid-run stops the run with an error (its
+    /// results then hold what the log holds, and --resume goes on from
+    /// there); --resume never runs again an episode that the run's
+    /// summary.json holds. Whatever kills lab (SIGKILL included), its
+    /// processes stop within moments, the recorder finishing its file.
     ///
     /// Example: lab run valve --seed 3 --mean zero
     ///

@@ -7,10 +7,18 @@ use serde::{Deserialize, Serialize};
 use std::path::Path;
 use thiserror::Error;
 
-/// Writing results failed.
+/// Writing or reading results failed.
 #[derive(Debug, Error)]
 #[non_exhaustive]
 pub enum ResultsError {
+    /// A results file could not be read or parsed.
+    #[error("reading {path}: {reason}")]
+    Read {
+        /// The file.
+        path: String,
+        /// Why.
+        reason: String,
+    },
     /// A file could not be written.
     #[error("writing {path}: {reason}")]
     Write {
@@ -108,6 +116,26 @@ pub struct Summary {
     pub from_run: Option<String>,
 }
 
+/// The summary's file name in the run directory.
+pub const SUMMARY_FILE: &str = "summary.json";
+
+/// The run directory's `summary.json`, if it has one.
+pub fn read_summary(dir: &Path) -> Result<Option<Summary>, ResultsError> {
+    let path = dir.join(SUMMARY_FILE);
+    let read_err = |reason: String| ResultsError::Read {
+        path: path.display().to_string(),
+        reason,
+    };
+    let text = match std::fs::read_to_string(&path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(read_err(e.to_string())),
+    };
+    serde_json::from_str(&text)
+        .map(Some)
+        .map_err(|e| read_err(e.to_string()))
+}
+
 fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), ResultsError> {
     let text = serde_json::to_string_pretty(value).map_err(|e| write_err(path, e))?;
     std::fs::write(path, text + "\n").map_err(|e| write_err(path, e))
@@ -121,7 +149,7 @@ pub fn write_all(
     rollouts: &[RolloutMsg],
     policies: &[PolicyMsg],
 ) -> Result<(), ResultsError> {
-    write_json(&dir.join("summary.json"), summary)?;
+    write_json(&dir.join(SUMMARY_FILE), summary)?;
     write_json(&dir.join("rollouts.json"), &rollouts)?;
     write_json(&dir.join("policies.json"), &policies)?;
     let points: Vec<(u32, f64, bool)> = summary

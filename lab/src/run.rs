@@ -16,7 +16,8 @@
 //!    phase).
 //! 4. Wait for their liveliness tokens; then follow the run, showing
 //!    progress, until the learner exits 0. A child that exits early fails
-//!    the run with its exit status and last log lines; so does Ctrl-C.
+//!    the run with its exit status and last log lines (the recorder too: a
+//!    run never goes on unrecorded); so does Ctrl-C.
 //! 5. Stop the children (runner, plant, learner, the recorder last so its
 //!    file is finished), close the session, and write `summary.json`,
 //!    `rollouts.json`, `policies.json` and the learning curve. A plant
@@ -81,6 +82,27 @@ pub enum LabError {
         name: String,
         /// Exit status.
         status: String,
+        /// Last stderr lines.
+        tail: String,
+    },
+    /// The recorder ended mid-run; the run was stopped.
+    #[error(
+        "the recorder ended mid-run ({status}); the run was stopped so that nothing goes \
+         unrecorded. {log} holds {held} whole episodes up to its cut ({seen} were seen on \
+         the bus); the results hold those {held}, and `lab run --resume {dir}` continues \
+         from there. The recorder's last log lines:\n{tail}"
+    )]
+    RecorderDied {
+        /// Exit status.
+        status: String,
+        /// The log file.
+        log: String,
+        /// Episodes the log holds.
+        held: usize,
+        /// Episodes `lab` saw on the bus.
+        seen: usize,
+        /// The run directory.
+        dir: String,
         /// Last stderr lines.
         tail: String,
     },
@@ -403,7 +425,7 @@ async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
     let bar = progress_bar(&run, total);
     let mut monitor = Monitor::new(run.resolved);
     if let Some(r) = run.resume {
-        recording::seed_monitor(&mut monitor, r, run.resolved);
+        recording::seed_monitor(&mut monitor, &r.logged, run.resolved);
         bar.set_position(monitor.done() as u64);
     }
     let outcome = watch(&run, &mut children, &mut monitor, &bar, learner_spawned).await;
@@ -431,6 +453,9 @@ async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
         tracing::debug!(name = %exit.name, status = %describe(exit.status), "stopped");
     }
 
+    if matches!(outcome, Err(LabError::RecorderDied { .. })) {
+        monitor = recording::monitor_from_log(run.dir, run.resolved);
+    }
     let summary = summarise(&run, &monitor, t0.elapsed());
     results::write_all(run.dir, &summary, &monitor.rollouts, &monitor.policies)?;
     outcome?;
@@ -508,7 +533,7 @@ async fn watch(
             biased;
             exit = children.next_exit() => match exit {
                 Some(exit) if exit.name == LEARNER && exit.status.is_some_and(|s| s.success()) => return Ok(()),
-                Some(exit) if exit.name == RECORDER => recording::recorder_died(children, exit.status, run.dir),
+                Some(exit) if exit.name == RECORDER => return Err(recording::recorder_died(children, exit.status, run.dir, monitor.done())),
                 Some(exit) => return Err(launch::failed(children, &exit.name, exit.status)),
                 None => {
                     // Nothing of ours is running; only an external learner can finish.

@@ -1,6 +1,9 @@
 //! The recorder in a real `lab run`: everything the processes publish is in
 //! `log.mcap`, which Python's `mcap` reads independently; and a recorder
-//! SIGKILLed mid-run loses at most its open chunk (`recorder recover`).
+//! SIGKILLed mid-run loses at most its open chunk (`recorder recover`),
+//! stops the run with an error (never silently), leaves results that hold
+//! exactly what the log holds, and `lab run --resume` completes the run
+//! with every episode once.
 
 #![allow(clippy::expect_used, clippy::unwrap_used)] // test code: panics are the assertions
 
@@ -161,9 +164,9 @@ async fn a_recorder_killed_mid_run_loses_at_most_its_open_chunk() {
     kill(Pid::from_raw(recorder_pid), Signal::SIGKILL).expect("kill the recorder");
     let seen = tap.seen();
 
-    // The run goes on without its recorder, and says so.
+    // The run stops, and says why.
     let done = finish(lab, "lab run", RUN_WAIT).await;
-    assert_success(&done, "lab run");
+    assert!(!done.status.success(), "lab succeeded without its recorder");
     assert!(
         done.stderr.contains("the recorder ended mid-run"),
         "{}",
@@ -172,6 +175,21 @@ async fn a_recorder_killed_mid_run_loses_at_most_its_open_chunk() {
 
     let dir = run_dir(out.path());
     let log = dir.join("log.mcap");
+    // The results hold exactly the episodes the log holds.
+    let logged = learner::offline::read_run(&log, true).unwrap();
+    let rollouts: Vec<bus::RolloutMsg> =
+        serde_json::from_value(read_json(&dir.join("rollouts.json"))).unwrap();
+    assert!(
+        logged.episodes.len() >= 2,
+        "{} logged",
+        logged.episodes.len()
+    );
+    assert_eq!(rollouts, logged.rollouts());
+    let summary = read_json(&dir.join("summary.json"));
+    assert_eq!(
+        summary["episodes"].as_array().unwrap().len(),
+        logged.episodes.len()
+    );
     let cut = LogFile::open(&log).unwrap();
     assert!(
         cut.unfinished().is_some(),
@@ -237,4 +255,25 @@ async fn a_recorder_killed_mid_run_loses_at_most_its_open_chunk() {
         "recording_end": false,
     });
     python_check(&python, &recovered, None, &expected, tmp.path());
+
+    // Resumed: the run completes, every episode once, the logged ones as
+    // they were; the log chain holds exactly the results.
+    let done = finish(
+        resume(&dir, false).spawn().unwrap(),
+        "lab run --resume",
+        RUN_WAIT,
+    )
+    .await;
+    assert_success(&done, "lab run --resume");
+    let summary = read_json(&dir.join("summary.json"));
+    let episodes = summary["episodes"].as_array().unwrap();
+    assert_eq!(episodes.len(), 3, "{summary}");
+    for (i, e) in episodes.iter().enumerate() {
+        assert_eq!(e["index"], i);
+    }
+    let resumed: Vec<bus::RolloutMsg> =
+        serde_json::from_value(read_json(&dir.join("rollouts.json"))).unwrap();
+    assert_eq!(resumed[..rollouts.len()], rollouts[..]);
+    let whole = learner::offline::read_run(&dir.join("log.mcap"), true).unwrap();
+    assert_eq!(whole.rollouts(), resumed);
 }

@@ -8,35 +8,15 @@
 mod recorder_support;
 
 use e2e_tests::{
-    assert_success, bin, finish, free_port, lab_run, read_json, run_dir, temp_dir, unique_run,
+    assert_success, finish, free_port, lab_run, read_json, run_dir, temp_dir, unique_run,
     EVENT_WAIT, RUN_WAIT,
 };
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
 use recorder_support::*;
 use std::path::{Path, PathBuf};
-use std::process::Stdio;
 use std::time::Duration;
 use tokio::io::{AsyncBufReadExt, BufReader};
-use tokio::process::Command;
-
-fn resume(dir: &Path, exact: bool) -> Command {
-    let mut cmd = Command::new(bin("lab"));
-    cmd.arg("run")
-        .arg("--resume")
-        .arg(dir)
-        .arg("--listen")
-        .arg(format!("tcp/127.0.0.1:{}", free_port()))
-        .env("RUST_LOG", "info,zenoh=warn")
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .kill_on_drop(true);
-    if exact {
-        cmd.arg("--resume-exact");
-    }
-    cmd
-}
 
 fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();

@@ -7,8 +7,11 @@
 //!   is in place, before it starts anything else: so every message of the
 //!   run is in the log. It is stopped last, after the learner, the runner
 //!   and the plant, with SIGTERM, on which it finishes the file (summary,
-//!   indexes). A recorder that dies mid-run is reported, and the run goes
-//!   on; `recorder recover` rescues the file.
+//!   indexes). A recorder that dies mid-run stops the run with an error
+//!   ([`recorder_died`]): nothing of the run goes unrecorded. The results
+//!   then hold what the log holds (read up to its cut), and `lab run
+//!   --resume` continues from there; an episode `lab` saw but the log lost
+//!   is run again (with `--resume-exact`, identically in lockstep).
 //! * **Resuming** (`lab run --resume <run dir>`): the run directory's
 //!   `log.mcap` (read up to its cut if the recorder was killed) gives the
 //!   completed episodes. It is renamed `log.<k>.mcap` (and `logs/` to
@@ -83,6 +86,7 @@ pub fn prepare_resume(dir: &Path, resolved: &Resolved) -> Result<Resume, LabErro
         tracing::warn!(file = %file.display(), "{why}; resuming from its intact part");
     }
     let total = resolved.experiment.total_episodes() as usize;
+    refuse_held_episodes(dir, logged.episodes.len())?;
     if logged.episodes.len() >= total {
         return Err(resume_err(
             dir,
@@ -119,6 +123,32 @@ pub fn prepare_resume(dir: &Path, resolved: &Resolved) -> Result<Resume, LabErro
         previous_log,
         logged,
     })
+}
+
+/// Fails if the run's results (`summary.json`) hold an episode past the
+/// `logged` ones: resuming would run it again on the plant and overwrite it.
+fn refuse_held_episodes(dir: &Path, logged: usize) -> Result<(), LabError> {
+    let summary = crate::results::read_summary(dir).map_err(|e| resume_err(dir, e))?;
+    let held: Vec<u32> = summary
+        .iter()
+        .flat_map(|s| &s.episodes)
+        .map(|e| e.index)
+        .filter(|&i| i as usize >= logged)
+        .collect();
+    match (held.first(), held.last()) {
+        (Some(first), Some(last)) => Err(resume_err(
+            dir,
+            format!(
+                "its {summary_file} holds episodes {first}..={last}, which its {LOG_FILE} \
+                 lost (it holds {logged}: its recorder ended before writing them); resuming \
+                 would run them again on the plant and overwrite their results. Keep the \
+                 results as they are, or move {summary_file} and rollouts.json aside to \
+                 re-run those episodes",
+                summary_file = crate::results::SUMMARY_FILE,
+            ),
+        )),
+        _ => Ok(()),
+    }
 }
 
 /// The learner's extra arguments for a resumed run.
@@ -240,23 +270,51 @@ pub async fn start_recorder(
     }
 }
 
-/// Reports a recorder that ended mid-run; the run goes on without it.
-pub fn recorder_died(children: &Children, status: Option<std::process::ExitStatus>, dir: &Path) {
-    tracing::warn!(
-        status = %describe(status),
-        last_lines = %children.tail(RECORDER).join("\n"),
-        "the recorder ended mid-run; the run goes on unrecorded (rescue the log with `recorder recover {} <out>`)",
-        dir.join(LOG_FILE).display()
-    );
+/// A recorder that ended mid-run: the run stops (what follows would go
+/// unrecorded), and the error says how much of the run the log holds and
+/// how to go on. `seen`: the episodes `lab` saw on the bus.
+pub fn recorder_died(
+    children: &Children,
+    status: Option<std::process::ExitStatus>,
+    dir: &Path,
+    seen: usize,
+) -> LabError {
+    let log = dir.join(LOG_FILE);
+    let held = match read_run(&log, true) {
+        Ok(run) => run.episodes.len(),
+        Err(e) => {
+            tracing::warn!(log = %log.display(), reason = %e, "the recorder's log is unreadable");
+            0
+        }
+    };
+    LabError::RecorderDied {
+        status: describe(status),
+        log: log.display().to_string(),
+        held,
+        seen,
+        dir: dir.display().to_string(),
+        tail: children.tail(RECORDER).join("\n"),
+    }
+}
+
+/// The results of a run whose recorder died: what its log holds (read up
+/// to the cut), so that `lab run --resume` continues exactly where the
+/// results end and never runs an episode they hold again.
+pub fn monitor_from_log(dir: &Path, resolved: &Resolved) -> Monitor {
+    let mut monitor = Monitor::new(resolved);
+    if let Ok(logged) = read_run(&dir.join(LOG_FILE), true) {
+        seed_monitor(&mut monitor, &logged, resolved);
+    }
+    monitor
 }
 
 /// Feeds the resumed run's logged episodes (paired by the protocol's rule
 /// when the log was read) into `lab`'s monitor, so the progress and the
 /// summary start where the run stopped. Durations come from the log's
 /// receive times.
-pub fn seed_monitor(monitor: &mut Monitor, resume: &Resume, resolved: &Resolved) {
+pub fn seed_monitor(monitor: &mut Monitor, logged: &LoggedRun, resolved: &Resolved) {
     let secs = |from: u64, to: u64| to.saturating_sub(from) as f64 * 1e-9;
-    for (_, event) in &resume.logged.events {
+    for (_, event) in &logged.events {
         match event {
             LoggedEvent::Policy(p) => monitor.on_policy(p.clone()),
             LoggedEvent::Status(s) => monitor.on_status(s.clone()),
@@ -264,7 +322,7 @@ pub fn seed_monitor(monitor: &mut Monitor, resume: &Resume, resolved: &Resolved)
         }
     }
     let mut previous: Option<u64> = None;
-    for e in &resume.logged.episodes {
+    for e in &logged.episodes {
         let wall = previous.map(|p| secs(p, e.requested_at_ns));
         monitor.accept_logged(
             &e.request,

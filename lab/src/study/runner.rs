@@ -324,8 +324,7 @@ fn write_atomic(path: &Path, text: &str) -> Result<(), StudyError> {
 /// episode of `exp` (a `--then` run, started `--from` another, has only
 /// the learned ones).
 fn finished(dir: &Path, exp: &Experiment, then: bool) -> Option<Summary> {
-    let text = std::fs::read_to_string(dir.join("summary.json")).ok()?;
-    let s: Summary = serde_json::from_str(&text).ok()?;
+    let s = crate::results::read_summary(dir).ok()??;
     let want = if then {
         exp.protocol.learn_episodes
     } else {

@@ -4,7 +4,7 @@
 use bus::zenoh::sample::Sample;
 use bus::zenoh::Session;
 use bus::{declare_alive, NodeName, RunKeys};
-use e2e_tests::{bin, finish, valve_experiment, Finished, EVENT_WAIT, RUN_WAIT};
+use e2e_tests::{bin, finish, free_port, valve_experiment, Finished, EVENT_WAIT, RUN_WAIT};
 use runlog::LogFile;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -33,6 +33,26 @@ pub fn small_valve(dir: &Path, name: &str, learn: u32) -> PathBuf {
             ("restarts", "1"),
         ],
     )
+}
+
+/// `lab run --resume <dir>` (`--resume-exact` if `exact`) on a free port,
+/// output piped.
+pub fn resume(dir: &Path, exact: bool) -> Command {
+    let mut cmd = Command::new(bin("lab"));
+    cmd.arg("run")
+        .arg("--resume")
+        .arg(dir)
+        .arg("--listen")
+        .arg(format!("tcp/127.0.0.1:{}", free_port()))
+        .env("RUST_LOG", "info,zenoh=warn")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .kill_on_drop(true);
+    if exact {
+        cmd.arg("--resume-exact");
+    }
+    cmd
 }
 
 /// The direct children of `pid`, by name (from /proc).
