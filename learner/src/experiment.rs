@@ -54,6 +54,18 @@ use serde::{Deserialize, Serialize};
 use std::path::Path;
 use thiserror::Error;
 
+/// Most RBF support points a policy may have (`policy.centres`): moment
+/// matching the policy holds `centres x centres` matrices per step.
+pub const MAX_CENTRES: usize = 1000;
+/// Most transitions one run may collect (every one a training point):
+/// `random_episodes x random_horizon + learn_episodes x horizon`.
+pub const MAX_TRANSITIONS: u64 = 100_000;
+/// Most training points of a dense GP (no `[model.sparse]`, or up to its
+/// `above`): `n x n` matrices per output dimension (5000: 200 MB each).
+pub const MAX_DENSE_POINTS: u64 = 5000;
+/// Most inducing inputs of the sparse model (`model.sparse.inducing`).
+pub const MAX_INDUCING: usize = 2000;
+
 /// Why an experiment file was refused.
 #[derive(Debug, Error)]
 #[non_exhaustive]
@@ -375,6 +387,59 @@ impl Experiment {
         Ok(())
     }
 
+    /// The transitions the run collects: `random_episodes x random_horizon
+    /// + learn_episodes x horizon`.
+    pub fn transitions(&self) -> u64 {
+        let p = &self.protocol;
+        u64::from(p.random_episodes) * u64::from(p.random_horizon())
+            + u64::from(p.learn_episodes) * u64::from(p.horizon)
+    }
+
+    /// The sizes that would exhaust the machine long before a result:
+    /// the limit is in the error.
+    fn check_sizes(&self) -> Result<(), ExperimentError> {
+        let n = self.transitions();
+        if n > MAX_TRANSITIONS {
+            return Err(invalid(
+                "protocol",
+                format!(
+                    "the run collects {n} transitions (random_episodes x random_horizon + \
+                     learn_episodes x horizon), more than the limit of {MAX_TRANSITIONS}"
+                ),
+            ));
+        }
+        let (field, dense) = match &self.model.sparse {
+            Some(sp) => ("model.sparse.above", n.min(sp.above as u64)),
+            None => ("model.sparse", n),
+        };
+        if dense > MAX_DENSE_POINTS {
+            return Err(invalid(
+                field,
+                format!(
+                    "a dense GP on {dense} transitions is more than the limit of \
+                     {MAX_DENSE_POINTS} (its matrices grow as n x n per output): use the sparse \
+                     model, [model.sparse] with above <= {MAX_DENSE_POINTS}"
+                ),
+            ));
+        }
+        if let Some(sp) = &self.model.sparse {
+            if sp.inducing > MAX_INDUCING {
+                return Err(invalid(
+                    "model.sparse.inducing",
+                    format!("is {}, more than the limit of {MAX_INDUCING}", sp.inducing),
+                ));
+            }
+        }
+        let centres = self.policy.centres;
+        if self.policy.controller == ControllerChoice::Rbf && centres > MAX_CENTRES {
+            return Err(invalid(
+                "policy.centres",
+                format!("is {centres}, more than the limit of {MAX_CENTRES}"),
+            ));
+        }
+        Ok(())
+    }
+
     /// Checks every value; the error names the first bad field.
     pub fn validate(&self) -> Result<(), ExperimentError> {
         RunName::new(&self.name).map_err(|e| invalid("name", e.to_string()))?;
@@ -405,6 +470,7 @@ impl Experiment {
                 ));
             }
         }
+        self.check_sizes()?;
         if let Some(sp) = &self.model.sparse {
             if sp.inducing == 0 {
                 return Err(invalid("model.sparse.inducing", "must be at least 1"));
@@ -559,6 +625,22 @@ weights = [0.01, 0.0]
                 "start_std = [0.2]",
                 "task.start_std",
             ),
+            // A wrong length is blamed on the vector that disagrees with
+            // the others, not on the next one checked.
+            (
+                "start_mean = [10.0, 0.0]",
+                "start_mean = [10.0, 0.0, 0.0]",
+                "task.start_mean",
+            ),
+            ("target = [90.0, 0.0]", "target = [90.0]", "cost.target"),
+            // Sizes that would exhaust the machine.
+            (
+                "[cost]",
+                "[policy]\ncentres = 1000000000\n[cost]",
+                "policy.centres",
+            ),
+            ("horizon = 15", "horizon = 1000000", "protocol"),
+            ("horizon = 15", "horizon = 2000", "model.sparse"),
             (
                 "weights = [0.01, 0.0]",
                 "weights = [0.01, -1.0]",

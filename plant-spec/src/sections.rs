@@ -331,6 +331,25 @@ pub fn check_vec(field: &str, v: &[f64], len: Option<usize>) -> Result<(), Field
     Ok(())
 }
 
+/// The state dimension `[task]` and `[cost]` declare: the length most of
+/// their per-state-dimension vectors (`task.start_mean`, `task.start_std`,
+/// `cost.target`, `cost.weights`) have, `task.start_mean`'s on a tie; so a
+/// length error names the vector that disagrees with the others.
+pub fn state_dim_of(task: &Task, cost: &CostSpec) -> usize {
+    let mut lens = vec![
+        task.start_mean.len(),
+        task.start_std.len(),
+        cost.target.len(),
+    ];
+    lens.extend(cost.weights.terms().iter().map(|w| w.len()));
+    let count = |l: usize| lens.iter().filter(|&&x| x == l).count();
+    let first = task.start_mean.len();
+    lens.iter()
+        .copied()
+        .max_by_key(|&l| (count(l), l == first))
+        .unwrap_or(first)
+}
+
 /// Checks `[task]` (success criterion included) and `[cost]` against each
 /// other and the protocol (already checked with [`Protocol::validate`]);
 /// the error names the first bad field.
@@ -339,8 +358,8 @@ pub fn validate_sections(
     task: &Task,
     cost: &CostSpec,
 ) -> Result<(), FieldError> {
-    let d = task.start_mean.len();
-    check_vec("task.start_mean", &task.start_mean, None)?;
+    let d = state_dim_of(task, cost);
+    check_vec("task.start_mean", &task.start_mean, Some(d))?;
     check_vec("task.action_max", &task.action_max, None)?;
     if let Some(i) = task.action_max.iter().position(|&u| u <= 0.0) {
         return Err(FieldError::new(
