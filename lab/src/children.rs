@@ -6,6 +6,8 @@
 //!   reaches `lab` only, which then stops the children in order
 //!   ([`Children::shutdown`]: SIGTERM to each group, a grace period, then
 //!   SIGKILL).
+//! * A child's report ([`Children::tail`]) is its last stderr lines, and
+//!   its panic message even when a backtrace has pushed it out of them.
 //! * Dropping [`Children`] SIGKILLs every group still running (and tokio's
 //!   `kill_on_drop` covers the process itself), so an error or a panic in
 //!   `lab` leaves no orphans.
@@ -83,10 +85,60 @@ pub struct Exit {
     pub status: Option<ExitStatus>,
 }
 
+/// Lines of a panic message kept (the `panicked at` line and the message).
+const PANIC_LINES: usize = 8;
+
+/// The last stderr lines of a child, and its first panic message.
+#[derive(Debug, Default)]
+struct Tail {
+    lines: VecDeque<String>,
+    /// The `thread '...' panicked at ...` line and the message after it.
+    panic: Vec<String>,
+    /// Still reading the panic message (until the backtrace or a note).
+    in_panic: bool,
+}
+
+impl Tail {
+    fn push(&mut self, line: String) {
+        if self.in_panic {
+            let end = line.starts_with("stack backtrace:")
+                || line.starts_with("note: ")
+                || self.panic.len() == PANIC_LINES;
+            if end {
+                self.in_panic = false;
+            } else {
+                self.panic.push(line.clone());
+            }
+        } else if self.panic.is_empty() && line.contains("panicked at") {
+            self.panic.push(line.clone());
+            self.in_panic = true;
+        }
+        if self.lines.len() == TAIL_LINES {
+            self.lines.pop_front();
+        }
+        self.lines.push_back(line);
+    }
+
+    /// The last lines, after the panic message if it is no longer among them.
+    fn report(&self) -> Vec<String> {
+        let shown = self
+            .panic
+            .first()
+            .is_none_or(|first| self.lines.contains(first));
+        let mut out = Vec::new();
+        if !shown {
+            out.extend(self.panic.iter().cloned());
+            out.push("...".to_owned());
+        }
+        out.extend(self.lines.iter().cloned());
+        out
+    }
+}
+
 #[derive(Debug)]
 struct Running {
     pid: i32,
-    tail: Arc<Mutex<VecDeque<String>>>,
+    tail: Arc<Mutex<Tail>>,
     exited: Option<Option<ExitStatus>>,
 }
 
@@ -107,18 +159,16 @@ impl Default for Children {
 async fn copy_lines<R: tokio::io::AsyncRead + Unpin>(
     reader: R,
     mut log: tokio::fs::File,
-    tail: Option<Arc<Mutex<VecDeque<String>>>>,
+    tail: Option<Arc<Mutex<Tail>>>,
 ) {
     let mut lines = BufReader::new(reader).lines();
     while let Ok(Some(line)) = lines.next_line().await {
         let _ = log.write_all(line.as_bytes()).await;
         let _ = log.write_all(b"\n").await;
         if let Some(tail) = &tail {
-            let mut tail = tail.lock().unwrap_or_else(PoisonError::into_inner);
-            if tail.len() == TAIL_LINES {
-                tail.pop_front();
-            }
-            tail.push_back(line);
+            tail.lock()
+                .unwrap_or_else(PoisonError::into_inner)
+                .push(line);
         }
     }
     let _ = log.flush().await;
@@ -166,7 +216,7 @@ impl Children {
             .id()
             .and_then(|id| i32::try_from(id).ok())
             .unwrap_or(0);
-        let tail = Arc::new(Mutex::new(VecDeque::new()));
+        let tail = Arc::new(Mutex::new(Tail::default()));
         if let Some(stderr) = child.stderr.take() {
             tokio::spawn(copy_lines(stderr, err_log, Some(Arc::clone(&tail))));
         }
@@ -203,7 +253,8 @@ impl Children {
         Some(exit)
     }
 
-    /// The last lines a child wrote to stderr.
+    /// The last lines a child wrote to stderr, after its panic message if
+    /// a backtrace pushed that out of them.
     pub fn tail(&self, name: &str) -> Vec<String> {
         self.running
             .get(name)
@@ -211,9 +262,7 @@ impl Children {
                 r.tail
                     .lock()
                     .unwrap_or_else(PoisonError::into_inner)
-                    .iter()
-                    .cloned()
-                    .collect()
+                    .report()
             })
             .unwrap_or_default()
     }
@@ -291,5 +340,41 @@ pub fn describe(status: Option<ExitStatus>) -> String {
     match status {
         Some(s) => s.to_string(),
         None => "unknown exit status".into(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_panic_message_survives_a_long_backtrace() {
+        let mut tail = Tail::default();
+        tail.push("INFO learner: training".into());
+        tail.push("thread 'main' panicked at learner/src/x.rs:1:2:".into());
+        tail.push("memory allocation of 16000000000 bytes failed".into());
+        tail.push("stack backtrace:".into());
+        for i in 0..100 {
+            tail.push(format!("  {i}: frame"));
+        }
+        let report = tail.report();
+        assert_eq!(
+            report[..2],
+            [
+                "thread 'main' panicked at learner/src/x.rs:1:2:".to_owned(),
+                "memory allocation of 16000000000 bytes failed".to_owned(),
+            ]
+        );
+        assert_eq!(report.len(), 3 + TAIL_LINES);
+        assert_eq!(report.last().map(String::as_str), Some("  99: frame"));
+    }
+
+    #[test]
+    fn a_short_report_is_not_repeated() {
+        let mut tail = Tail::default();
+        tail.push("thread 'main' panicked at a.rs:1:2:".into());
+        tail.push("boom".into());
+        tail.push("note: run with `RUST_BACKTRACE=1`".into());
+        assert_eq!(tail.report().len(), 3);
     }
 }
