@@ -258,22 +258,8 @@ async fn a_recorder_killed_mid_run_loses_at_most_its_open_chunk() {
 
     // Resumed: the run completes, every episode once, the logged ones as
     // they were; the log chain holds exactly the results.
-    let done = finish(
-        resume(&dir, false).spawn().unwrap(),
-        "lab run --resume",
-        RUN_WAIT,
-    )
-    .await;
-    assert_success(&done, "lab run --resume");
-    let summary = read_json(&dir.join("summary.json"));
-    let episodes = summary["episodes"].as_array().unwrap();
-    assert_eq!(episodes.len(), 3, "{summary}");
-    for (i, e) in episodes.iter().enumerate() {
-        assert_eq!(e["index"], i);
-    }
-    let resumed: Vec<bus::RolloutMsg> =
-        serde_json::from_value(read_json(&dir.join("rollouts.json"))).unwrap();
-    assert_eq!(resumed[..rollouts.len()], rollouts[..]);
+    let (_, after) = resumed(&dir, 3).await;
+    assert_eq!(after[..rollouts.len()], rollouts[..]);
     let whole = learner::offline::read_run(&dir.join("log.mcap"), true).unwrap();
-    assert_eq!(whole.rollouts(), resumed);
+    assert_eq!(whole.rollouts(), after);
 }

@@ -118,24 +118,12 @@ async fn lab_run_resume_after_lab_is_killed_completes_the_run() {
     copy_dir(&dir, &copy);
 
     // Resumed from the logged policy.
-    let done = finish(
-        resume(&dir, false).spawn().unwrap(),
-        "lab run --resume",
-        RUN_WAIT,
-    )
-    .await;
-    assert_success(&done, "lab run --resume");
-    let summary = read_json(&dir.join("summary.json"));
-    let episodes = summary["episodes"].as_array().unwrap();
-    assert_eq!(episodes.len(), 5, "{summary}");
-    for (i, e) in episodes.iter().enumerate() {
-        assert_eq!(e["index"], i);
+    let (summary, rollouts) = resumed(&dir, 5).await;
+    for (i, e) in summary["episodes"].as_array().unwrap().iter().enumerate() {
         assert_eq!(e["policy_version"], i);
         assert_eq!(e["transitions"], 15);
     }
     assert_eq!(summary["total_transitions"], 75);
-    let rollouts: Vec<bus::RolloutMsg> =
-        serde_json::from_value(read_json(&dir.join("rollouts.json"))).unwrap();
     let reference_rollouts: Vec<bus::RolloutMsg> =
         serde_json::from_value(read_json(&reference.join("rollouts.json"))).unwrap();
     assert_eq!(rollouts.len(), 5);

@@ -4,7 +4,10 @@
 use bus::zenoh::sample::Sample;
 use bus::zenoh::Session;
 use bus::{declare_alive, NodeName, RunKeys};
-use e2e_tests::{bin, finish, free_port, valve_experiment, Finished, EVENT_WAIT, RUN_WAIT};
+use e2e_tests::{
+    assert_success, bin, finish, free_port, read_json, valve_experiment, Finished, EVENT_WAIT,
+    RUN_WAIT,
+};
 use runlog::LogFile;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -53,6 +56,27 @@ pub fn resume(dir: &Path, exact: bool) -> Command {
         cmd.arg("--resume-exact");
     }
     cmd
+}
+
+/// Runs `lab run --resume <dir>` to success and checks that the run then
+/// has its `total` episodes once each, in order; returns `summary.json` and
+/// `rollouts.json`.
+pub async fn resumed(dir: &Path, total: usize) -> (serde_json::Value, Vec<bus::RolloutMsg>) {
+    let done = finish(
+        resume(dir, false).spawn().unwrap(),
+        "lab run --resume",
+        RUN_WAIT,
+    )
+    .await;
+    assert_success(&done, "lab run --resume");
+    let summary = read_json(&dir.join("summary.json"));
+    let episodes = summary["episodes"].as_array().unwrap();
+    assert_eq!(episodes.len(), total, "{summary}");
+    for (i, e) in episodes.iter().enumerate() {
+        assert_eq!(e["index"], i);
+    }
+    let rollouts = serde_json::from_value(read_json(&dir.join("rollouts.json"))).unwrap();
+    (summary, rollouts)
 }
 
 /// The direct children of `pid`, by name (from /proc).
