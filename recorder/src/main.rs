@@ -124,6 +124,9 @@ fn parse_meta(text: &str) -> std::result::Result<(String, String), String> {
 ///
 /// Complete chunks whose CRC matches are kept; the chunk the file is cut in
 /// cannot be verified and is counted as lost (unless --salvage-cut-chunk).
+/// The report says what is known to be lost: the messages missing from
+/// each channel's sequence numbers (a damaged chunk's), and for a cut file
+/// the time from the last kept message to the file's last write.
 #[derive(Debug, Args)]
 #[command(after_help = "Example:
   recorder recover runs/valve-1/log.mcap runs/valve-1/log.recovered.mcap")]

@@ -13,7 +13,10 @@
 //! written only when it is closed); they are counted as lost, unless
 //! [`RecoverOptions::salvage_cut_chunk`] asks to keep every record that
 //! decodes completely from it. Since the recorder closes a chunk at least
-//! every 100 ms, the cut chunk holds at most that much.
+//! every 100 ms, the cut chunk holds at most that much. The report says
+//! what is known to be lost: the gaps in each channel's sequence numbers
+//! (a damaged chunk's messages) and, for a cut file, the time from the last
+//! kept message to the file's last write.
 
 use crate::error::{RecorderError, Result};
 use crate::read::LogFile;
@@ -64,13 +67,45 @@ pub struct RecoverReport {
     pub input_bytes: u64,
     /// Why reading stopped before the data end, if it did.
     pub stopped_because: Option<String>,
+    /// Messages known to be missing: gaps in a channel's sequence numbers
+    /// (the recorder numbers each channel's messages 0, 1, 2, ...) between
+    /// kept messages, e.g. a damaged chunk's.
+    pub missing: Vec<Missing>,
+    /// Receive time of the last kept message (ns since the Unix epoch).
+    pub last_kept_ns: Option<u64>,
+    /// When the input was last written (its modification time, ns since the
+    /// Unix epoch): with a cut input, what was recorded after
+    /// [`RecoverReport::last_kept_ns`] up to then is lost.
+    pub input_written_ns: Option<u64>,
+}
+
+/// Messages of one channel known to be missing from its sequence.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Missing {
+    /// The channel's topic.
+    pub topic: String,
+    /// First missing sequence number.
+    pub first: u32,
+    /// Last missing sequence number.
+    pub last: u32,
+}
+
+impl std::fmt::Display for Missing {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let n = u64::from(self.last) - u64::from(self.first) + 1;
+        if n == 1 {
+            write!(f, "{} #{}", self.topic, self.first)
+        } else {
+            write!(f, "{} #{}..=#{} ({n})", self.topic, self.first, self.last)
+        }
+    }
 }
 
 impl std::fmt::Display for RecoverReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "kept {} messages ({} chunks, {} metadata records, {} attachments); lost {}{} messages",
+            "kept {} messages ({} chunks, {} metadata records, {} attachments); {}{} messages seen and not kept",
             self.kept,
             self.chunks,
             self.metadata,
@@ -84,6 +119,25 @@ impl std::fmt::Display for RecoverReport {
         )?;
         if self.damaged_chunks > 0 {
             write!(f, "; skipped {} damaged chunks", self.damaged_chunks)?;
+        }
+        if !self.missing.is_empty() {
+            let gaps: Vec<String> = self.missing.iter().map(ToString::to_string).collect();
+            write!(f, "; missing from the sequence: {}", gaps.join(", "))?;
+        }
+        if !self.reached_data_end {
+            match (self.last_kept_ns, self.input_written_ns) {
+                (Some(kept), Some(written)) if written >= kept => write!(
+                    f,
+                    "; lost: whatever was recorded after the last kept message (at {kept} ns) \
+                     up to the input's last write (at {written} ns, {:.0} ms later)",
+                    (written - kept) as f64 * 1e-6
+                )?,
+                (Some(kept), _) => write!(
+                    f,
+                    "; lost: whatever was recorded after the last kept message (at {kept} ns)"
+                )?,
+                (None, _) => write!(f, "; no message could be kept")?,
+            }
         }
         if let Some(why) = &self.stopped_because {
             write!(
@@ -185,6 +239,8 @@ fn cut_chunk_header(body: &[u8]) -> Option<(ChunkHeader, &[u8])> {
 struct Out {
     writer: mcap::Writer<BufWriter<File>>,
     channels: ChannelAccumulator<'static>,
+    /// The sequence number expected next, per channel id.
+    next_sequence: BTreeMap<u16, u32>,
 }
 
 impl Out {
@@ -204,6 +260,18 @@ impl Out {
             }
             Record::Message { header, data } => match self.channels.get(header.channel_id) {
                 Some(channel) => {
+                    let expected = self
+                        .next_sequence
+                        .insert(header.channel_id, header.sequence.wrapping_add(1))
+                        .unwrap_or(0);
+                    if header.sequence > expected {
+                        report.missing.push(Missing {
+                            topic: channel.topic.clone(),
+                            first: expected,
+                            last: header.sequence - 1,
+                        });
+                    }
+                    report.last_kept_ns = report.last_kept_ns.max(Some(header.log_time));
                     self.writer
                         .write(&mcap::Message {
                             channel,
@@ -286,8 +354,14 @@ pub fn recover(input: &Path, output: &Path, options: &RecoverOptions) -> Result<
             found: magic.to_vec(),
         });
     }
+    let input_written_ns = std::fs::metadata(input)
+        .and_then(|m| m.modified())
+        .ok()
+        .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+        .and_then(|d| u64::try_from(d.as_nanos()).ok());
     let mut report = RecoverReport {
         input_bytes: len,
+        input_written_ns,
         ..RecoverReport::default()
     };
     let mut offset = MAGIC.len() as u64;
@@ -305,6 +379,7 @@ pub fn recover(input: &Path, output: &Path, options: &RecoverOptions) -> Result<
         Ok(Out {
             writer,
             channels: ChannelAccumulator::default(),
+            next_sequence: BTreeMap::new(),
         })
     };
     loop {
@@ -395,6 +470,13 @@ pub fn recover(input: &Path, output: &Path, options: &RecoverOptions) -> Result<
     meta.insert("recovered_unix_ns".into(), now_ns().to_string());
     if let Some(why) = &report.stopped_because {
         meta.insert("stopped_because".into(), why.clone());
+    }
+    if !report.missing.is_empty() {
+        let gaps: Vec<String> = report.missing.iter().map(ToString::to_string).collect();
+        meta.insert("missing".into(), gaps.join(", "));
+    }
+    if let Some(ns) = report.last_kept_ns {
+        meta.insert("last_kept_ns".into(), ns.to_string());
     }
     out.writer
         .write_metadata(&Metadata {

@@ -4,7 +4,7 @@
 mod common;
 
 use common::*;
-use recorder::{recover, Compression, LogFile, RecoverOptions};
+use recorder::{recover, Compression, LogFile, Missing, RecoverOptions};
 use std::path::Path;
 
 /// (topic, sequence, log_time, payload) of a message.
@@ -164,6 +164,25 @@ async fn recover_skips_a_damaged_chunk_and_goes_on() {
         .flat_map(|(_, c)| c.2.clone())
         .collect();
     assert_eq!(keys_of(&read_all(&out)), expected);
+    // The report names what is missing: per topic, the damaged chunk's
+    // sequence numbers (those followed by a kept message of the topic).
+    let mut gaps = std::collections::BTreeMap::<String, (u32, u32)>::new();
+    for (topic, seq, _, _) in &victims {
+        let g = gaps.entry(topic.clone()).or_insert((*seq, *seq));
+        g.0 = g.0.min(*seq);
+        g.1 = g.1.max(*seq);
+    }
+    let mut want: Vec<Missing> = gaps
+        .into_iter()
+        .filter(|(topic, (_, last))| expected.iter().any(|k| &k.0 == topic && k.1 > *last))
+        .map(|(topic, (first, last))| Missing { topic, first, last })
+        .collect();
+    let mut got = report.missing.clone();
+    want.sort_by(|a, b| a.topic.cmp(&b.topic));
+    got.sort_by(|a, b| a.topic.cmp(&b.topic));
+    assert!(!want.is_empty());
+    assert_eq!(got, want, "{report}");
+    assert!(report.to_string().contains("missing from the sequence"));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -183,6 +202,15 @@ async fn salvage_keeps_the_decodable_prefix_of_the_cut_chunk() {
     assert_eq!(keys_of(&read_all(&plain)), before);
     assert!(
         report.lost > 0 && report.lost < in_cut.len() as u64,
+        "{report}"
+    );
+    // What is lost is said as a time range: after the last kept message.
+    assert_eq!(report.last_kept_ns, before.last().map(|k| k.2), "{report}");
+    assert!(report.input_written_ns.is_some());
+    assert!(
+        report
+            .to_string()
+            .contains("lost: whatever was recorded after the last kept message"),
         "{report}"
     );
 
