@@ -124,6 +124,9 @@ fn parse_meta(text: &str) -> std::result::Result<(String, String), String> {
 ///
 /// Complete chunks whose CRC matches are kept; the chunk the file is cut in
 /// cannot be verified and is counted as lost (unless --salvage-cut-chunk).
+/// The report says what is known to be lost: the messages missing from
+/// each channel's sequence numbers (a damaged chunk's), and for a cut file
+/// the time from the last kept message to the file's last write.
 #[derive(Debug, Args)]
 #[command(after_help = "Example:
   recorder recover runs/valve-1/log.mcap runs/valve-1/log.recovered.mcap")]
@@ -291,7 +294,12 @@ async fn record(args: RecordArgs) -> Result<()> {
     let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
         .context("installing the SIGTERM handler")?;
     let duration = args.duration.map(Duration::from_secs_f64);
-    let why = tokio::select! {
+    // Started by lab: stop (as on SIGTERM) when lab dies.
+    let parent_gone = bus::cli::parent_gone()?;
+    let why = if parent_gone {
+        "the supervising parent is gone"
+    } else {
+        tokio::select! {
         r = tokio::signal::ctrl_c() => {
             r.context("waiting for SIGINT")?;
             "SIGINT"
@@ -304,6 +312,7 @@ async fn record(args: RecordArgs) -> Result<()> {
                 None => std::future::pending().await,
             }
         } => "--duration elapsed",
+        }
     };
     tracing::info!("stopping: {why}");
     let stats = handle.stop(why).await;

@@ -8,35 +8,15 @@
 mod recorder_support;
 
 use e2e_tests::{
-    assert_success, bin, finish, free_port, lab_run, read_json, run_dir, temp_dir, unique_run,
+    assert_success, finish, free_port, lab_run, read_json, run_dir, temp_dir, unique_run,
     EVENT_WAIT, RUN_WAIT,
 };
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
 use recorder_support::*;
 use std::path::{Path, PathBuf};
-use std::process::Stdio;
 use std::time::Duration;
 use tokio::io::{AsyncBufReadExt, BufReader};
-use tokio::process::Command;
-
-fn resume(dir: &Path, exact: bool) -> Command {
-    let mut cmd = Command::new(bin("lab"));
-    cmd.arg("run")
-        .arg("--resume")
-        .arg(dir)
-        .arg("--listen")
-        .arg(format!("tcp/127.0.0.1:{}", free_port()))
-        .env("RUST_LOG", "info,zenoh=warn")
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .kill_on_drop(true);
-    if exact {
-        cmd.arg("--resume-exact");
-    }
-    cmd
-}
 
 fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();
@@ -138,24 +118,12 @@ async fn lab_run_resume_after_lab_is_killed_completes_the_run() {
     copy_dir(&dir, &copy);
 
     // Resumed from the logged policy.
-    let done = finish(
-        resume(&dir, false).spawn().unwrap(),
-        "lab run --resume",
-        RUN_WAIT,
-    )
-    .await;
-    assert_success(&done, "lab run --resume");
-    let summary = read_json(&dir.join("summary.json"));
-    let episodes = summary["episodes"].as_array().unwrap();
-    assert_eq!(episodes.len(), 5, "{summary}");
-    for (i, e) in episodes.iter().enumerate() {
-        assert_eq!(e["index"], i);
+    let (summary, rollouts) = resumed(&dir, 5).await;
+    for (i, e) in summary["episodes"].as_array().unwrap().iter().enumerate() {
         assert_eq!(e["policy_version"], i);
         assert_eq!(e["transitions"], 15);
     }
     assert_eq!(summary["total_transitions"], 75);
-    let rollouts: Vec<bus::RolloutMsg> =
-        serde_json::from_value(read_json(&dir.join("rollouts.json"))).unwrap();
     let reference_rollouts: Vec<bus::RolloutMsg> =
         serde_json::from_value(read_json(&reference.join("rollouts.json"))).unwrap();
     assert_eq!(rollouts.len(), 5);
