@@ -83,3 +83,30 @@ pub async fn shutdown_signal() -> Result<(), BusError> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)] // test code: panics are the assertions
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Debug, Parser)]
+    struct Plant {
+        #[command(flatten)]
+        plant: crate::PlantArgs,
+    }
+
+    fn parse(args: &[&str]) -> Result<WireFormat, clap::Error> {
+        let argv = ["plant", "--run", "r"].iter().chain(args);
+        Plant::try_parse_from(argv).map(|p| p.plant.format.format)
+    }
+
+    #[test]
+    fn every_plant_takes_the_shared_format_flag() {
+        assert_eq!(parse(&[]).unwrap(), WireFormat::Bincode);
+        assert_eq!(parse(&["--format", "json"]).unwrap(), WireFormat::Json);
+        assert_eq!(parse(&["--encoding", "json"]).unwrap(), WireFormat::Json);
+        let err = parse(&["--format", "xml"]).unwrap_err().to_string();
+        assert!(err.contains("xml") && err.contains("--format"), "{err}");
+    }
+}
