@@ -80,6 +80,6 @@ pub use record::{
     start, Compression, ExperimentConfig, Progress, RecordOptions, RecordStats, RecordingHandle,
     StopReason,
 };
-pub use recover::{recover, Missing, RecoverOptions, RecoverReport};
+pub use recover::{damaged_chunks, recover, DamagedChunk, Missing, RecoverOptions, RecoverReport};
 pub use replay::{replay, Pace, ReplayOptions, ReplayReport, SkippedChannel};
 pub use types::{AnyMessage, KnownType};

@@ -207,7 +207,8 @@ struct ExportArgs {
     force: bool,
 }
 
-/// Print a log's channels, counts, schemas and metadata.
+/// Print a log's state (finished, DAMAGED: a chunk fails its CRC or
+/// decoding, or UNFINISHED), channels, counts, schemas and metadata.
 #[derive(Debug, Args)]
 #[command(after_help = "Example:
   recorder info runs/valve-1/log.mcap")]
@@ -491,9 +492,17 @@ fn export(args: ExportArgs) -> Result<()> {
 fn info(args: InfoArgs) -> Result<()> {
     let log = LogFile::open(&args.file)?;
     println!("file: {} ({} bytes)", args.file.display(), log.len());
-    match log.unfinished() {
-        None => println!("state: finished"),
-        Some(why) => println!("state: UNFINISHED ({why})"),
+    let damaged = recorder::damaged_chunks(&log)?;
+    match (log.unfinished(), damaged.first()) {
+        (None, None) => println!("state: finished"),
+        (None, Some(first)) => println!(
+            "state: DAMAGED ({} of its chunks fail their check, the first at byte {}: {}; \
+             `recorder recover` keeps the intact ones)",
+            damaged.len(),
+            first.offset,
+            first.reason
+        ),
+        (Some(why), _) => println!("state: UNFINISHED ({why})"),
     }
     let counts = log
         .summary()

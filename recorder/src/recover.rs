@@ -338,6 +338,41 @@ fn chunk_records(
     Ok(records)
 }
 
+/// A chunk of a finished file that fails its check.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DamagedChunk {
+    /// Where the chunk starts in the file.
+    pub offset: u64,
+    /// What is wrong (CRC, compression, framing).
+    pub reason: String,
+}
+
+/// Checks every chunk of a finished file (`log` with a summary) by
+/// decoding it, CRC included: a file with a flipped byte in a chunk is
+/// not intact even though its footer and summary are. Empty for a file
+/// without a summary (nothing to check it against: see
+/// [`LogFile::unfinished`]).
+pub fn damaged_chunks(log: &LogFile) -> Result<Vec<DamagedChunk>> {
+    let Some(summary) = log.summary() else {
+        return Ok(Vec::new());
+    };
+    let bytes = std::fs::read(log.path()).map_err(RecorderError::io("reading", log.path()))?;
+    let mut damaged = Vec::new();
+    for index in &summary.chunk_indexes {
+        let failed = match summary.stream_chunk(&bytes, index) {
+            Ok(messages) => messages.filter_map(std::result::Result::err).next(),
+            Err(e) => Some(e),
+        };
+        if let Some(e) = failed {
+            damaged.push(DamagedChunk {
+                offset: index.chunk_start_offset,
+                reason: e.to_string(),
+            });
+        }
+    }
+    Ok(damaged)
+}
+
 /// Rewrites every intact message of `input` into a finished file `output`.
 pub fn recover(input: &Path, output: &Path, options: &RecoverOptions) -> Result<RecoverReport> {
     let log = LogFile::open(input)?;

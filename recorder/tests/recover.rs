@@ -4,7 +4,7 @@
 mod common;
 
 use common::*;
-use recorder::{recover, Compression, LogFile, Missing, RecoverOptions};
+use recorder::{damaged_chunks, recover, Compression, LogFile, Missing, RecoverOptions};
 use std::path::Path;
 
 /// (topic, sequence, log_time, payload) of a message.
@@ -153,6 +153,13 @@ async fn recover_skips_a_damaged_chunk_and_goes_on() {
     let damaged = dir.path().join("damaged.mcap");
     std::fs::write(&damaged, &bytes).unwrap();
     let out = dir.path().join("fixed.mcap");
+    // Its footer and summary are intact, but it is not called intact.
+    let found = damaged_chunks(&LogFile::open(&damaged).unwrap()).unwrap();
+    assert_eq!(found.len(), 1, "{found:?}");
+    assert_eq!(found[0].offset, start);
+    assert!(damaged_chunks(&LogFile::open(&original).unwrap())
+        .unwrap()
+        .is_empty());
     let report = recover(&damaged, &out, &RecoverOptions::default()).unwrap();
     assert_eq!(report.damaged_chunks, 1, "{report}");
     assert!(report.reached_data_end);
