@@ -519,6 +519,35 @@ pub fn relearnable_iterations(exp: &Experiment, episodes: usize) -> u32 {
     possible.min(exp.protocol.learn_episodes)
 }
 
+/// Names an episode missing from a log: a jump in the policy versions of
+/// consecutive learned episodes (each learning iteration publishes the
+/// next version; a re-issued episode keeps its version), e.g. after
+/// `recorder recover` dropped a damaged chunk. Re-learning on the rest
+/// would shift every later episode and fail for a reason that is not the
+/// experiment's or the build's.
+pub fn missing_episode(episodes: &[LoggedEpisode]) -> Result<(), String> {
+    let learned = episodes
+        .iter()
+        .filter(|e| e.request.mode == EpisodeMode::Policy);
+    for (a, b) in learned.clone().zip(learned.skip(1)) {
+        let (va, vb) = (a.request.policy_version, b.request.policy_version);
+        if vb > va + 1 {
+            let lost = if vb == va + 2 {
+                format!("the episode of policy version {}", va + 1)
+            } else {
+                format!("the episodes of policy versions {}..={}", va + 1, vb - 1)
+            };
+            return Err(format!(
+                "the log lacks {lost}: logged episode {} has policy v{va}, the next one ({}) \
+                 v{vb}; it was lost (a damaged or cut part of the log: see `recorder \
+                 recover`'s report), and re-learning needs every episode",
+                a.index, b.index
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// Re-learns iterations `0 .. iterations` (default: as many as the logged
 /// episodes allow, [`relearnable_iterations`]) of `run` under `exp` (its
 /// logged experiment, or another to compare), from scratch; see the module
@@ -539,6 +568,7 @@ pub fn relearn(
             exp.protocol.learn_episodes
         )));
     }
+    missing_episode(&run.episodes).map_err(OfflineError::Preload)?;
     // The logged rollouts stand in for the plant, in order; their requests
     // are not checked against `exp`'s schedule: `exp` may be another
     // experiment, to compare its learning on the same data.
@@ -740,6 +770,7 @@ fn resume_point(run: &LoggedRun, exp: &Experiment) -> Result<(u32, Option<u64>),
             "the log already holds all {total} episodes: nothing to resume"
         )));
     }
+    missing_episode(&run.episodes).map_err(OfflineError::Preload)?;
     let schedule = Schedule::new(exp);
     for e in &run.episodes {
         schedule
@@ -760,6 +791,49 @@ mod tests {
     use bus::ControllerParams;
     use faer::Mat;
     use pilco::controller::{RbfController, Squashed};
+
+    #[test]
+    fn a_lost_learned_episode_is_named() {
+        let episode = |index: u32, mode: EpisodeMode, v: u64| LoggedEpisode {
+            index,
+            request: EpisodeRequest {
+                episode: u64::from(index),
+                policy_version: v,
+                horizon: 1,
+                mode,
+                seed: 0,
+            },
+            rollout: RolloutMsg {
+                episode: u64::from(index),
+                policy_version: v,
+                states: vec![vec![0.0], vec![0.0]],
+                actions_applied: vec![vec![0.0]],
+                late_steps: 0,
+                step_costs: vec![0.0],
+                cost: 0.0,
+            },
+            requested_at_ns: 0,
+            rolled_out_at_ns: 0,
+        };
+        let r = EpisodeMode::Random;
+        let p = EpisodeMode::Policy;
+        let whole = [episode(0, r, 0), episode(1, p, 1), episode(2, p, 2)];
+        assert_eq!(missing_episode(&whole), Ok(()));
+        let gap = [
+            episode(0, r, 0),
+            episode(1, p, 1),
+            episode(2, p, 2),
+            episode(3, p, 4),
+        ];
+        let err = missing_episode(&gap).unwrap_err();
+        assert!(
+            err.contains("the log lacks the episode of policy version 3"),
+            "{err}"
+        );
+        let gap = [episode(0, r, 0), episode(1, p, 1), episode(2, p, 4)];
+        let err = missing_episode(&gap).unwrap_err();
+        assert!(err.contains("policy versions 2..=3"), "{err}");
+    }
 
     #[test]
     fn rbf_policies_are_rebuilt_from_their_weights() {
