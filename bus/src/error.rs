@@ -37,6 +37,9 @@ pub enum BusError {
     /// A run or node name was refused.
     #[error(transparent)]
     Name(#[from] NameError),
+    /// The run secret could not be read.
+    #[error(transparent)]
+    Secret(#[from] crate::auth::SecretError),
     /// A message could not be serialised.
     #[error(transparent)]
     Encode(#[from] EncodeError),

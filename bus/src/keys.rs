@@ -27,6 +27,17 @@ use thiserror::Error;
 /// Top-level chunk of every PILCO Lab key.
 pub const ROOT: &str = "pilco";
 
+/// The chunk under which a log files samples that failed the sender check:
+/// `pilco/<run>/rejected/<rest of the key>` ([`RunKeys::rejected_topic`]).
+pub const REJECTED: &str = "rejected";
+
+/// Whether a log topic is one of the rejected ones
+/// (`pilco/<run>/rejected/...`), never to be read as the run's traffic.
+pub fn is_rejected_topic(topic: &str) -> bool {
+    let mut chunks = topic.splitn(4, '/');
+    chunks.next() == Some(ROOT) && chunks.next().is_some() && chunks.next() == Some(REJECTED)
+}
+
 /// Longest run or node name accepted.
 pub const MAX_NAME_LEN: usize = 128;
 
@@ -275,6 +286,17 @@ impl RunKeys {
         &self.zenoh
     }
 
+    /// The log topic of a sample on `key` that failed the sender check:
+    /// `pilco/<run>/rejected/<rest of key>` (a key outside the run keeps all
+    /// its text after `rejected/`).
+    pub fn rejected_topic(&self, key: &str) -> String {
+        let rest = key
+            .strip_prefix(self.prefix.as_str())
+            .and_then(|r| r.strip_prefix('/'))
+            .unwrap_or(key);
+        format!("{}/{REJECTED}/{rest}", self.prefix)
+    }
+
     /// What a concrete key of this run carries, or `None` for a key outside
     /// the run or not part of the protocol. Takes any text (a Zenoh key
     /// expression derefs to it).
@@ -343,6 +365,22 @@ mod tests {
         assert_eq!(keys.classify(&other.key_str(&Channel::State)), None);
         assert_eq!(keys.classify("pilco/r1/bogus"), None);
         assert_eq!(keys.classify("pilco/r1/status/a/b"), None);
+    }
+
+    #[test]
+    fn rejected_topics() {
+        let keys = RunKeys::for_run("r1").unwrap();
+        let topic = keys.rejected_topic("pilco/r1/state");
+        assert_eq!(topic, "pilco/r1/rejected/state");
+        assert!(is_rejected_topic(&topic));
+        assert_eq!(keys.classify(&topic), None);
+        assert_eq!(
+            keys.rejected_topic("pilco/r1/status/learner"),
+            "pilco/r1/rejected/status/learner"
+        );
+        assert!(!is_rejected_topic("pilco/r1/state"));
+        assert!(!is_rejected_topic("pilco/rejected"));
+        assert!(!is_rejected_topic("other/r1/rejected/state"));
     }
 
     #[test]

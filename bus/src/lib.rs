@@ -145,6 +145,7 @@
 //! tokio runtime. (All of these come with the `transport` feature.)
 
 // Transport-free: the contract as plain data.
+pub mod auth;
 pub mod codec;
 pub mod error;
 pub mod keys;
@@ -197,8 +198,8 @@ pub use plant::{
 };
 #[cfg(feature = "transport")]
 pub use session::{
-    declare_alive, fetch_latest, open_session, wait_for_alive, Qos, TypedPublisher,
-    TypedSubscriber, ZenohArgs, ZenohMode,
+    declare_alive, fetch_latest, open_session, wait_for_alive, Auth, Qos, SenderArgs,
+    TypedPublisher, TypedSubscriber, ZenohArgs, ZenohMode,
 };
 #[cfg(feature = "transport")]
 pub use zenoh;

@@ -38,7 +38,7 @@ use crate::messages::{
     check_vec, ActionBounds, ActionMsg, Dims, EpisodeRequest, Message, RolloutMsg, StateMsg,
     ValidationError,
 };
-use crate::session::{declare_alive, TypedPublisher, TypedSubscriber};
+use crate::session::{declare_alive, Auth, TypedPublisher, TypedSubscriber};
 use std::fmt;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -195,6 +195,7 @@ pub struct PlantNodeBuilder<P> {
     clock: Option<Arc<dyn Clock>>,
     format: WireFormat,
     alive_as: Option<NodeName>,
+    auth: Option<Auth>,
 }
 
 impl<P> fmt::Debug for PlantNodeBuilder<P> {
@@ -242,6 +243,13 @@ impl<P: Plant> PlantNodeBuilder<P> {
         self
     }
 
+    /// Sign what the plant publishes, and accept episode requests and
+    /// actions only from their owners, with `auth` (see [`Auth`]).
+    pub fn auth(mut self, auth: Auth) -> Self {
+        self.auth = Some(auth);
+        self
+    }
+
     /// Checks the plant's parameters and declares publishers, subscribers
     /// and (if asked) the liveliness token.
     pub async fn build(self, session: &Session, keys: &RunKeys) -> Result<PlantNode<P>, BusError> {
@@ -280,11 +288,18 @@ impl<P: Plant> PlantNodeBuilder<P> {
             (None, StepTiming::RealTime { .. }) => Arc::new(WallClock::new()),
         };
         let dims = Dims::new(state_dim, action_dim);
-        let state_pub = TypedPublisher::declare(session, keys.state(), self.format, dims).await?;
-        let rollout_pub =
+        let mut state_pub =
+            TypedPublisher::declare(session, keys.state(), self.format, dims).await?;
+        let mut rollout_pub =
             TypedPublisher::declare(session, keys.rollout(), self.format, dims).await?;
-        let episode_sub = TypedSubscriber::declare(session, keys.episode(), dims).await?;
-        let action_sub = TypedSubscriber::declare(session, keys.action(), dims).await?;
+        let mut episode_sub = TypedSubscriber::declare(session, keys.episode(), dims).await?;
+        let mut action_sub = TypedSubscriber::declare(session, keys.action(), dims).await?;
+        if let Some(auth) = &self.auth {
+            state_pub = state_pub.signed(auth);
+            rollout_pub = rollout_pub.signed(auth);
+            episode_sub = episode_sub.verified(auth);
+            action_sub = action_sub.verified(auth);
+        }
         let alive = match &self.alive_as {
             Some(node) => Some(declare_alive(session, keys, node).await?),
             None => None,
@@ -364,6 +379,7 @@ impl<P: Plant> PlantNode<P> {
             clock: None,
             format: WireFormat::default(),
             alive_as: None,
+            auth: None,
         }
     }
 
@@ -719,6 +735,7 @@ pub async fn serve_plant<P: Plant>(
         .timing(timing)
         .format(args.format)
         .alive_as(node_name.clone())
+        .auth(args.zenoh.auth(&node_name)?)
         .build(&session, &keys)
         .await?;
     tracing::info!(run = %keys.run(), node = %node_name, ?timing, "plant ready");

@@ -144,7 +144,19 @@ impl KnownType {
         encoding: &(impl EncodingText + ?Sized),
         payload: &[u8],
     ) -> Result<AnyMessage, DecodeError> {
-        with_type!(self, M => decode_parts::<M>(key, encoding, payload, &Dims::ANY).map(AnyMessage::from))
+        self.decode_checked(key, encoding, payload, &Dims::ANY)
+    }
+
+    /// [`KnownType::decode`], validating against `dims` as a live
+    /// subscriber does ([`crate::Message::validate`]).
+    pub fn decode_checked(
+        self,
+        key: &str,
+        encoding: &(impl EncodingText + ?Sized),
+        payload: &[u8],
+        dims: &Dims,
+    ) -> Result<AnyMessage, DecodeError> {
+        with_type!(self, M => decode_parts::<M>(key, encoding, payload, dims).map(AnyMessage::from))
     }
 }
 

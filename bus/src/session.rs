@@ -1,6 +1,7 @@
 //! Zenoh session setup, quality of service, typed publishers and
 //! subscribers, liveliness.
 
+use crate::auth::{self, Owners, RunSecret};
 use crate::codec::{decode, encode_payload, encoding_for, log_rejected, DecodeError, WireFormat};
 use crate::error::BusError;
 use crate::keys::{NodeName, RunKeys, RunName};
@@ -10,6 +11,7 @@ use crate::registry::KnownType;
 use std::fmt;
 use std::marker::PhantomData;
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Duration;
 use zenoh::handlers::FifoChannelHandler;
 use zenoh::key_expr::KeyExpr;
@@ -130,6 +132,50 @@ pub struct ZenohArgs {
     /// Run namespace: every key lives under `pilco/<run>/`.
     #[arg(long, default_value = "default")]
     pub run: RunName,
+    /// Sender checks: the run secret and the nodes that own the keys.
+    #[command(flatten)]
+    pub senders: SenderArgs,
+}
+
+/// The sender-check flags every binary shares (flattened into
+/// [`ZenohArgs`]): where the run secret is, and which node owns which key
+/// (see [`auth`](crate::auth)).
+#[derive(Debug, Clone, PartialEq, clap::Args)]
+pub struct SenderArgs {
+    /// File holding the run secret (64 hex digits; `lab run` writes
+    /// `<run dir>/run-secret`). Default: the environment variable
+    /// PILCO_RUN_SECRET. With neither, nothing is signed and sender checks
+    /// are off (a warning says so).
+    #[arg(long, value_name = "FILE")]
+    pub run_secret_file: Option<PathBuf>,
+    /// The learner's node name: the only sender accepted on `episode` and `policy`.
+    #[arg(long, value_name = "NODE", default_value = auth::DEFAULT_LEARNER)]
+    pub learner_node: NodeName,
+    /// The runner's node name: the only sender accepted on `action`.
+    #[arg(long, value_name = "NODE", default_value = auth::DEFAULT_RUNNER)]
+    pub runner_node: NodeName,
+    /// The plant's node name: the only sender accepted on `state` and `rollout`.
+    #[arg(long, value_name = "NODE", default_value = auth::DEFAULT_PLANT)]
+    pub plant_node: NodeName,
+}
+
+impl SenderArgs {
+    /// The owners these flags name.
+    pub fn owners(&self) -> Owners {
+        Owners {
+            learner: self.learner_node.clone(),
+            runner: self.runner_node.clone(),
+            plant: self.plant_node.clone(),
+        }
+    }
+
+    /// The run secret: `--run-secret-file`, else `PILCO_RUN_SECRET`, else none.
+    pub fn secret(&self) -> Result<Option<RunSecret>, BusError> {
+        Ok(match &self.run_secret_file {
+            Some(path) => Some(RunSecret::read_file(path)?),
+            None => RunSecret::from_env()?,
+        })
+    }
 }
 
 impl ZenohArgs {
@@ -142,7 +188,29 @@ impl ZenohArgs {
             multicast_scouting: false,
             zenoh_config: None,
             run,
+            senders: {
+                let owners = default_owners();
+                SenderArgs {
+                    run_secret_file: None,
+                    learner_node: owners.learner,
+                    runner_node: owners.runner,
+                    plant_node: owners.plant,
+                }
+            },
         }
+    }
+
+    /// The sender checks of node `me` in this run: the secret (if any) and
+    /// the owners the flags name. Warns once when there is no secret.
+    pub fn auth(&self, me: &NodeName) -> Result<Auth, BusError> {
+        let auth = Auth::new(
+            self.keys()?,
+            me.clone(),
+            self.senders.owners(),
+            self.senders.secret()?,
+        );
+        auth.warn_if_off();
+        Ok(auth)
     }
 
     /// The keys of the run.
@@ -183,6 +251,114 @@ impl ZenohArgs {
     }
 }
 
+/// The default owners (literal names, valid: unit tested in `auth`).
+fn default_owners() -> Owners {
+    match Owners::defaults() {
+        Ok(owners) => owners,
+        Err(_) => unreachable!("the default node names are valid (unit tested)"),
+    }
+}
+
+/// One node's sender checks ([`auth`](crate::auth)): it signs what it
+/// publishes as `me`, and accepts a sample only if its tag verifies with the
+/// run secret and its sender owns the key. Without a secret both are off
+/// (everything unsigned is accepted, as before sender checks).
+#[derive(Debug, Clone)]
+pub struct Auth {
+    secret: Option<Arc<RunSecret>>,
+    keys: RunKeys,
+    me: NodeName,
+    owners: Owners,
+}
+
+impl Auth {
+    /// The checks of node `me` in the run of `keys`.
+    pub fn new(keys: RunKeys, me: NodeName, owners: Owners, secret: Option<RunSecret>) -> Self {
+        Auth {
+            secret: secret.map(Arc::new),
+            keys,
+            me,
+            owners,
+        }
+    }
+
+    /// No secret: nothing signed, nothing checked.
+    pub fn off(keys: RunKeys, me: NodeName) -> Self {
+        Auth::new(keys, me, default_owners(), None)
+    }
+
+    /// Whether a secret is held (signing and checking on).
+    pub fn is_on(&self) -> bool {
+        self.secret.is_some()
+    }
+
+    /// The node this process signs as.
+    pub fn node(&self) -> &NodeName {
+        &self.me
+    }
+
+    /// The owners of the run's keys.
+    pub fn owners(&self) -> &Owners {
+        &self.owners
+    }
+
+    /// Logs, at warning level, that sender checks are off (no secret).
+    pub fn warn_if_off(&self) {
+        if !self.is_on() {
+            tracing::warn!(
+                node = %self.me,
+                "no run secret ({} or --run-secret-file): sender checks are off, \
+                 messages from any session on the run's keys are accepted",
+                auth::SECRET_ENV
+            );
+        }
+    }
+
+    /// The attachment for `payload` published on `key`, if a secret is held.
+    pub fn sign(&self, key: &str, payload: &[u8]) -> Option<String> {
+        let secret = self.secret.as_deref()?;
+        Some(auth::attachment(secret, key, &self.me, payload))
+    }
+
+    /// The sender check of one sample, without logging: `Ok` when there is
+    /// no secret or the sample's tag verifies and its node owns the key.
+    pub fn verify(
+        &self,
+        key: &str,
+        payload: &[u8],
+        attachment: Option<&[u8]>,
+    ) -> Result<(), auth::AuthError> {
+        let Some(secret) = self.secret.as_deref() else {
+            return Ok(());
+        };
+        let channel = self.keys.classify(key).ok_or(auth::AuthError::NoOwner)?;
+        auth::verify(secret, &self.owners, key, &channel, payload, attachment).map(|_| ())
+    }
+
+    /// [`Auth::verify`] of a Zenoh sample; a rejected one is logged at
+    /// warning level with its key, the sender it claims and the reason.
+    pub fn accepts(&self, sample: &Sample) -> bool {
+        if !self.is_on() {
+            return true;
+        }
+        let payload = sample.payload().to_bytes();
+        let attachment = sample.attachment().map(|a| a.to_bytes());
+        let key = sample.key_expr().as_str();
+        match self.verify(key, &payload, attachment.as_deref()) {
+            Ok(()) => true,
+            Err(reason) => {
+                tracing::warn!(
+                    key,
+                    sender = %auth::claimed_sender(attachment.as_deref()),
+                    %reason,
+                    "rejected message: sender check failed"
+                );
+                false
+            }
+        }
+    }
+}
+
 mod erased_serde_json {
     /// A value that serialises to JSON text, usable as `&dyn Json`.
     pub(super) trait Json {
@@ -216,6 +392,7 @@ pub struct TypedPublisher<M> {
     key: String,
     format: WireFormat,
     dims: Dims,
+    auth: Option<Auth>,
     _msg: PhantomData<fn(M)>,
 }
 
@@ -252,8 +429,15 @@ impl<M: Message> TypedPublisher<M> {
             key: key_str,
             format,
             dims,
+            auth: None,
             _msg: PhantomData,
         })
+    }
+
+    /// Signs every message with `auth` (when it holds a secret).
+    pub fn signed(mut self, auth: &Auth) -> Self {
+        self.auth = Some(auth.clone());
+        self
     }
 
     /// Validates and publishes `msg`.
@@ -264,8 +448,13 @@ impl<M: Message> TypedPublisher<M> {
                 source,
             })?;
         let payload = encode_payload(msg, self.format)?;
+        let tag = self
+            .auth
+            .as_ref()
+            .and_then(|auth| auth.sign(&self.key, &payload));
         self.publisher
             .put(payload)
+            .attachment(tag)
             .await
             .map_err(zenoh_err(format!("publishing on `{}`", self.key)))
     }
@@ -287,6 +476,7 @@ pub struct TypedSubscriber<M> {
     subscriber: Subscriber<FifoChannelHandler<Sample>>,
     key: String,
     dims: Dims,
+    auth: Option<Auth>,
     _msg: PhantomData<fn() -> M>,
 }
 
@@ -315,15 +505,27 @@ impl<M: Message> TypedSubscriber<M> {
             subscriber,
             key: key_str,
             dims,
+            auth: None,
             _msg: PhantomData,
         })
     }
 
-    /// The next sample, decoded; `None` once the session is closed.
-    /// Cancel-safe.
+    /// Passes on only samples that pass `auth`'s sender check (when it holds
+    /// a secret); the others are logged at warning level and dropped.
+    pub fn verified(mut self, auth: &Auth) -> Self {
+        self.auth = Some(auth.clone());
+        self
+    }
+
+    /// The next sample that passes the sender check, decoded; `None` once
+    /// the session is closed. Cancel-safe.
     pub async fn recv(&self) -> Option<Result<M, DecodeError>> {
-        let sample = self.subscriber.recv_async().await.ok()?;
-        Some(decode(&sample, &self.dims))
+        loop {
+            let sample = self.subscriber.recv_async().await.ok()?;
+            if self.auth.as_ref().is_none_or(|auth| auth.accepts(&sample)) {
+                return Some(decode(&sample, &self.dims));
+            }
+        }
     }
 
     /// The next valid message, logging every rejected sample at error level
@@ -345,12 +547,13 @@ impl<M: Message> TypedSubscriber<M> {
 
 /// Fetches the current value of `key` from its queryable (e.g. the learner's
 /// policy), or `None` if no queryable answered within `timeout`. Replies that
-/// do not decode are logged and skipped.
+/// fail `auth`'s sender check or do not decode are logged and skipped.
 pub async fn fetch_latest<M: Message>(
     session: &Session,
     key: KeyExpr<'static>,
     dims: &Dims,
     timeout: Duration,
+    auth: &Auth,
 ) -> Result<Option<M>, BusError> {
     let key_str = key.as_str().to_owned();
     let replies = session
@@ -360,6 +563,7 @@ pub async fn fetch_latest<M: Message>(
         .map_err(zenoh_err(format!("querying `{key_str}`")))?;
     while let Ok(reply) = replies.recv_async().await {
         match reply.result() {
+            Ok(sample) if !auth.accepts(sample) => {}
             Ok(sample) => match decode::<M>(sample, dims) {
                 Ok(msg) => return Ok(Some(msg)),
                 Err(err) => log_rejected(&err),

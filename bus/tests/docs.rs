@@ -427,3 +427,22 @@ fn the_annotation_catches_a_wrong_layout() {
     let caught = std::panic::catch_unwind(|| annotate(&e)).is_err();
     assert!(caught);
 }
+
+#[test]
+fn protocol_md_sender_tag_example_is_the_tag() {
+    let text =
+        std::fs::read_to_string(docs_dir().join("protocol.md")).expect("docs/protocol.md exists");
+    let secret = bus::auth::RunSecret::from_bytes(std::array::from_fn(|i| i as u8));
+    let node = bus::NodeName::new("sim-valve").unwrap();
+    let att = bus::auth::attachment(
+        &secret,
+        "pilco/valve-1/state",
+        &node,
+        br#"{"episode":3,"step":0,"t_secs":0.0,"x":[10.0,0.0]}"#,
+    );
+    let block = format!("<!-- checked:auth-example -->\n```text\n{att}\n```");
+    assert!(
+        text.contains(&block),
+        "docs/protocol.md: the sender tag example should read\n{block}"
+    );
+}

@@ -524,8 +524,9 @@ async fn fetch_latest_reads_a_queryable() {
     )
     .await
     .unwrap();
+    let off = bus::Auth::off(keys.clone(), node("runner"));
     let got: Option<bus::PolicyMsg> =
-        bus::fetch_latest(&b, keys.policy(), &DIMS, Duration::from_secs(10))
+        bus::fetch_latest(&b, keys.policy(), &DIMS, Duration::from_secs(10), &off)
             .await
             .unwrap();
     assert_eq!(got, Some(policy));
@@ -534,6 +535,7 @@ async fn fetch_latest_reads_a_queryable() {
         keys.status(&node("nobody")),
         &DIMS,
         Duration::from_millis(300),
+        &off,
     )
     .await
     .unwrap();

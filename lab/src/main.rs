@@ -168,6 +168,13 @@ struct RunArgs {
     /// episode; repeatable.
     #[arg(long, value_name = "NODE")]
     wait_for: Vec<String>,
+    /// Sender checks: draw a run secret, give it to every child
+    /// (PILCO_RUN_SECRET) and write it to <run dir>/run-secret (mode 0600,
+    /// for nodes started by hand: --run-secret-file). Every node then signs
+    /// what it publishes and accepts a key's messages only from its owner
+    /// (docs/protocol.md, "Sender checks").
+    #[arg(long)]
+    sender_checks: bool,
 }
 
 /// A run directory name: one path component, not `.` or `..`.
@@ -226,6 +233,7 @@ async fn run(args: RunArgs) -> Result<(), LabError> {
         resume: args.resume,
         resume_exact: args.resume_exact,
         from: args.from,
+        sender_checks: args.sender_checks,
     };
     let report = lab::run(opts).await?;
     let s = &report.summary;

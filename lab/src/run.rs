@@ -183,6 +183,9 @@ pub struct RunOptions {
     /// starting dataset and its last policy the first warm start; this
     /// experiment's random phase is skipped.
     pub from: Option<PathBuf>,
+    /// Sender checks: a run secret for every child (`PILCO_RUN_SECRET`) and
+    /// in `<run dir>/run-secret`; lab's own subscribers verify too.
+    pub sender_checks: bool,
 }
 
 /// A finished run.
@@ -325,6 +328,17 @@ pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
         .clone()
         .unwrap_or_else(|| format!("{dir_name}-{}", std::process::id()));
     let keys = RunKeys::for_run(&run_name).map_err(BusError::from)?;
+    // The run secret: every child gets it in its environment, processes
+    // started by hand read the file; sender checks are on for the whole run.
+    let secret = if opts.sender_checks {
+        let secret = bus::auth::RunSecret::generate().map_err(BusError::from)?;
+        secret
+            .write_file(&dir.join(bus::auth::SECRET_FILE))
+            .map_err(BusError::from)?;
+        Some(secret)
+    } else {
+        None
+    };
 
     // The bus: an embedded router, or a client of an existing network.
     let mut zargs = ZenohArgs::new(keys.run().clone());
@@ -343,13 +357,27 @@ pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
     };
     let session = open_session(&zargs).await?;
     let dims = Dims::new(exp.state_dim(), exp.action_dim());
-    let bus = Bus {
-        episodes: TypedSubscriber::declare(&session, keys.episode(), dims).await?,
-        rollouts: TypedSubscriber::declare(&session, keys.rollout(), dims).await?,
-        policies: TypedSubscriber::declare(&session, keys.policy(), dims).await?,
-        statuses: TypedSubscriber::declare(&session, keys.status_all(), dims).await?,
-    };
     let lab_node = NodeName::new(LAB).map_err(BusError::from)?;
+    let owners = bus::auth::Owners {
+        learner: NodeName::new(LEARNER).map_err(BusError::from)?,
+        runner: NodeName::new(RUNNER).map_err(BusError::from)?,
+        plant: NodeName::new(launch::plant_node_of(&opts, &resolved)).map_err(BusError::from)?,
+    };
+    let auth = bus::Auth::new(keys.clone(), lab_node.clone(), owners, secret.clone());
+    let bus = Bus {
+        episodes: TypedSubscriber::declare(&session, keys.episode(), dims)
+            .await?
+            .verified(&auth),
+        rollouts: TypedSubscriber::declare(&session, keys.rollout(), dims)
+            .await?
+            .verified(&auth),
+        policies: TypedSubscriber::declare(&session, keys.policy(), dims)
+            .await?
+            .verified(&auth),
+        statuses: TypedSubscriber::declare(&session, keys.status_all(), dims)
+            .await?
+            .verified(&auth),
+    };
     let alive = declare_alive(&session, &keys, &lab_node).await?;
 
     let result = follow(Run {
@@ -364,6 +392,7 @@ pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
         plant_path: &plant_path,
         started,
         resume: resume.as_ref(),
+        secret: secret.as_ref(),
     })
     .await;
     drop(alive);
@@ -389,6 +418,9 @@ struct Run<'a> {
     plant_path: &'a Path,
     started: chrono::DateTime<chrono::Utc>,
     resume: Option<&'a recording::Resume>,
+    /// The run secret (given to every child in its environment), with
+    /// `--sender-checks`.
+    secret: Option<&'a bus::auth::RunSecret>,
 }
 
 /// Starts the processes, follows the run to its end, stops them, and

@@ -14,7 +14,10 @@ use std::time::Duration;
 /// episodes, then `learn_episodes` times {train the GP with the configured
 /// prior mean, optimise the RBF policy on the model, publish it on
 /// `pilco/<run>/policy` (also answered as a queryable), run one episode}.
-/// Waits for the plant's and the runner's liveliness tokens first. Progress
+/// Waits for the plant's (--plant-node) and the runner's (--runner-node)
+/// liveliness tokens first. With the run secret (PILCO_RUN_SECRET or
+/// --run-secret-file) it signs what it publishes and accepts rollouts only
+/// from --plant-node; others are logged at warning level. Progress
 /// goes to `pilco/<run>/status/<node>`. Exits 0 once every episode is done.
 ///
 /// With --resume LOG it continues an interrupted run of that experiment:
@@ -74,12 +77,6 @@ struct Cli {
     /// Override the GP prior mean.
     #[arg(long, value_enum)]
     mean: Option<MeanChoice>,
-    /// The plant's node name.
-    #[arg(long, default_value = "sim-valve")]
-    plant_node: NodeName,
-    /// The runner's node name.
-    #[arg(long, default_value = "policy-runner")]
-    runner_node: NodeName,
     /// Another node to wait for before the first episode (repeatable).
     #[arg(long, value_name = "NODE")]
     wait_for: Vec<NodeName>,
@@ -100,8 +97,12 @@ struct Cli {
 /// `--from-mcap`: re-learn offline and report against the log.
 fn from_mcap(cli: &Cli, log: &std::path::Path) -> Result<()> {
     let logged = learner::offline::read_run(log, cli.allow_truncated)?;
+    let mut counts: std::collections::BTreeMap<(&str, &str), usize> = Default::default();
     for (topic, why) in &logged.skipped {
-        eprintln!("warning: {topic}: {why}");
+        *counts.entry((topic.as_str(), why.as_str())).or_default() += 1;
+    }
+    for ((topic, why), n) in counts {
+        eprintln!("warning: skipped {n} on {topic}: {why}");
     }
     if logged.episodes.is_empty() {
         let skipped: Vec<&str> = logged.skipped.iter().map(|(t, _)| t.as_str()).collect();
@@ -225,7 +226,13 @@ async fn run(cli: Cli) -> Result<()> {
         },
     };
     let keys = cli.zenoh.keys()?;
-    let mut config = NodeConfig::new(cli.node, cli.plant_node, cli.runner_node);
+    let senders = &cli.zenoh.senders;
+    let mut config = NodeConfig::new(
+        cli.node.clone(),
+        senders.plant_node.clone(),
+        senders.runner_node.clone(),
+    );
+    config.auth = Some(cli.zenoh.auth(&cli.node)?);
     config.wait_for = cli.wait_for;
     config.alive_timeout = Duration::from_secs(cli.alive_timeout_secs);
     config.episode_timeout = Duration::from_secs(cli.episode_timeout_secs);

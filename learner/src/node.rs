@@ -97,6 +97,8 @@ pub struct NodeConfig {
     pub episode_timeout: Duration,
     /// Wire format of what the learner publishes.
     pub format: WireFormat,
+    /// Sender checks and signing; `None`: off.
+    pub auth: Option<bus::Auth>,
 }
 
 impl NodeConfig {
@@ -111,6 +113,7 @@ impl NodeConfig {
             alive_timeout: Duration::from_secs(30),
             episode_timeout: Duration::from_secs(600),
             format: WireFormat::Bincode,
+            auth: None,
         }
     }
 }
@@ -177,11 +180,22 @@ impl LearnerNode {
         })?;
         let dims = Dims::new(exp.state_dim(), exp.action_dim());
         let format = config.format;
-        let episodes = TypedPublisher::declare(&session, keys.episode(), format, dims).await?;
-        let policies = TypedPublisher::declare(&session, keys.policy(), format, dims).await?;
-        let status =
-            TypedPublisher::declare(&session, keys.status(&config.node), format, dims).await?;
-        let rollouts = TypedSubscriber::declare(&session, keys.rollout(), dims).await?;
+        let auth = config
+            .auth
+            .clone()
+            .unwrap_or_else(|| bus::Auth::off(keys.clone(), config.node.clone()));
+        let episodes = TypedPublisher::declare(&session, keys.episode(), format, dims)
+            .await?
+            .signed(&auth);
+        let policies = TypedPublisher::declare(&session, keys.policy(), format, dims)
+            .await?
+            .signed(&auth);
+        let status = TypedPublisher::declare(&session, keys.status(&config.node), format, dims)
+            .await?
+            .signed(&auth);
+        let rollouts = TypedSubscriber::declare(&session, keys.rollout(), dims)
+            .await?
+            .verified(&auth);
         let current: SharedPolicy = Arc::new(Mutex::new(None));
         let queryable = {
             let current = Arc::clone(&current);
@@ -196,9 +210,11 @@ impl LearnerNode {
                     let Some(policy) = policy else { return };
                     match encode(&policy, format) {
                         Ok((payload, encoding)) => {
+                            let tag = auth.sign(policy_key.as_str(), &payload.to_bytes());
                             if let Err(err) = query
                                 .reply(policy_key.clone(), payload)
                                 .encoding::<Encoding>(encoding)
+                                .attachment(tag)
                                 .wait()
                             {
                                 tracing::warn!(key = %policy_key, reason = %err, "policy query not answered");

@@ -123,8 +123,9 @@ impl Lockstep {
 
         // The runner fetches the policy once at start: wait until the
         // queryable is visible from its session.
+        let off = bus::Auth::off(keys.clone(), NodeName::new("bench").unwrap());
         tokio::time::timeout(WAIT, async {
-            while bus::fetch_latest::<PolicyMsg>(&runner_session, keys.policy(), &dims, WAIT)
+            while bus::fetch_latest::<PolicyMsg>(&runner_session, keys.policy(), &dims, WAIT, &off)
                 .await
                 .unwrap()
                 .is_none()

@@ -4,10 +4,16 @@
 //! # Protocol
 //!
 //! * **Policies** arrive on `pilco/<run>/policy` ([`PolicyMsg`]); the runner
-//!   keeps the newest version. At start-up, and whenever an episode asks for
-//!   a version newer than the one it holds, it queries the learner's
-//!   queryable on the same key ([`bus::fetch_latest`]), so a runner started
-//!   late, or restarted, catches up.
+//!   keeps the last [`MAX_POLICIES`] it accepted, by version. At start-up,
+//!   and whenever an episode asks for a version it does not hold, it queries
+//!   the learner's queryable on the same key ([`bus::fetch_latest`]), so a
+//!   runner started late, or restarted, catches up. Only the version an
+//!   episode request names is ever run: a policy of a version nobody
+//!   requested (a far-future one, say) changes nothing.
+//! * **Senders**: with the run secret ([`bus::Auth`]), policies and episode
+//!   requests are accepted only from the learner and states only from the
+//!   plant; everything else is logged at warning level and dropped, and the
+//!   runner signs its actions.
 //! * **Episodes** ([`EpisodeRequest`] on `pilco/<run>/episode`) fix the
 //!   policy: it is built once when the request arrives and kept until the
 //!   next request, so a policy published mid-episode is used from the next
@@ -33,7 +39,7 @@ use bus::{
     PolicyMsg, RunKeys, StateMsg, StatusMsg, TypedPublisher, TypedSubscriber, WireFormat,
 };
 use policy::{EpisodePolicy, PolicyError};
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 use std::fmt;
 use std::time::{Duration, Instant};
 use thiserror::Error;
@@ -42,6 +48,9 @@ pub use policy::random_action_seed;
 
 /// Most states held while waiting for their episode's request.
 pub const MAX_HELD_STATES: usize = 64;
+
+/// Most policies kept (the oldest accepted is dropped first).
+pub const MAX_POLICIES: usize = 16;
 
 /// Errors that stop the runner.
 #[derive(Debug, Error)]
@@ -65,6 +74,8 @@ pub struct RunnerConfig {
     pub answer_delay: Option<Duration>,
     /// How long a policy query waits for the learner's answer.
     pub fetch_timeout: Duration,
+    /// Sender checks and signing; `None`: off.
+    pub auth: Option<bus::Auth>,
 }
 
 impl RunnerConfig {
@@ -76,7 +87,45 @@ impl RunnerConfig {
             dims: Dims::ANY,
             answer_delay: None,
             fetch_timeout: Duration::from_secs(2),
+            auth: None,
         }
+    }
+}
+
+/// The policies a runner accepted, by version: at most [`MAX_POLICIES`],
+/// the oldest accepted dropped first. Nothing here decides what runs; the
+/// episode request names the version.
+#[derive(Debug, Default)]
+struct PolicyStore {
+    by_version: BTreeMap<u64, PolicyMsg>,
+    /// Versions in the order they were first accepted.
+    arrival: VecDeque<u64>,
+}
+
+impl PolicyStore {
+    fn insert(&mut self, policy: PolicyMsg) {
+        let version = policy.version;
+        if self.by_version.insert(version, policy).is_some() {
+            // The same version again (a fetch after the publication): the
+            // newer copy replaces the older, its arrival stays put.
+            tracing::debug!(version, "policy version already held; replaced");
+            return;
+        }
+        tracing::info!(version, "policy received");
+        self.arrival.push_back(version);
+        if self.arrival.len() > MAX_POLICIES {
+            if let Some(oldest) = self.arrival.pop_front() {
+                self.by_version.remove(&oldest);
+            }
+        }
+    }
+
+    fn get(&self, version: u64) -> Option<&PolicyMsg> {
+        self.by_version.get(&version)
+    }
+
+    fn last(&self) -> Option<u64> {
+        self.arrival.back().copied()
     }
 }
 
@@ -102,7 +151,8 @@ pub struct Runner {
     session: Session,
     keys: RunKeys,
     config: RunnerConfig,
-    current: Option<PolicyMsg>,
+    auth: bus::Auth,
+    held_policies: PolicyStore,
     active: Option<Active>,
     held: VecDeque<StateMsg>,
     episodes: TypedSubscriber<EpisodeRequest>,
@@ -120,7 +170,7 @@ impl fmt::Debug for Runner {
         f.debug_struct("Runner")
             .field("run", &self.keys.run())
             .field("config", &self.config)
-            .field("current_version", &self.current.as_ref().map(|p| p.version))
+            .field("versions", &self.held_policies.arrival)
             .field("stats", &self.stats)
             .finish_non_exhaustive()
     }
@@ -136,23 +186,37 @@ impl Runner {
         config: RunnerConfig,
     ) -> Result<Self, RunnerError> {
         let dims = config.dims;
-        let episodes = TypedSubscriber::declare(&session, keys.episode(), dims).await?;
-        let policies = TypedSubscriber::declare(&session, keys.policy(), dims).await?;
-        let states = TypedSubscriber::declare(&session, keys.state(), dims).await?;
-        let actions = TypedPublisher::declare(&session, keys.action(), config.format, dims).await?;
+        let auth = config
+            .auth
+            .clone()
+            .unwrap_or_else(|| bus::Auth::off(keys.clone(), config.node.clone()));
+        let episodes = TypedSubscriber::declare(&session, keys.episode(), dims)
+            .await?
+            .verified(&auth);
+        let policies = TypedSubscriber::declare(&session, keys.policy(), dims)
+            .await?
+            .verified(&auth);
+        let states = TypedSubscriber::declare(&session, keys.state(), dims)
+            .await?
+            .verified(&auth);
+        let actions = TypedPublisher::declare(&session, keys.action(), config.format, dims)
+            .await?
+            .signed(&auth);
         let status = TypedPublisher::declare(
             &session,
             keys.status(&config.node),
             WireFormat::Bincode,
             dims,
         )
-        .await?;
+        .await?
+        .signed(&auth);
         let alive = declare_alive(&session, &keys, &config.node).await?;
         let mut runner = Runner {
             session,
             keys,
             config,
-            current: None,
+            auth,
+            held_policies: PolicyStore::default(),
             active: None,
             held: VecDeque::new(),
             episodes,
@@ -174,9 +238,14 @@ impl Runner {
         self.stats
     }
 
-    /// The newest policy version held.
+    /// The version of the policy accepted last.
     pub fn policy_version(&self) -> Option<u64> {
-        self.current.as_ref().map(|p| p.version)
+        self.held_policies.last()
+    }
+
+    /// Whether the policy of `version` is held.
+    pub fn holds(&self, version: u64) -> bool {
+        self.held_policies.get(version).is_some()
     }
 
     /// Serves until the session closes. Cancel-safe between messages.
@@ -206,6 +275,7 @@ impl Runner {
             self.keys.policy(),
             &self.config.dims,
             self.config.fetch_timeout,
+            &self.auth,
         )
         .await?;
         match fetched {
@@ -216,27 +286,13 @@ impl Runner {
     }
 
     fn on_policy(&mut self, policy: PolicyMsg) {
-        let newer = self
-            .current
-            .as_ref()
-            .is_none_or(|c| policy.version > c.version);
-        if newer {
-            tracing::info!(version = policy.version, "new policy");
-            self.current = Some(policy);
-        } else {
-            tracing::debug!(
-                version = policy.version,
-                "policy not newer than the one held"
-            );
-        }
+        self.held_policies.insert(policy);
     }
 
     fn policy_for(&self, request: &EpisodeRequest) -> Result<Option<EpisodePolicy>, PolicyError> {
-        match &self.current {
-            Some(p) if p.version == request.policy_version => {
-                EpisodePolicy::new(p, request.mode, request.seed).map(Some)
-            }
-            _ => Ok(None),
+        match self.held_policies.get(request.policy_version) {
+            Some(p) => EpisodePolicy::new(p, request.mode, request.seed).map(Some),
+            None => Ok(None),
         }
     }
 
@@ -250,7 +306,7 @@ impl Runner {
                 return Ok(());
             }
         }
-        if self.policy_version() != Some(request.policy_version) {
+        if !self.holds(request.policy_version) {
             self.fetch().await?;
         }
         let policy = match self.policy_for(&request) {
@@ -260,7 +316,7 @@ impl Runner {
                     key = %self.keys.policy(),
                     episode = request.episode,
                     requested = request.policy_version,
-                    held = ?self.policy_version(),
+                    held = ?self.held_policies.arrival,
                     "no policy of the requested version; this episode is not answered"
                 );
                 None
@@ -365,5 +421,48 @@ impl Runner {
         if let Err(err) = self.status.put(&status).await {
             tracing::warn!(reason = %err, "status not published");
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn policy(version: u64, b: f64) -> PolicyMsg {
+        PolicyMsg {
+            version,
+            controller: bus::ControllerParams::Linear {
+                w: vec![vec![0.0, 0.0]],
+                b: vec![b],
+            },
+            u_max: vec![1.0],
+        }
+    }
+
+    #[test]
+    fn a_far_future_version_does_not_hide_the_requested_one() {
+        let mut store = PolicyStore::default();
+        store.insert(policy(1_000_000, 9.0));
+        store.insert(policy(2, 0.5));
+        assert_eq!(store.get(2), Some(&policy(2, 0.5)));
+        assert_eq!(store.get(1_000_000).map(|p| p.version), Some(1_000_000));
+        assert_eq!(store.get(3), None);
+        assert_eq!(store.last(), Some(2));
+    }
+
+    #[test]
+    fn the_store_is_bounded_and_drops_the_oldest() {
+        let mut store = PolicyStore::default();
+        for v in 0..(MAX_POLICIES as u64 + 3) {
+            store.insert(policy(v, 0.0));
+        }
+        assert_eq!(store.by_version.len(), MAX_POLICIES);
+        assert_eq!(store.get(0), None);
+        assert_eq!(store.get(2), None);
+        assert!(store.get(3).is_some());
+        // A repeated version replaces its copy without a new arrival.
+        store.insert(policy(5, 1.0));
+        assert_eq!(store.get(5), Some(&policy(5, 1.0)));
+        assert_eq!(store.arrival.len(), MAX_POLICIES);
     }
 }

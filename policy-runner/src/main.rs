@@ -9,12 +9,16 @@ use std::time::Duration;
 
 /// Evaluates the current policy on each plant state and publishes actions.
 ///
-/// Holds the newest policy from `pilco/<run>/policy` (fetched from the
-/// learner's queryable at start-up, so a restarted runner catches up),
-/// fixes it at each episode request on `pilco/<run>/episode`, and answers
+/// Keeps the policies from `pilco/<run>/policy` by version (fetched from
+/// the learner's queryable at start-up and when a requested version is
+/// missing, so a restarted runner catches up), runs the version each episode
+/// request on `pilco/<run>/episode` names, and answers
 /// every state on `pilco/<run>/state` with an action on `pilco/<run>/action`
 /// carrying the request's policy version. Random episodes draw uniform
-/// actions seeded by the request's seed. Stops on Ctrl-C or SIGTERM.
+/// actions seeded by the request's seed. With the run secret
+/// (PILCO_RUN_SECRET or --run-secret-file) it signs its actions and accepts
+/// requests and policies only from --learner-node, states only from
+/// --plant-node. Stops on Ctrl-C or SIGTERM.
 ///
 /// Example: policy-runner --run valve-1 --mode client --connect tcp/127.0.0.1:7447 --state-dim 2 --action-dim 1
 #[derive(Debug, Parser)]
@@ -53,6 +57,7 @@ async fn run(cli: Cli) -> Result<()> {
     };
     config.answer_delay = cli.slow_ms.map(Duration::from_millis);
     config.fetch_timeout = Duration::from_millis(cli.fetch_timeout_ms);
+    config.auth = Some(cli.zenoh.auth(&cli.node)?);
     let session = bus::open_session(&cli.zenoh).await?;
     let result = tokio::select! {
         r = async {

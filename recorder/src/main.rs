@@ -266,6 +266,7 @@ async fn record(args: RecordArgs) -> Result<()> {
     let keys = args.zenoh.keys()?;
     let mut options = RecordOptions::new(keys);
     options.keyexpr = args.keyexpr.as_deref().map(keyexpr).transpose()?;
+    options.auth = Some(args.zenoh.auth(&args.node)?);
     options.node = args.node;
     options.compression = args.compression;
     options.chunk_size_bytes = args.chunk_size;

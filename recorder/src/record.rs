@@ -123,6 +123,11 @@ pub struct RecordOptions {
     pub experiment: Option<ExperimentConfig>,
     /// Extra entries for the `pilco.recording` metadata record.
     pub metadata: BTreeMap<String, String>,
+    /// Sender checks: with a run secret, a sample that fails them is still
+    /// recorded, but under `pilco/<run>/rejected/<rest of key>`
+    /// ([`bus::RunKeys::rejected_topic`]) and logged at warning level, so
+    /// nothing reads it as the run's traffic. `None`: everything as received.
+    pub auth: Option<bus::Auth>,
 }
 
 impl RecordOptions {
@@ -142,6 +147,7 @@ impl RecordOptions {
             overwrite: false,
             experiment: None,
             metadata: BTreeMap::new(),
+            auth: None,
         }
     }
 
@@ -419,6 +425,8 @@ pub async fn start(
 
     let state = WriterState {
         writer,
+        auth: options.auth.clone(),
+        keys: options.keys.clone(),
         channels: HashMap::new(),
         order: Vec::new(),
         written: 0,
@@ -570,6 +578,8 @@ struct ChannelState {
 
 struct WriterState {
     writer: McapWriter,
+    auth: Option<bus::Auth>,
+    keys: RunKeys,
     channels: HashMap<ChannelKey, ChannelState>,
     order: Vec<ChannelCount>,
     written: u64,
@@ -607,8 +617,18 @@ impl WriterState {
 
     fn write(&mut self, item: Item) -> Result<()> {
         let Item { recv_ns, sample } = item;
+        let accepted = self.auth.as_ref().is_none_or(|auth| auth.accepts(&sample));
+        let topic = if accepted {
+            sample.key_expr().clone()
+        } else {
+            let rejected = self.keys.rejected_topic(sample.key_expr().as_str());
+            KeyExpr::try_from(rejected.clone()).map_err(|e| RecorderError::Zenoh {
+                context: format!("making the rejected topic `{rejected}`"),
+                source: e,
+            })?
+        };
         let key = ChannelKey {
-            key: sample.key_expr().clone(),
+            key: topic,
             encoding: sample.encoding().clone(),
             delete: sample.kind() == SampleKind::Delete,
         };

@@ -2,7 +2,9 @@
 //! recorder first, see `recording.rs`) and waiting for every node's
 //! liveliness token.
 
-use super::{bin_dir, recording, shutdown_signal, LabError, Run, LAB, LEARNER, RUNNER};
+use super::{
+    bin_dir, recording, shutdown_signal, LabError, Resolved, Run, RunOptions, LAB, LEARNER, RUNNER,
+};
 use crate::children::{describe, ChildSpec, Children};
 use bus::{wait_for_alive, BusError, NodeName};
 use std::ffi::OsString;
@@ -11,10 +13,20 @@ use std::time::Duration;
 
 /// The plant's node name: `--plant-node`, else the plant's resolution's.
 pub fn plant_node<'a>(run: &Run<'a>) -> &'a str {
-    run.opts
-        .plant_node
+    plant_node_of(run.opts, run.resolved)
+}
+
+/// [`plant_node`] of these options and resolution.
+pub fn plant_node_of<'a>(opts: &'a RunOptions, resolved: &'a Resolved) -> &'a str {
+    opts.plant_node
         .as_ref()
-        .map_or(run.resolved.plant.node(), NodeName::as_str)
+        .map_or(resolved.plant.node(), NodeName::as_str)
+}
+
+/// `--plant-node <plant>`: whom a receiver of states and rollouts (runner,
+/// learner, recorder) accepts them from when sender checks are on.
+pub fn plant_node_args(run: &Run<'_>) -> [OsString; 2] {
+    ["--plant-node".into(), plant_node(run).into()]
 }
 
 /// The order children are stopped in: the recorder last, so its file
@@ -68,6 +80,7 @@ fn launches(run: &Run<'_>, bins: &Path) -> Vec<Launch> {
     }
     format_args(run, &mut plant);
     let mut runner = common_args(run, RUNNER);
+    runner.extend(plant_node_args(run));
     runner.extend([
         "--state-dim".into(),
         exp.state_dim().to_string().into(),
@@ -130,12 +143,18 @@ fn launches(run: &Run<'_>, bins: &Path) -> Vec<Launch> {
     ]
 }
 
-/// The children's environment: `RUST_LOG` as given, else `info,zenoh=warn`.
-fn child_env() -> Vec<(String, String)> {
-    match std::env::var("RUST_LOG") {
-        Ok(_) => Vec::new(),
-        Err(_) => vec![("RUST_LOG".into(), "info,zenoh=warn".into())],
+/// The children's environment: the run secret ([`bus::auth::SECRET_ENV`])
+/// with sender checks, and `RUST_LOG` as given, else `info,zenoh=warn`.
+fn child_env(run: &Run<'_>) -> Vec<(String, String)> {
+    let mut env: Vec<(String, String)> = run
+        .secret
+        .map(|s| (bus::auth::SECRET_ENV.into(), s.to_hex()))
+        .into_iter()
+        .collect();
+    if std::env::var("RUST_LOG").is_err() {
+        env.push(("RUST_LOG".into(), "info,zenoh=warn".into()));
     }
+    env
 }
 
 /// The run's processes, started.
@@ -151,7 +170,7 @@ pub struct Started {
 pub async fn start(run: &Run<'_>) -> Result<Started, LabError> {
     let opts = run.opts;
     let bins = bin_dir(opts)?;
-    let env = child_env();
+    let env = child_env(run);
     let mut children = Children::new();
     if opts.record {
         recording::start_recorder(
@@ -160,7 +179,11 @@ pub async fn start(run: &Run<'_>) -> Result<Started, LabError> {
             run.keys,
             recording::RecorderStart {
                 program: bins.join("recorder"),
-                args: common_args(run, recording::RECORDER),
+                args: {
+                    let mut args = common_args(run, recording::RECORDER);
+                    args.extend(plant_node_args(run));
+                    args
+                },
                 env: env.clone(),
                 dir: run.dir,
                 config_path: run.config_path,
