@@ -27,6 +27,7 @@ from typing import Callable, Optional, Sequence
 import zenoh
 
 from .experiment import FieldError, PlantView, load_view
+from .auth import Auth, parse_secret, secret_from_env
 from .plant import Plant, PlantNode, Timing, client_config
 from .wire import WireError
 
@@ -91,7 +92,24 @@ def serve_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--format", choices=("json",), default="json",
                    help="wire format of what the plant publishes: JSON only (lab passes "
                         "--format json for `lab run --encoding json`)")
+    p.add_argument("--run-secret-file", type=Path, default=None, metavar="FILE",
+                   help="the run secret (64 hex digits; lab writes <run dir>/run-secret); "
+                        "default: $PILCO_RUN_SECRET; with neither, sender checks are off")
+    p.add_argument("--learner-node", default="learner",
+                   help="the only sender accepted on `episode` (with a run secret)")
+    p.add_argument("--runner-node", default="policy-runner",
+                   help="the only sender accepted on `action` (with a run secret)")
     return p
+
+
+def auth_of(args: argparse.Namespace) -> Auth:
+    """The node's sender checks: the secret of --run-secret-file, else
+    $PILCO_RUN_SECRET, else none (off)."""
+    if args.run_secret_file is not None:
+        secret = parse_secret(args.run_secret_file.read_text(), str(args.run_secret_file))
+    else:
+        secret = secret_from_env()
+    return Auth(secret, args.node, learner=args.learner_node, runner=args.runner_node)
 
 
 def init_logging() -> None:
@@ -111,8 +129,12 @@ def serve(plant: Plant, cost, args: argparse.Namespace) -> int:
     """Opens the session, serves until SIGTERM/SIGINT, closes everything."""
     timing = Timing(args.realtime, args.fallback,
                     None if args.action_deadline_ms is None else args.action_deadline_ms / 1000)
+    try:
+        auth = auth_of(args)
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"error: {e}") from None
     session = zenoh.open(client_config(args.connect, args.listen, args.mode))
-    node = PlantNode(plant, cost, session, args.run, args.node, timing)
+    node = PlantNode(plant, cost, session, args.run, args.node, timing, auth=auth)
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: node.stop())
     try:

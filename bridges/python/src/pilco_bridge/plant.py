@@ -30,6 +30,7 @@ from typing import Callable, Optional, Sequence
 import zenoh
 
 from . import wire
+from .auth import Auth, AuthError, claimed_sender, secret_from_env
 from .wire import ActionMsg, EpisodeRequest, WireError
 
 log = logging.getLogger("pilco_bridge")
@@ -146,12 +147,18 @@ class PlantNode:
 
     def __init__(self, plant: Plant, cost: Callable[[Sequence[float]], float],
                  session: zenoh.Session, run: str, node: str,
-                 timing: Timing = Timing(), clock: Callable[[], float] = time.monotonic):
+                 timing: Timing = Timing(), clock: Callable[[], float] = time.monotonic,
+                 auth: Optional[Auth] = None):
         self.plant = plant
         self.cost = cost
         self.session = session
         self.keys = wire.Keys(run)
         self.node = wire.check_name("node", node)
+        # Sender checks: the run secret of PILCO_RUN_SECRET unless given.
+        self.auth = auth if auth is not None else Auth(secret_from_env(), self.node)
+        if self.auth.secret is None:
+            log.warning("no run secret (PILCO_RUN_SECRET): sender checks are off, "
+                        "messages from any session on the run's keys are accepted")
         self.timing = timing
         self.clock = clock
         self.stats = Stats()
@@ -221,7 +228,26 @@ class PlantNode:
         except queue.Full:
             log.error("inbox full; dropped a %s", item[0])
 
+    def _sender_ok(self, sample: zenoh.Sample, owner: str) -> bool:
+        """The sender check: a sample failing it is logged at warning level
+        with the sender it claims and dropped."""
+        att = sample.attachment.to_bytes() if sample.attachment is not None else None
+        key = str(sample.key_expr)
+        try:
+            self.auth.check(key, owner, sample.payload.to_bytes(), att)
+        except AuthError as e:
+            self.stats.rejected_messages += 1
+            log.warning("rejected message on `%s` from %s: sender check failed: %s",
+                        key, claimed_sender(att), e)
+            return False
+        return True
+
+    def _put(self, publisher, key: str, payload: bytes) -> None:
+        publisher.put(payload, attachment=self.auth.sign(key, payload))
+
     def _on_episode(self, sample: zenoh.Sample) -> None:
+        if not self._sender_ok(sample, self.auth.learner):
+            return
         try:
             if sample.kind != zenoh.SampleKind.PUT:
                 raise WireError("the sample is a delete, not a put")
@@ -232,6 +258,8 @@ class PlantNode:
         self._push(("episode", req))
 
     def _on_action(self, sample: zenoh.Sample) -> None:
+        if not self._sender_ok(sample, self.auth.runner):
+            return
         try:
             if sample.kind != zenoh.SampleKind.PUT:
                 raise WireError("the sample is a delete, not a put")
@@ -289,7 +317,7 @@ class PlantNode:
             end, value = self._run_episode(request)
             if end == "done":
                 self.stats.episodes_completed += 1
-                self._rollout_pub.put(value)
+                self._put(self._rollout_pub, self.keys.rollout, value)
                 log.info("episode %d done, rollout published", request.episode)
             elif end == "preempted":
                 self.stats.episodes_aborted += 1
@@ -361,8 +389,9 @@ class PlantNode:
                         return "aborted", None
                     states.append(x)
             t_secs = self.clock() - t0 if realtime else step * self.dt
-            self._state_pub.put(wire.state_msg(req.episode, step, t_secs, states[-1],
-                                               self.plant.state_dim))
+            self._put(self._state_pub, self.keys.state,
+                      wire.state_msg(req.episode, step, t_secs, states[-1],
+                                     self.plant.state_dim))
             deadline = tick + deadline_after if realtime else None
             u = None
             while u is None:
