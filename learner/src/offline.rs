@@ -77,7 +77,7 @@ use crate::dataset::{Dataset, DatasetError};
 use crate::experiment::{Experiment, ExperimentError};
 use crate::improve::{ImproveError, Improvement, Progress};
 use crate::protocol::{Paired, Pairing, Protocol, ProtocolError, Schedule, Step};
-use bus::{AnyMessage, KnownType};
+use bus::{AnyMessage, Dims, KnownType};
 use bus::{EpisodeMode, EpisodeRequest, PolicyMsg, RolloutMsg, StatusMsg};
 use policy_wire::Controller;
 use runlog::read::LogFile;
@@ -351,6 +351,15 @@ impl RunReader {
             self.run.clone_from(&run);
         }
         let prefix = run.as_ref().map(|r| format!("pilco/{r}/"));
+        // Validate as the live nodes do: against the logged experiment's
+        // dimensions (unchecked when the log holds no readable experiment).
+        let dims = self
+            .experiment_toml
+            .as_deref()
+            .and_then(|text| Experiment::from_toml_str(text, "the log's experiment").ok())
+            .map_or(Dims::ANY, |exp| {
+                Dims::new(exp.state_dim(), exp.action_dim())
+            });
         // Per channel: whether its messages are read.
         let mut wanted: BTreeMap<u16, bool> = BTreeMap::new();
         let mut decoded_all = Vec::new();
@@ -366,6 +375,14 @@ impl RunReader {
             let read = *wanted.entry(message.channel.id).or_insert_with(|| {
                 let ch = RecordedChannel::from_mcap(&message.channel);
                 if prefix.as_ref().is_some_and(|p| !ch.topic.starts_with(p)) {
+                    return false;
+                }
+                if bus::keys::is_rejected_topic(&ch.topic) {
+                    // Failed the sender check when recorded: forensics only.
+                    self.skipped.push((
+                        ch.topic.clone(),
+                        "failed the sender check when recorded".into(),
+                    ));
                     return false;
                 }
                 match ch.decodable() {
@@ -395,9 +412,13 @@ impl RunReader {
             if !read {
                 continue;
             }
-            match LogFile::decode(&message) {
+            match LogFile::decode_checked(&message, &dims) {
                 Some(Ok(m)) => decoded_all.push((message.publish_time, message.log_time, m)),
-                Some(Err(e)) => bus::log_rejected(&e),
+                Some(Err(e)) => {
+                    bus::log_rejected(&e);
+                    self.skipped
+                        .push((message.channel.topic.clone(), e.kind.to_string()));
+                }
                 None => {}
             }
         }

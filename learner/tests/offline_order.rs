@@ -137,3 +137,69 @@ fn without_timestamps_an_early_rollout_is_held_until_its_request() {
     let episodes: Vec<u64> = run.episodes.iter().map(|e| e.rollout.episode).collect();
     assert_eq!(episodes, vec![0, 1]);
 }
+
+#[test]
+fn junk_and_rejected_messages_in_a_log_are_skipped_not_fatal() {
+    // A log with the experiment (a 2-D state, 1-D action plant) in it,
+    // recorded with junk on the run's keys: a rollout of the current
+    // episode whose states have 3 entries (it made `--from-mcap` abort with
+    // "state 0 has 3 entries, expected 2") and a forged rollout that failed
+    // the sender check when recorded (filed under `rejected/`).
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("log.mcap");
+    let mut log = Log::create(&path);
+    let exp = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../experiments/valve.toml"),
+    )
+    .unwrap();
+    log.writer
+        .write_metadata(&mcap::records::Metadata {
+            name: runlog::META_EXPERIMENT.into(),
+            metadata: BTreeMap::from([("content".to_string(), exp)]),
+        })
+        .unwrap();
+    let (req, out, rejected) = (
+        "pilco/t/episode",
+        "pilco/t/rollout",
+        "pilco/t/rejected/rollout",
+    );
+    let mut forged = rollout(0);
+    forged.cost = 0.0;
+    forged.step_costs = vec![0.0; 3];
+    let mut junk = rollout(1);
+    junk.states = vec![vec![1.0, 0.0, 9.0]; 3];
+    log.put(req, &request(0), 100, 100);
+    log.put(rejected, &forged, 150, 150);
+    log.put(out, &rollout(0), 200, 200);
+    log.put(req, &request(1), 300, 300);
+    log.put(out, &junk, 350, 350);
+    log.put(out, &rollout(1), 400, 400);
+    log.writer.finish().unwrap();
+    drop(log);
+
+    let run = learner::offline::read_run(&path, false).unwrap();
+    let got: Vec<(u64, f64, usize)> = run
+        .episodes
+        .iter()
+        .map(|e| (e.rollout.episode, e.rollout.cost, e.rollout.states[0].len()))
+        .collect();
+    assert_eq!(
+        got,
+        vec![(0, 3.0, 2), (1, 3.0, 2)],
+        "the real rollouts, in order"
+    );
+    assert!(
+        run.skipped
+            .iter()
+            .any(|(t, why)| t == rejected && why.contains("sender check")),
+        "{:?}",
+        run.skipped
+    );
+    assert!(
+        run.skipped
+            .iter()
+            .any(|(t, why)| t == out && why.contains("3")),
+        "{:?}",
+        run.skipped
+    );
+}

@@ -278,8 +278,8 @@ impl LogFile {
 
     /// Every valid message of type `M` on channels whose topic ends with
     /// `suffix` (e.g. `/rollout`; empty for all), in file order, with its
-    /// topic. Messages that do not decode or validate are logged and
-    /// skipped, as a live subscriber would; an unfinished file is read up
+    /// topic, skipping the `rejected/` topics. Messages that do not decode or
+    /// validate are logged and skipped, as a live subscriber would; an unfinished file is read up
     /// to its cut. This is what the learner's offline mode reads.
     pub fn read_typed<M: bus::Message>(&self, suffix: &str) -> Result<Vec<(String, M)>> {
         let Some(wanted) = KnownType::from_type_name(M::TYPE_NAME) else {
@@ -301,7 +301,15 @@ impl LogFile {
                 .or_insert_with(|| {
                     let ch = RecordedChannel::from_mcap(&message.channel);
                     match ch.decodable() {
-                        Some((t, e)) if t == wanted && ch.topic.ends_with(suffix) => Some(e),
+                        // Samples that failed the sender check when recorded
+                        // (`pilco/<run>/rejected/...`) are never the run's.
+                        Some((t, e))
+                            if t == wanted
+                                && ch.topic.ends_with(suffix)
+                                && !bus::keys::is_rejected_topic(&ch.topic) =>
+                        {
+                            Some(e)
+                        }
                         _ => None,
                     }
                 })
@@ -324,9 +332,18 @@ impl LogFile {
     pub fn decode(
         message: &LoggedMessage,
     ) -> Option<std::result::Result<AnyMessage, bus::DecodeError>> {
+        Self::decode_checked(message, &bus::Dims::ANY)
+    }
+
+    /// [`LogFile::decode`], validating against `dims` exactly as a live
+    /// subscriber does (a 3-entry state of a 2-D plant is rejected).
+    pub fn decode_checked(
+        message: &LoggedMessage,
+        dims: &bus::Dims,
+    ) -> Option<std::result::Result<AnyMessage, bus::DecodeError>> {
         let ch = RecordedChannel::from_mcap(&message.channel);
         let (t, encoding) = ch.decodable()?;
-        Some(t.decode(&message.channel.topic, &encoding, &message.data))
+        Some(t.decode_checked(&message.channel.topic, &encoding, &message.data, dims))
     }
 }
 
