@@ -98,18 +98,11 @@ impl RunSecret {
     /// Parses 64 hex digits (surrounding whitespace ignored); `source_name`
     /// names where they came from in the error.
     pub fn from_hex(text: &str, source_name: &str) -> Result<Self, SecretError> {
-        let text = text.trim();
-        let err = || SecretError::NotHex {
-            source_name: source_name.to_owned(),
-        };
-        if text.len() != 2 * SECRET_LEN || !text.is_ascii() {
-            return Err(err());
-        }
-        let mut bytes = [0u8; SECRET_LEN];
-        for (i, b) in bytes.iter_mut().enumerate() {
-            *b = u8::from_str_radix(&text[2 * i..2 * i + 2], 16).map_err(|_| err())?;
-        }
-        Ok(RunSecret(bytes))
+        unhex(text.trim())
+            .map(RunSecret)
+            .ok_or_else(|| SecretError::NotHex {
+                source_name: source_name.to_owned(),
+            })
     }
 
     /// The secret as 64 lowercase hex digits.
@@ -152,6 +145,18 @@ impl RunSecret {
             Err(_) => Ok(None),
         }
     }
+}
+
+/// Exactly `2 N` hex digits as `N` bytes.
+fn unhex<const N: usize>(text: &str) -> Option<[u8; N]> {
+    if text.len() != 2 * N || !text.is_ascii() {
+        return None;
+    }
+    let mut bytes = [0u8; N];
+    for (i, b) in bytes.iter_mut().enumerate() {
+        *b = u8::from_str_radix(&text[2 * i..2 * i + 2], 16).ok()?;
+    }
+    Some(bytes)
 }
 
 fn hex(bytes: &[u8]) -> String {
@@ -231,7 +236,7 @@ pub fn claimed_sender(attachment: Option<&[u8]>) -> String {
     }
 }
 
-fn parse(bytes: &[u8]) -> Result<(&str, Vec<u8>), AuthError> {
+fn parse(bytes: &[u8]) -> Result<(&str, [u8; 32]), AuthError> {
     let bad = |why: &str| AuthError::Malformed(why.to_owned());
     let text = std::str::from_utf8(bytes).map_err(|_| bad("not UTF-8"))?;
     let mut words = text.split(' ');
@@ -249,13 +254,7 @@ fn parse(bytes: &[u8]) -> Result<(&str, Vec<u8>), AuthError> {
     if words.next().is_some() {
         return Err(bad("trailing words"));
     }
-    if tag_hex.len() != 64 || !tag_hex.is_ascii() {
-        return Err(bad("tag is not 64 hex digits"));
-    }
-    let tag = (0..32)
-        .map(|i| u8::from_str_radix(&tag_hex[2 * i..2 * i + 2], 16))
-        .collect::<Result<Vec<u8>, _>>()
-        .map_err(|_| bad("tag is not 64 hex digits"))?;
+    let tag = unhex(tag_hex).ok_or_else(|| bad("tag is not 64 hex digits"))?;
     Ok((node, tag))
 }
 
