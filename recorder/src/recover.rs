@@ -18,7 +18,7 @@
 use crate::error::{RecorderError, Result};
 use crate::read::LogFile;
 use crate::record::{create_output, now_ns, write_options, Compression, PROFILE};
-use mcap::read::{ChannelAccumulator, ChunkReader};
+use mcap::read::ChannelAccumulator;
 use mcap::records::{op, ChunkHeader, Metadata, Record};
 use mcap::{McapError, MAGIC};
 use std::collections::BTreeMap;
@@ -252,8 +252,9 @@ impl Out {
 fn chunk_records(
     header: ChunkHeader,
     data: &[u8],
+    limit: usize,
 ) -> std::result::Result<Vec<Record<'static>>, (u64, McapError)> {
-    let reader = ChunkReader::new(header, data).map_err(|e| (0, e))?;
+    let reader = runlog::record::chunk_records(&header, data, limit);
     let mut records = Vec::new();
     let mut messages = 0;
     for record in reader {
@@ -274,6 +275,7 @@ fn chunk_records(
 pub fn recover(input: &Path, output: &Path, options: &RecoverOptions) -> Result<RecoverReport> {
     let log = LogFile::open(input)?;
     let len = log.len();
+    let limit = runlog::record::record_length_limit(len);
     let file = File::open(input).map_err(RecorderError::io("opening", input))?;
     let mut reader = BufReader::with_capacity(1 << 20, file);
     let mut magic = [0u8; 8];
@@ -324,7 +326,7 @@ pub fn recover(input: &Path, output: &Path, options: &RecoverOptions) -> Result<
                     None => out.insert(make_out(PROFILE)?),
                 };
                 if opcode == op::CHUNK {
-                    salvage(target, &body, options.salvage_cut_chunk, &mut report)?;
+                    salvage(target, &body, options.salvage_cut_chunk, limit, &mut report)?;
                 } else if opcode == op::MESSAGE {
                     report.lost += 1;
                 }
@@ -338,7 +340,7 @@ pub fn recover(input: &Path, output: &Path, options: &RecoverOptions) -> Result<
             report.intact_bytes = offset + record_len;
             break;
         }
-        let record = match mcap::parse_record(opcode, &body) {
+        let record = match runlog::record::parse_record(opcode, &body) {
             Ok(r) => r,
             Err(e) => {
                 report.stopped_because = Some(format!(
@@ -364,7 +366,7 @@ pub fn recover(input: &Path, output: &Path, options: &RecoverOptions) -> Result<
             None => out.insert(make_out(PROFILE)?),
         };
         match record {
-            Record::Chunk { header, data } => match chunk_records(header, &data) {
+            Record::Chunk { header, data } => match chunk_records(header, &data, limit) {
                 Ok(records) => {
                     for r in records {
                         target.apply(r, &mut report)?;
@@ -411,13 +413,17 @@ pub fn recover(input: &Path, output: &Path, options: &RecoverOptions) -> Result<
 }
 
 /// Counts (and with `keep`, writes) the records decodable from a cut chunk.
-fn salvage(out: &mut Out, body: &[u8], keep: bool, report: &mut RecoverReport) -> Result<()> {
+fn salvage(
+    out: &mut Out,
+    body: &[u8],
+    keep: bool,
+    limit: usize,
+    report: &mut RecoverReport,
+) -> Result<()> {
     let Some((header, data)) = cut_chunk_header(body) else {
         return Ok(());
     };
-    let Ok(reader) = ChunkReader::new(header, data) else {
-        return Ok(());
-    };
+    let reader = runlog::record::chunk_records(&header, data, limit);
     for record in reader {
         let Ok(record) = record else { break };
         if keep {

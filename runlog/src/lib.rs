@@ -9,6 +9,7 @@
 //! |---|---|
 //! | [`layout`] | the names: profile, metadata records, channel metadata keys, encodings |
 //! | [`read`] | [`LogFile`]: open and check a log, its summary and metadata, stream its messages, typed reading |
+//! | [`record`] | parsing one record with every length prefix checked against the record first (no allocation bomb) |
 //! | [`channel`] | [`RecordedChannel`]: a channel's topic, encodings, schema and known type |
 //! | [`error`] | [`LogError`], the error of every operation on a log (`recorder::RecorderError`) |
 //!
@@ -61,6 +62,7 @@ pub mod channel;
 pub mod error;
 pub mod layout;
 pub mod read;
+pub mod record;
 
 pub use channel::RecordedChannel;
 pub use error::{LogError, Result};

@@ -207,6 +207,13 @@ impl LogFile {
                     File::open(&self.path).map_err(LogError::io("opening", &self.path))?;
                 let mut out = Vec::new();
                 for index in &summary.metadata_indexes {
+                    if index.length > self.len {
+                        return Err(LogError::Damaged {
+                            path: self.path.clone(),
+                            offset: index.offset,
+                            source: McapError::BadIndex,
+                        });
+                    }
                     let mut buf = vec![0u8; index.length as usize];
                     file.seek(SeekFrom::Start(index.offset))
                         .and_then(|_| file.read_exact(&mut buf))
@@ -214,7 +221,7 @@ impl LogFile {
                     if buf.len() < 9 {
                         continue;
                     }
-                    match mcap::parse_record(buf[0], &buf[9..]) {
+                    match crate::record::parse_record(buf[0], &buf[9..]) {
                         Ok(Record::Metadata(m)) => out.push(m),
                         Ok(_) | Err(_) => {
                             return Err(LogError::Damaged {
@@ -259,7 +266,7 @@ impl LogFile {
                 LinearReaderOptions::default()
                     .with_skip_end_magic(true)
                     .with_validate_chunk_crcs(true)
-                    .with_record_length_limit(usize::try_from(self.len).unwrap_or(usize::MAX)),
+                    .with_record_length_limit(crate::record::record_length_limit(self.len)),
             ),
             channels: ChannelAccumulator::default(),
             offset: 0,
@@ -344,10 +351,11 @@ fn read_up_to(file: &mut File, buf: &mut [u8]) -> std::io::Result<usize> {
 }
 
 fn read_summary(file: &mut File, len: u64) -> std::result::Result<Option<Summary>, McapError> {
+    crate::record::check_summary_lengths(file, len)?;
     let mut reader = SummaryReader::new_with_options(
         SummaryReaderOptions::default()
             .with_file_size(len)
-            .with_record_length_limit(usize::try_from(len).unwrap_or(usize::MAX)),
+            .with_record_length_limit(crate::record::record_length_limit(len)),
     );
     while let Some(event) = reader.next_event() {
         match event? {
@@ -433,7 +441,7 @@ impl Iterator for Events {
                         self.done = true;
                         return None;
                     }
-                    let record = match mcap::parse_record(opcode, data) {
+                    let record = match crate::record::parse_record(opcode, data) {
                         Ok(r) => r,
                         Err(e) => return self.damaged(e),
                     };
