@@ -241,12 +241,17 @@ pub fn check_summary_lengths<F: std::io::Read + std::io::Seek>(
     file.seek(std::io::SeekFrom::Start(summary_start))?;
     let mut at = summary_start;
     while at < footer_at {
+        // A record header that does not fit before the footer: the summary
+        // reader reports the damage.
+        let Some(room) = (footer_at - at).checked_sub(9) else {
+            return Ok(());
+        };
         let mut head = [0u8; 9];
         file.read_exact(&mut head)?;
         let Some(body_len) = u64_at(&head, 1) else {
             return Ok(());
         };
-        if body_len > footer_at - at - 9 {
+        if body_len > room {
             return Err(McapError::RecordTooLarge {
                 opcode: head[0],
                 len: body_len,
