@@ -188,8 +188,24 @@ impl Protocol {
     }
 
     /// Both horizons in `1..=max_horizon` (the wire's bound,
-    /// `bus::messages::MAX_HORIZON`).
+    /// `bus::messages::MAX_HORIZON`), and the episodes countable
+    /// (`random_episodes + learn_episodes` fits a `u32`).
     pub fn validate(&self, max_horizon: u32) -> Result<(), FieldError> {
+        if self
+            .random_episodes
+            .checked_add(self.learn_episodes)
+            .is_none()
+        {
+            return Err(FieldError::new(
+                "protocol.learn_episodes",
+                format!(
+                    "random_episodes + learn_episodes = {} + {} exceeds {}",
+                    self.random_episodes,
+                    self.learn_episodes,
+                    u32::MAX
+                ),
+            ));
+        }
         for (field, h) in [
             ("protocol.horizon", self.horizon),
             ("protocol.random_horizon", self.random_horizon()),
