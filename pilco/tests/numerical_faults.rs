@@ -117,11 +117,11 @@ fn nan_points_of_the_policy_objective_are_backed_off() {
         count += 1;
         let (j, grad) = search.value_and_grad(th)?;
         g.copy_from_slice(&grad);
-        if count > 1 && count % 3 == 0 {
+        if count > 1 && count.is_multiple_of(3) {
             nan_values += 1;
             return Ok(f64::NAN);
         }
-        if count > 1 && count % 5 == 0 {
+        if count > 1 && count.is_multiple_of(5) {
             nan_grads += 1;
             g[0] = f64::NAN;
         }

@@ -55,11 +55,11 @@ fn check(bytes: &[u8]) {
             Ok(report) => {
                 let log = LogFile::open(&output).unwrap();
                 log.require_finished(false).unwrap();
-                let n = log
-                    .messages()
-                    .unwrap()
-                    .map(|m| m.unwrap_or_else(|e| panic!("recovered file: {e}")))
-                    .count() as u64;
+                let mut n = 0u64;
+                for m in log.messages().unwrap() {
+                    m.unwrap_or_else(|e| panic!("recovered file: {e}"));
+                    n += 1;
+                }
                 assert_eq!(n, report.kept, "{report}");
             }
             Err(e) => assert!(!e.to_string().is_empty()),

@@ -70,7 +70,7 @@ fn check(bytes: &[u8]) {
                 match event {
                     Ok(LogEvent::Message(m)) => {
                         if let Some(Ok(any)) = LogFile::decode(&m) {
-                            assert_eq!(any.known_type().type_name().is_empty(), false);
+                            assert!(!any.known_type().type_name().is_empty());
                         }
                     }
                     Ok(_) => {}
@@ -121,7 +121,11 @@ fn recordings_read_back_completely() {
         std::fs::write(&path, &bytes).unwrap();
         let log = LogFile::open(&path).unwrap();
         log.require_finished(false).unwrap();
-        let n = log.messages().unwrap().map(|m| m.unwrap()).count() as u64;
+        let mut n = 0u64;
+        for m in log.messages().unwrap() {
+            m.unwrap();
+            n += 1;
+        }
         assert!(n > 0, "{name} holds no message");
         assert_eq!(log.message_count(), Some(n), "{name}");
         assert!(
