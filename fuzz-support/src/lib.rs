@@ -220,22 +220,33 @@ pub fn apply(input: &mut Vec<u8>, m: &Mutation, seeds: &[Vec<u8>]) {
     }
 }
 
-/// One to `max_mutations` mutations of one of `seeds` (which must not be
-/// empty).
-pub fn mutated(seeds: Vec<Vec<u8>>, max_mutations: usize) -> impl Strategy<Value = Vec<u8>> {
+/// One to `max_mutations` mutations drawn from `mutation` and applied by
+/// `apply_one` to one of `seeds` (which must not be empty).
+fn mutated_by<M: std::fmt::Debug + Clone + 'static>(
+    seeds: Vec<Vec<u8>>,
+    max_mutations: usize,
+    mutation: impl Strategy<Value = M>,
+    apply_one: fn(&mut Vec<u8>, &M, &[Vec<u8>]),
+) -> impl Strategy<Value = Vec<u8>> {
     assert!(!seeds.is_empty(), "mutated: no seed inputs");
     let seeds = std::sync::Arc::new(seeds);
     (
         pick(),
-        prop::collection::vec(mutation(), 1..=max_mutations.max(1)),
+        prop::collection::vec(mutation, 1..=max_mutations.max(1)),
     )
         .prop_map(move |(pick, ms)| {
             let mut input = seeds[pick.index(seeds.len())].clone();
             for m in &ms {
-                apply(&mut input, m, &seeds);
+                apply_one(&mut input, m, &seeds);
             }
             input
         })
+}
+
+/// One to `max_mutations` mutations of one of `seeds` (which must not be
+/// empty).
+pub fn mutated(seeds: Vec<Vec<u8>>, max_mutations: usize) -> impl Strategy<Value = Vec<u8>> {
+    mutated_by(seeds, max_mutations, mutation(), apply)
 }
 
 /// Values a configuration number is replaced with by [`mutated_text`].
@@ -364,19 +375,7 @@ fn text_mutation() -> impl Strategy<Value = TextMutation> {
 
 /// One to `max_mutations` textual mutations of one of `seeds`.
 pub fn mutated_text(seeds: Vec<Vec<u8>>, max_mutations: usize) -> impl Strategy<Value = Vec<u8>> {
-    assert!(!seeds.is_empty(), "mutated_text: no seed inputs");
-    let seeds = std::sync::Arc::new(seeds);
-    (
-        pick(),
-        prop::collection::vec(text_mutation(), 1..=max_mutations.max(1)),
-    )
-        .prop_map(move |(pick, ms)| {
-            let mut input = seeds[pick.index(seeds.len())].clone();
-            for m in &ms {
-                apply_text(&mut input, m, &seeds);
-            }
-            input
-        })
+    mutated_by(seeds, max_mutations, text_mutation(), apply_text)
 }
 
 /// A global allocator that refuses (returns null for) any allocation of
