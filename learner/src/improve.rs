@@ -118,7 +118,7 @@ impl LearnConfig {
         let train = TrainOptions {
             restarts: exp.model.train_restarts,
             max_line_searches: exp.model.train_line_searches,
-            max_evals: 10 * exp.model.train_line_searches,
+            max_evals: exp.model.train_line_searches.saturating_mul(10),
             mean_prior_scale: exp.model.mean_prior_scale,
             noise_std_min: exp.model.noise_std_min.clone().unwrap_or_default(),
             ..TrainOptions::default()

@@ -7,7 +7,7 @@
 //!
 //! Asserted: no panic; an error is a typed [`ExperimentError`] whose
 //! message names the origin; an experiment that loads has passed
-//! validation, writes back to TOML that loads to the same experiment, and
+//! validation, writes back to TOML that loads and writes back the same, and
 //! gives a learning configuration or a typed error.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test code: panics are the assertions
@@ -33,7 +33,10 @@ fn check(bytes: &[u8]) {
             let again = exp.to_toml_string().unwrap();
             let back = Experiment::from_toml_str(&again, "written back")
                 .unwrap_or_else(|e| panic!("written back: {e}\n{again}"));
-            assert_eq!(back, exp, "TOML round trip");
+            // Compared as text: the [plant] settings are the plant's opaque
+            // table (checked by the plant's own `resolve`), where a NaN is
+            // legal TOML and unequal to itself.
+            assert_eq!(back.to_toml_string().unwrap(), again, "TOML round trip");
             let _ = exp.total_episodes();
             let _ = (exp.state_dim(), exp.action_dim());
             if let Err(e) = LearnConfig::from_experiment(&exp) {
