@@ -152,7 +152,10 @@ fn child_env(run: &Run<'_>) -> Vec<(String, String)> {
         bus::cli::PARENT_PID_ENV.to_owned(),
         std::process::id().to_string(),
     )];
-    env.extend(run.secret.map(|s| (bus::auth::SECRET_ENV.to_owned(), s.to_hex())));
+    env.extend(
+        run.secret
+            .map(|s| (bus::auth::SECRET_ENV.to_owned(), s.to_hex())),
+    );
     if std::env::var("RUST_LOG").is_err() {
         env.push(("RUST_LOG".into(), "info,zenoh=warn".into()));
     }
