@@ -149,6 +149,7 @@ pub mod codec;
 pub mod error;
 pub mod keys;
 pub mod messages;
+pub mod ownership;
 pub mod registry;
 pub mod seed;
 
@@ -164,6 +165,8 @@ pub mod clock;
 pub mod liveliness;
 #[cfg(feature = "transport")]
 pub mod plant;
+#[cfg(feature = "transport")]
+pub mod secure;
 #[cfg(feature = "transport")]
 pub mod session;
 #[cfg(feature = "transport")]
@@ -182,6 +185,7 @@ pub use messages::{
     Message, Phase, PolicyMsg, RolloutMsg, StateMsg, StatusMsg, Timing, ValidationError,
     SCHEMA_VERSION,
 };
+pub use ownership::{Role, RunNodes, Write, Writer};
 pub use registry::{AnyMessage, KnownType, SchemaError};
 
 #[cfg(feature = "transport")]
@@ -197,8 +201,8 @@ pub use plant::{
 };
 #[cfg(feature = "transport")]
 pub use session::{
-    declare_alive, fetch_latest, open_session, wait_for_alive, Qos, TypedPublisher,
-    TypedSubscriber, ZenohArgs, ZenohMode,
+    declare_alive, fetch_latest, open_node_session, open_session, wait_for_alive, Qos,
+    TypedPublisher, TypedSubscriber, ZenohArgs, ZenohMode,
 };
 #[cfg(feature = "transport")]
 pub use zenoh;

@@ -713,7 +713,7 @@ pub async fn serve_plant<P: Plant>(
         None => NodeName::new(default_node)?,
     };
     let keys = args.zenoh.keys()?;
-    let session = crate::open_session(&args.zenoh).await?;
+    let session = crate::open_node_session(&args.zenoh, &node_name).await?;
     let timing = args.timing();
     let mut node = PlantNode::builder(plant, cost)
         .timing(timing)

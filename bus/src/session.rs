@@ -6,7 +6,9 @@ use crate::error::BusError;
 use crate::keys::{NodeName, RunKeys, RunName};
 use crate::liveliness::LivelinessWatch;
 use crate::messages::{Delivery, Dims, Message};
+use crate::ownership::RunNodes;
 use crate::registry::KnownType;
+use crate::secure::{access_control, check_tls_endpoint, KeyDir};
 use std::fmt;
 use std::marker::PhantomData;
 use std::path::PathBuf;
@@ -130,6 +132,15 @@ pub struct ZenohArgs {
     /// Run namespace: every key lives under `pilco/<run>/`.
     #[arg(long, default_value = "default")]
     pub run: RunName,
+    /// Secure mode: mutual TLS with the CA <DIR>/ca.pem and this node's
+    /// <DIR>/<node>.pem and <DIR>/<node>-key.pem (made by `lab keys`);
+    /// only tls/ endpoints. See docs/security.md.
+    #[arg(long, value_name = "DIR")]
+    pub secure: Option<PathBuf>,
+    /// With `secure`: enforce the run's key ownership for these nodes
+    /// (the router's access control; `lab` sets it for its embedded router).
+    #[arg(skip)]
+    pub enforce: Option<RunNodes>,
 }
 
 impl ZenohArgs {
@@ -142,6 +153,8 @@ impl ZenohArgs {
             multicast_scouting: false,
             zenoh_config: None,
             run,
+            secure: None,
+            enforce: None,
         }
     }
 
@@ -150,8 +163,21 @@ impl ZenohArgs {
         Ok(RunKeys::new(self.run.clone())?)
     }
 
-    /// The Zenoh configuration these arguments describe.
+    /// The Zenoh configuration these arguments describe, for a process
+    /// without a node name (refused in secure mode, which needs the node's
+    /// certificate: use [`ZenohArgs::to_node_config`]).
     pub fn to_config(&self) -> Result<Config, BusError> {
+        self.build_config(None)
+    }
+
+    /// The Zenoh configuration of node `node`: in secure mode, mutual TLS
+    /// with `node`'s certificate and, with `enforce`, the access control of
+    /// the run's key ownership ([`crate::secure`]).
+    pub fn to_node_config(&self, node: &NodeName) -> Result<Config, BusError> {
+        self.build_config(Some(node))
+    }
+
+    fn build_config(&self, node: Option<&NodeName>) -> Result<Config, BusError> {
         let mut config = match &self.zenoh_config {
             Some(path) => Config::from_file(path).map_err(|source| BusError::Zenoh {
                 context: format!("reading Zenoh configuration {}", path.display()),
@@ -179,6 +205,25 @@ impl ZenohArgs {
             set("connect/endpoints", &self.connect)?;
         }
         set("scouting/multicast/enabled", &self.multicast_scouting)?;
+        if let Some(dir) = &self.secure {
+            let node = node.ok_or_else(|| BusError::Config {
+                key: "secure".into(),
+                reason: "secure mode needs the node's name (its certificate is <dir>/<node>.pem)"
+                    .into(),
+            })?;
+            for endpoint in &self.listen {
+                check_tls_endpoint("listen/endpoints", endpoint)?;
+            }
+            for endpoint in &self.connect {
+                check_tls_endpoint("connect/endpoints", endpoint)?;
+            }
+            for (key, value) in KeyDir::new(dir).tls_settings(node)? {
+                set(key, &value)?;
+            }
+            if let Some(nodes) = &self.enforce {
+                set("access_control", &access_control(&self.keys()?, nodes))?;
+            }
+        }
         Ok(config)
     }
 }
@@ -198,7 +243,16 @@ mod erased_serde_json {
 /// Opens a Zenoh session as `args` describe. Needs a multi-threaded tokio
 /// runtime (Zenoh panics on a current-thread one).
 pub async fn open_session(args: &ZenohArgs) -> Result<Session, BusError> {
-    let config = args.to_config()?;
+    open_config(args.to_config()?).await
+}
+
+/// Opens node `node`'s Zenoh session as `args` describe (in secure mode
+/// with `node`'s certificate, [`ZenohArgs::to_node_config`]).
+pub async fn open_node_session(args: &ZenohArgs, node: &NodeName) -> Result<Session, BusError> {
+    open_config(args.to_node_config(node)?).await
+}
+
+async fn open_config(config: Config) -> Result<Session, BusError> {
     zenoh::open(config).await.map_err(|source| BusError::Zenoh {
         context: "opening the Zenoh session".into(),
         source,
@@ -485,6 +539,74 @@ mod tests {
         );
         let listen = config.get_json("listen/endpoints").unwrap();
         assert!(listen.contains("tcp/127.0.0.1:0"), "{listen}");
+    }
+
+    #[test]
+    fn secure_mode_needs_the_node_its_files_and_tls() {
+        let dir = std::env::temp_dir().join(format!("bus-session-secure-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let kd = KeyDir::new(&dir);
+        for f in [kd.ca(), kd.cert("lab"), kd.key("lab")] {
+            std::fs::write(f, "x").unwrap();
+        }
+        let cli = Cli::parse_from([
+            "node",
+            "--secure",
+            dir.to_str().unwrap(),
+            "--listen",
+            "tls/127.0.0.1:0",
+            "--run",
+            "r9",
+        ]);
+        let lab = NodeName::new("lab").unwrap();
+        let err = cli.zenoh.to_config().unwrap_err().to_string();
+        assert!(err.contains("node's name"), "{err}");
+        let config = cli.zenoh.to_node_config(&lab).unwrap();
+        let cert = config
+            .get_json("transport/link/tls/connect_certificate")
+            .unwrap();
+        assert!(cert.contains("lab.pem"), "{cert}");
+        assert_eq!(
+            config.get_json("transport/link/tls/enable_mtls").unwrap(),
+            "true"
+        );
+        // No access control unless asked for.
+        assert_eq!(config.get_json("access_control/enabled").unwrap(), "false");
+        let mut router = cli.zenoh.clone();
+        let n = |s: &str| NodeName::new(s).unwrap();
+        router.enforce = Some(RunNodes {
+            learner: n("learner"),
+            plant: n("valve"),
+            runner: n("policy-runner"),
+            recorder: n("recorder"),
+            lab: n("lab"),
+        });
+        let config = router.to_node_config(&lab).unwrap();
+        assert_eq!(config.get_json("access_control/enabled").unwrap(), "true");
+        assert_eq!(
+            config
+                .get_json("access_control/default_permission")
+                .unwrap(),
+            "\"deny\""
+        );
+        // Another node has no files; a plain endpoint is refused.
+        let err = cli
+            .zenoh
+            .to_node_config(&n("learner"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("learner.pem") && err.contains("learner-key.pem"),
+            "{err}"
+        );
+        let mut plain = cli.zenoh.clone();
+        plain.listen = vec!["tcp/127.0.0.1:0".into()];
+        let err = plain.to_node_config(&lab).unwrap_err().to_string();
+        assert!(
+            err.contains("only tls/") && err.contains("tcp/127.0.0.1:0"),
+            "{err}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
