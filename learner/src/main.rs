@@ -230,7 +230,7 @@ async fn run(cli: Cli) -> Result<()> {
     config.alive_timeout = Duration::from_secs(cli.alive_timeout_secs);
     config.episode_timeout = Duration::from_secs(cli.episode_timeout_secs);
     config.format = cli.format;
-    let session = bus::open_session(&cli.zenoh).await?;
+    let session = bus::open_node_session(&cli.zenoh, &config.node).await?;
     let mut node = LearnerNode::start(session.clone(), keys, config, exp).await?;
     let end = tokio::select! {
         r = node.run_prepared(start) => Some(r),

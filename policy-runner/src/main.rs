@@ -53,7 +53,7 @@ async fn run(cli: Cli) -> Result<()> {
     };
     config.answer_delay = cli.slow_ms.map(Duration::from_millis);
     config.fetch_timeout = Duration::from_millis(cli.fetch_timeout_ms);
-    let session = bus::open_session(&cli.zenoh).await?;
+    let session = bus::open_node_session(&cli.zenoh, &cli.node).await?;
     let result = tokio::select! {
         r = async {
             let mut runner = Runner::start(session.clone(), keys, config).await?;

@@ -286,7 +286,7 @@ async fn record(args: RecordArgs) -> Result<()> {
         "command_line".into(),
         std::env::args().collect::<Vec<_>>().join(" "),
     );
-    let session = bus::open_session(&args.zenoh).await?;
+    let session = bus::open_node_session(&args.zenoh, &options.node).await?;
     let handle = record::start(&session, &args.out, options).await?;
     let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
         .context("installing the SIGTERM handler")?;
