@@ -8,6 +8,8 @@
 //!   captured, stopped in order, never orphaned.
 //! * [`run`]: `lab run` from start to finish (embedded router, liveliness,
 //!   progress, results).
+//! * [`keys`]: `lab keys`, a development CA and per-node certificates for
+//!   secure mode.
 //! * [`results`]: `summary.json`, `rollouts.json`, `policies.json`, the
 //!   learning curve (SVG and PNG).
 //! * [`study`]: what a study of prior means over seeds computes from its
@@ -61,6 +63,7 @@
 
 pub mod children;
 pub mod inprocess;
+pub mod keys;
 pub mod plant;
 pub mod resolve;
 pub mod results;

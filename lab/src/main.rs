@@ -52,6 +52,31 @@ enum Command {
     ///
     /// Example: lab study robotino-mug --seeds 1-4 --means linear,identity --then robotino-can
     Study(StudyArgs),
+    /// Make a development CA and one TLS certificate per node for secure
+    /// mode (`lab run --secure DIR`): DIR/ca.pem, DIR/ca-key.pem and, per
+    /// node, DIR/<node>.pem (common name = the node name, SAN localhost and
+    /// 127.0.0.1) and DIR/<node>-key.pem. Private keys are mode 0600.
+    ///
+    /// Default nodes: learner, policy-runner, recorder, lab and the plant
+    /// of every experiment in experiments/; --node adds more (a bridge's
+    /// --plant-node, say). Refuses to overwrite unless --force (which makes
+    /// a fresh CA: every key of DIR is replaced). For development: the CA
+    /// key is in DIR too; see docs/security.md for production keys.
+    ///
+    /// Example: lab keys keys --node robot-7
+    Keys(KeysArgs),
+}
+
+#[derive(Debug, Args)]
+struct KeysArgs {
+    /// Directory to write the keys to (created if missing).
+    dir: PathBuf,
+    /// Another node to make a certificate for; repeatable.
+    #[arg(long = "node", value_name = "NAME")]
+    nodes: Vec<bus::NodeName>,
+    /// Replace existing files.
+    #[arg(long)]
+    force: bool,
 }
 
 #[derive(Debug, Args)]
@@ -84,6 +109,9 @@ struct StudyArgs {
     /// Where the binaries are (default: next to lab); passed to every run.
     #[arg(long, value_name = "DIR")]
     bin_dir: Option<PathBuf>,
+    /// Secure mode for every run, with the keys in DIR (`lab run --secure`).
+    #[arg(long, value_name = "DIR")]
+    secure: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -128,9 +156,19 @@ struct RunArgs {
     /// embedding a router; repeatable.
     #[arg(long, value_name = "ENDPOINT")]
     connect: Vec<String>,
-    /// Where the embedded router listens (default tcp/127.0.0.1:<free port>).
+    /// Where the embedded router listens (default tcp/127.0.0.1:<free port>,
+    /// tls/127.0.0.1:<free port> with --secure).
     #[arg(long, value_name = "ENDPOINT", conflicts_with = "connect")]
     listen: Option<String>,
+    /// Secure mode, with the keys in DIR (make them with `lab keys DIR`):
+    /// the embedded router accepts only mutual TLS with certificates of
+    /// DIR/ca.pem and lets each node write only its own keys (the learner
+    /// episodes and policies, the plant states and rollouts, the runner
+    /// actions; the recorder and lab only read); every process connects
+    /// with DIR/<node>.pem. Without it, anyone who reaches the loopback
+    /// router can read and write the run (docs/security.md).
+    #[arg(long, value_name = "DIR")]
+    secure: Option<PathBuf>,
     /// Run namespace (default: the run directory's name and lab's pid).
     #[arg(long)]
     run: Option<String>,
@@ -214,6 +252,7 @@ async fn run(args: RunArgs) -> Result<(), LabError> {
         run: args.run,
         connect: args.connect,
         listen: args.listen,
+        secure: args.secure,
         no_spawn: args.no_spawn,
         bin_dir: args.bin_dir,
         alive_timeout: Duration::from_secs(args.alive_timeout_secs),
@@ -277,6 +316,9 @@ async fn study(args: StudyArgs) -> Result<(), StudyError> {
     if let Some(dir) = &args.bin_dir {
         extra.extend(["--bin-dir".into(), dir.clone().into_os_string()]);
     }
+    if let Some(dir) = &args.secure {
+        extra.extend(["--secure".into(), dir.clone().into_os_string()]);
+    }
     println!(
         "study {}: {} means x {} seeds{}, {} at a time",
         study.dir.display(),
@@ -305,6 +347,22 @@ async fn study(args: StudyArgs) -> Result<(), StudyError> {
     Ok(())
 }
 
+fn keys(args: KeysArgs) -> Result<(), lab::keys::KeysError> {
+    let mut nodes = lab::keys::default_nodes();
+    nodes.extend(args.nodes);
+    nodes.sort();
+    nodes.dedup();
+    let files = lab::keys::make_keys(&args.dir, &nodes, args.force)?;
+    let names: Vec<&str> = nodes.iter().map(bus::NodeName::as_str).collect();
+    println!(
+        "wrote a development CA and certificates for {} in {} ({} files: ca.pem, ca-key.pem, <node>.pem, <node>-key.pem)",
+        names.join(", "),
+        args.dir.display(),
+        files.len()
+    );
+    Ok(())
+}
+
 #[tokio::main]
 async fn main() -> ExitCode {
     let cli = Cli::parse();
@@ -316,6 +374,7 @@ async fn main() -> ExitCode {
         Command::Study(args) => study(args)
             .await
             .map_err(|e| (matches!(e, StudyError::Interrupted(_)), e.to_string())),
+        Command::Keys(args) => keys(args).map_err(|e| (false, e.to_string())),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

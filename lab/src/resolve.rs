@@ -186,6 +186,17 @@ pub struct Resolved {
     pub source: PathBuf,
 }
 
+/// Where experiments are looked for by name, in order: `experiments/` under
+/// the current directory, then under the workspace `lab` was built in.
+pub fn experiment_dirs() -> [PathBuf; 2] {
+    [
+        PathBuf::from("experiments"),
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("..")
+            .join("experiments"),
+    ]
+}
+
 /// Finds the file of `name`: an existing path as given, else
 /// `experiments/<name>.toml` under the current directory, else under the
 /// workspace the `lab` binary was built in.
@@ -196,14 +207,7 @@ pub fn find_experiment(name: &str) -> Result<PathBuf, ResolveError> {
     }
     let file = format!("{name}.toml");
     let mut tried = vec![direct];
-    let mut candidates = vec![PathBuf::from("experiments").join(&file)];
-    candidates.push(
-        Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("..")
-            .join("experiments")
-            .join(&file),
-    );
-    for c in candidates {
+    for c in experiment_dirs().map(|d| d.join(&file)) {
         if c.is_file() {
             return Ok(c);
         }

@@ -28,8 +28,8 @@ use crate::plant::PlantBinaries;
 use crate::resolve::{find_experiment, resolve, resolve_with, Overrides, ResolveError, Resolved};
 use crate::results::{self, EpisodeSummary, ResultsError, Summary};
 use bus::{
-    declare_alive, open_session, BusError, Dims, EpisodeRequest, NodeName, PolicyMsg, RolloutMsg,
-    RunKeys, StatusMsg, TypedSubscriber, ZenohArgs, ZenohMode,
+    declare_alive, open_node_session, BusError, Dims, EpisodeRequest, NodeName, PolicyMsg,
+    RolloutMsg, RunKeys, StatusMsg, TypedSubscriber, ZenohArgs, ZenohMode,
 };
 use indicatif::{ProgressBar, ProgressStyle};
 use std::net::TcpListener;
@@ -147,8 +147,13 @@ pub struct RunOptions {
     pub run: Option<String>,
     /// Join an existing Zenoh network instead of embedding a router.
     pub connect: Vec<String>,
-    /// Where the embedded router listens (default tcp/127.0.0.1:<free port>).
+    /// Where the embedded router listens (default tcp/127.0.0.1:<free port>,
+    /// tls/127.0.0.1:<free port> in secure mode).
     pub listen: Option<String>,
+    /// Secure mode: the key directory (`lab keys`); the embedded router
+    /// takes mutual TLS only and enforces the run's key ownership, and every
+    /// child connects with its own certificate (docs/security.md).
+    pub secure: Option<PathBuf>,
     /// Nodes not to start (they are started elsewhere with the same `--run`).
     pub no_spawn: Vec<String>,
     /// Where the binaries are (default: next to `lab`).
@@ -328,11 +333,15 @@ pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
 
     // The bus: an embedded router, or a client of an existing network.
     let mut zargs = ZenohArgs::new(keys.run().clone());
+    zargs.secure = opts.secure.clone();
     let child_connect = if opts.connect.is_empty() {
+        let link = if opts.secure.is_some() { "tls" } else { "tcp" };
         let listen = match &opts.listen {
             Some(l) => l.clone(),
-            None => format!("tcp/127.0.0.1:{}", free_loopback_port()?),
+            None => format!("{link}/127.0.0.1:{}", free_loopback_port()?),
         };
+        // In secure mode the router enforces who writes what.
+        zargs.enforce = Some(launch::run_nodes(&opts, &resolved)?);
         zargs.mode = ZenohMode::Router;
         zargs.listen = vec![listen.clone()];
         vec![listen]
@@ -341,7 +350,8 @@ pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
         zargs.connect = opts.connect.clone();
         opts.connect.clone()
     };
-    let session = open_session(&zargs).await?;
+    let lab_node = NodeName::new(LAB).map_err(BusError::from)?;
+    let session = open_node_session(&zargs, &lab_node).await?;
     let dims = Dims::new(exp.state_dim(), exp.action_dim());
     let bus = Bus {
         episodes: TypedSubscriber::declare(&session, keys.episode(), dims).await?,
@@ -349,7 +359,6 @@ pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
         policies: TypedSubscriber::declare(&session, keys.policy(), dims).await?,
         statuses: TypedSubscriber::declare(&session, keys.status_all(), dims).await?,
     };
-    let lab_node = NodeName::new(LAB).map_err(BusError::from)?;
     let alive = declare_alive(&session, &keys, &lab_node).await?;
 
     let result = follow(Run {

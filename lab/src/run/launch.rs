@@ -4,17 +4,33 @@
 
 use super::{bin_dir, recording, shutdown_signal, LabError, Run, LAB, LEARNER, RUNNER};
 use crate::children::{describe, ChildSpec, Children};
-use bus::{wait_for_alive, BusError, NodeName};
+use crate::{Resolved, RunOptions};
+use bus::{wait_for_alive, BusError, NodeName, RunNodes};
 use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 /// The plant's node name: `--plant-node`, else the plant's resolution's.
 pub fn plant_node<'a>(run: &Run<'a>) -> &'a str {
-    run.opts
-        .plant_node
+    plant_node_of(run.opts, run.resolved)
+}
+
+fn plant_node_of<'a>(opts: &'a RunOptions, resolved: &'a Resolved) -> &'a str {
+    opts.plant_node
         .as_ref()
-        .map_or(run.resolved.plant.node(), NodeName::as_str)
+        .map_or(resolved.plant.node(), NodeName::as_str)
+}
+
+/// The run's nodes by role (whose writes secure mode's router allows).
+pub fn run_nodes(opts: &RunOptions, resolved: &Resolved) -> Result<RunNodes, BusError> {
+    let n = NodeName::new;
+    Ok(RunNodes {
+        learner: n(LEARNER)?,
+        plant: n(plant_node_of(opts, resolved))?,
+        runner: n(RUNNER)?,
+        recorder: n(recording::RECORDER)?,
+        lab: n(LAB)?,
+    })
 }
 
 /// The order children are stopped in: the recorder last, so its file
@@ -30,8 +46,8 @@ fn format_args(run: &Run<'_>, args: &mut Vec<OsString>) {
     }
 }
 
-/// The flags every child gets: the run, client mode, where to connect, and
-/// its node name.
+/// The flags every child gets: the run, client mode, where to connect, its
+/// node name and, in secure mode, the key directory.
 fn common_args(run: &Run<'_>, name: &str) -> Vec<OsString> {
     let mut args: Vec<OsString> = vec![
         "--run".into(),
@@ -45,6 +61,10 @@ fn common_args(run: &Run<'_>, name: &str) -> Vec<OsString> {
     }
     args.push("--node".into());
     args.push(name.into());
+    if let Some(dir) = &run.opts.secure {
+        args.push("--secure".into());
+        args.push(dir.into());
+    }
     args
 }
 
