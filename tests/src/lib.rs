@@ -165,6 +165,12 @@ pub fn valve_experiment(dir: &Path, name: &str, set: &[(&str, &str)]) -> PathBuf
 /// A `lab run` command: embedded router on `tcp/127.0.0.1:<port>`, run
 /// namespace `run`, results under `out`; stdout and stderr piped.
 pub fn lab_run(experiment: &Path, out: &Path, run: &str, port: u16) -> Command {
+    lab_run_on(experiment, out, run, &format!("tcp/127.0.0.1:{port}"))
+}
+
+/// [`lab_run`] with the embedded router listening on `listen` (e.g. a
+/// `tls/` endpoint for secure mode).
+pub fn lab_run_on(experiment: &Path, out: &Path, run: &str, listen: &str) -> Command {
     let mut cmd = Command::new(bin("lab"));
     cmd.arg("run")
         .arg(experiment)
@@ -172,7 +178,7 @@ pub fn lab_run(experiment: &Path, out: &Path, run: &str, port: u16) -> Command {
         .arg(out)
         .args(["--run", run])
         .arg("--listen")
-        .arg(format!("tcp/127.0.0.1:{port}"))
+        .arg(listen)
         // Info-level logs of lab and (through it) of every child.
         .env("RUST_LOG", "info,zenoh=warn")
         .stdin(Stdio::null())
