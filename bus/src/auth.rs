@@ -299,18 +299,24 @@ pub enum Owner {
     Node(NodeName),
 }
 
-/// Which role owns `channel`; `None` for liveliness tokens (no payload, no
-/// tag: Zenoh's own).
+/// Which role owns `channel` (alone may put on it); `None` for liveliness
+/// tokens (no payload, no tag: Zenoh's own).
 ///
-/// This is the one table of key ownership; [`Owners::node_of`] turns it into
-/// node names.
+/// Read off the one table of key ownership, [`Channel::writers`]
+/// (`bus::ownership`, from which secure mode's access control is generated
+/// too); [`Owners::node_of`] turns it into node names.
 pub fn owner(channel: &Channel) -> Option<Owner> {
-    match channel {
-        Channel::Episode | Channel::Policy => Some(Owner::Learner),
-        Channel::State | Channel::Rollout => Some(Owner::Plant),
-        Channel::Action => Some(Owner::Runner),
-        Channel::Status(node) => Some(Owner::Node(node.clone())),
-        Channel::Alive(_) => None,
+    use crate::ownership::{Role, Write, Writer};
+    let (writer, _) = channel
+        .writers()
+        .into_iter()
+        .find(|(_, how)| *how == Write::Put)?;
+    match writer {
+        Writer::Role(Role::Learner) => Some(Owner::Learner),
+        Writer::Role(Role::Plant) => Some(Owner::Plant),
+        Writer::Role(Role::Runner) => Some(Owner::Runner),
+        Writer::Role(Role::Recorder | Role::Lab) => None,
+        Writer::Node(node) => Some(Owner::Node(node)),
     }
 }
 

@@ -10,6 +10,8 @@
 //!   however it dies.
 //! * [`run`]: `lab run` from start to finish (embedded router, liveliness,
 //!   progress, results).
+//! * [`keys`]: `lab keys`, a development CA and per-node certificates for
+//!   secure mode.
 //! * [`results`]: `summary.json`, `rollouts.json`, `policies.json`, the
 //!   learning curve (SVG and PNG).
 //! * [`study`]: what a study of prior means over seeds computes from its
@@ -63,6 +65,7 @@
 
 pub mod children;
 pub mod inprocess;
+pub mod keys;
 pub mod plant;
 pub mod resolve;
 pub mod results;

@@ -6,7 +6,7 @@ use super::{
     bin_dir, recording, shutdown_signal, LabError, Resolved, Run, RunOptions, LAB, LEARNER, RUNNER,
 };
 use crate::children::{describe, ChildSpec, Children};
-use bus::{wait_for_alive, BusError, NodeName};
+use bus::{wait_for_alive, BusError, NodeName, RunNodes};
 use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -29,6 +29,18 @@ pub fn plant_node_args(run: &Run<'_>) -> [OsString; 2] {
     ["--plant-node".into(), plant_node(run).into()]
 }
 
+/// The run's nodes by role (whose writes secure mode's router allows).
+pub fn run_nodes(opts: &RunOptions, resolved: &Resolved) -> Result<RunNodes, BusError> {
+    let n = NodeName::new;
+    Ok(RunNodes {
+        learner: n(LEARNER)?,
+        plant: n(plant_node_of(opts, resolved))?,
+        runner: n(RUNNER)?,
+        recorder: n(recording::RECORDER)?,
+        lab: n(LAB)?,
+    })
+}
+
 /// The order children are stopped in: the recorder last, so its file
 /// holds everything the others said.
 pub fn stop_order<'a>(run: &Run<'a>) -> [&'a str; 4] {
@@ -42,8 +54,8 @@ fn format_args(run: &Run<'_>, args: &mut Vec<OsString>) {
     }
 }
 
-/// The flags every child gets: the run, client mode, where to connect, and
-/// its node name.
+/// The flags every child gets: the run, client mode, where to connect, its
+/// node name and, in secure mode, the key directory.
 fn common_args(run: &Run<'_>, name: &str) -> Vec<OsString> {
     let mut args: Vec<OsString> = vec![
         "--run".into(),
@@ -57,6 +69,10 @@ fn common_args(run: &Run<'_>, name: &str) -> Vec<OsString> {
     }
     args.push("--node".into());
     args.push(name.into());
+    if let Some(dir) = &run.opts.secure {
+        args.push("--secure".into());
+        args.push(dir.into());
+    }
     args
 }
 
