@@ -152,16 +152,28 @@ async fn impostor_messages_are_rejected_and_change_nothing() {
             l.contains("WARN")
                 && l.contains("sender check failed")
                 && l.contains("sender=unsigned")
-                && l.contains(&format!("key={}", key))
+                && l.contains(&format!("key=\"{key}\""))
         })
     };
     let k = |c: &str| format!("pilco/{noisy_run}/{c}");
-    assert!(
-        warned(&log("policy-runner"), &k("policy")),
-        "runner: policy"
-    );
-    assert!(warned(&log("policy-runner"), &k("state")), "runner: state");
-    assert!(warned(&log("learner"), &k("rollout")), "learner: rollout");
+    let warnings = |text: &str| -> String {
+        text.lines()
+            .filter(|l| l.contains("WARN"))
+            .collect::<Vec<_>>()
+            .join("\n")
+    };
+    for (node, key) in [
+        ("policy-runner", "policy"),
+        ("policy-runner", "state"),
+        ("learner", "rollout"),
+    ] {
+        let text = log(node);
+        assert!(
+            warned(&text, &k(key)),
+            "{node} logged no sender-check warning for `{key}`; its warnings:\n{}",
+            warnings(&text)
+        );
+    }
 
     let check = tokio::process::Command::new(bin("learner"))
         .arg("--from-mcap")

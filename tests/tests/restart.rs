@@ -86,7 +86,7 @@ async fn a_restarted_runner_catches_up_and_the_run_completes() {
     // The second runner started after policy 1 was published: it had it
     // from the queryable.
     assert!(
-        runner_log.stderr.contains("new policy version=1"),
+        runner_log.stderr.contains("policy received version=1"),
         "{}",
         runner_log.stderr
     );
