@@ -307,17 +307,24 @@ async fn attack() {
         forged > 10,
         "only {forged} rounds of forgeries were published"
     );
+    // The outsiders' rounds all started while the run was going on (they
+    // stop once it is done); wait for the last one to end, and fail with
+    // its message if a connection was accepted.
+    let deadline = std::time::Instant::now() + EVENT_WAIT;
+    while !outsiders.is_finished() && std::time::Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert!(
+        outsiders.is_finished(),
+        "the outsiders' attempts did not end"
+    );
+    if let Err(panic) = outsiders.join() {
+        std::panic::resume_unwind(panic);
+    }
     assert!(
         attempts.load(Ordering::SeqCst) >= 1,
-        "no outsider attempt completed during the run"
+        "no outsider attempt was made during the run"
     );
-    // A connection that was accepted panicked that thread: its message
-    // fails this test. (At most 3 rounds: it has normally ended by now.)
-    if outsiders.is_finished() {
-        if let Err(panic) = outsiders.join() {
-            std::panic::resume_unwind(panic);
-        }
-    }
     // A certificate of no node of the run read nothing of it: its
     // subscriber gets its own session's forgeries (Zenoh delivers a
     // session's puts to its own subscribers without the router), and
