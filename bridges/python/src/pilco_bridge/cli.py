@@ -29,6 +29,7 @@ import zenoh
 from .experiment import FieldError, PlantView, load_view
 from .auth import Auth, parse_secret, secret_from_env
 from .plant import Plant, PlantNode, Timing, client_config
+from .supervision import parent_gone
 from .wire import WireError
 
 Resolve = Callable[[PlantView], dict]
@@ -138,6 +139,14 @@ def serve(plant: Plant, cost, args: argparse.Namespace) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: node.stop())
     try:
+        # Started by lab: stop (as on SIGTERM) when lab dies, whatever kills it.
+        try:
+            gone = parent_gone()
+        except (OSError, ValueError) as e:
+            raise SystemExit(f"error: {e}") from None
+        if gone:
+            logging.getLogger(__name__).info("the supervising parent is gone, shutting down")
+            return 0
         node.start()
         node.serve()
     finally:
