@@ -16,14 +16,15 @@
 //! payload)` ([`tag`]): the key expression the sample was published on, the
 //! node name the sender claims and the payload bytes exactly as sent. A
 //! receiver holding the secret accepts a sample only if the tag verifies
-//! (constant time) **and** the claimed node owns the key ([`owner`],
-//! [`Owners`]): the learner writes `episode` and `policy`, the plant `state`
+//! (constant time) **and** the claimed node owns the key
+//! ([`Owners::node_of`]): the learner writes `episode` and `policy`, the plant `state`
 //! and `rollout`, the runner `action`, and a node its own `status/<node>`.
 //!
 //! Plain data, no transport: the offline readers and the tests use it as the
 //! live nodes do.
 
 use crate::keys::{Channel, NameError, NodeName};
+use crate::ownership::{Role, RunNodes, Write, Writer};
 use hmac::{Hmac, Mac};
 use sha2::Sha256;
 use std::fmt;
@@ -285,41 +286,6 @@ pub fn verify(
     Ok(node)
 }
 
-/// The role that owns (alone may write) a key of a run.
-#[derive(Debug, Clone, PartialEq, Eq)]
-#[non_exhaustive]
-pub enum Owner {
-    /// The learner: `episode`, `policy` (and the policy queryable's replies).
-    Learner,
-    /// The plant: `state`, `rollout`.
-    Plant,
-    /// The policy runner: `action`.
-    Runner,
-    /// `status/<node>`: that node.
-    Node(NodeName),
-}
-
-/// Which role owns `channel` (alone may put on it); `None` for liveliness
-/// tokens (no payload, no tag: Zenoh's own).
-///
-/// Read off the one table of key ownership, [`Channel::writers`]
-/// (`bus::ownership`, from which secure mode's access control is generated
-/// too); [`Owners::node_of`] turns it into node names.
-pub fn owner(channel: &Channel) -> Option<Owner> {
-    use crate::ownership::{Role, Write, Writer};
-    let (writer, _) = channel
-        .writers()
-        .into_iter()
-        .find(|(_, how)| *how == Write::Put)?;
-    match writer {
-        Writer::Role(Role::Learner) => Some(Owner::Learner),
-        Writer::Role(Role::Plant) => Some(Owner::Plant),
-        Writer::Role(Role::Runner) => Some(Owner::Runner),
-        Writer::Role(Role::Recorder | Role::Lab) => None,
-        Writer::Node(node) => Some(Owner::Node(node)),
-    }
-}
-
 /// The node names of a run's roles: who a receiver expects on each key.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Owners {
@@ -338,6 +304,17 @@ pub const DEFAULT_RUNNER: &str = "policy-runner";
 /// The plant's default node name.
 pub const DEFAULT_PLANT: &str = "sim-valve";
 
+impl From<&RunNodes> for Owners {
+    /// The writers among a run's nodes.
+    fn from(nodes: &RunNodes) -> Self {
+        Owners {
+            learner: nodes.learner.clone(),
+            runner: nodes.runner.clone(),
+            plant: nodes.plant.clone(),
+        }
+    }
+}
+
 impl Owners {
     /// `learner`, `policy-runner`, `sim-valve`.
     pub fn defaults() -> Result<Self, NameError> {
@@ -348,17 +325,23 @@ impl Owners {
         })
     }
 
-    /// The node that owns `channel` ([`owner`]).
+    /// The node that owns (alone may put on) `channel`, read off the one
+    /// table of key ownership, [`Channel::writers`] (`bus::ownership`, from
+    /// which secure mode's access control is generated too); `None` for
+    /// liveliness tokens (no payload, no tag: Zenoh's own).
     pub fn node_of<'a>(&'a self, channel: &'a Channel) -> Option<&'a NodeName> {
-        Some(match owner(channel)? {
-            Owner::Learner => &self.learner,
-            Owner::Plant => &self.plant,
-            Owner::Runner => &self.runner,
-            Owner::Node(_) => match channel {
-                Channel::Status(node) => node,
-                _ => return None,
-            },
-        })
+        let (writer, _) = channel
+            .writers()
+            .into_iter()
+            .find(|(_, how)| *how == Write::Put)?;
+        match (writer, channel) {
+            (Writer::Role(Role::Learner), _) => Some(&self.learner),
+            (Writer::Role(Role::Plant), _) => Some(&self.plant),
+            (Writer::Role(Role::Runner), _) => Some(&self.runner),
+            (Writer::Role(Role::Recorder | Role::Lab), _) => None,
+            (Writer::Node(_), Channel::Status(node) | Channel::Alive(node)) => Some(node),
+            (Writer::Node(_), _) => None,
+        }
     }
 }
 

@@ -134,20 +134,26 @@ impl RunNodes {
     }
 }
 
+/// The nodes of a valve run under their usual names (for the tests of
+/// this table and of what is generated from it).
+#[cfg(test)]
+#[allow(clippy::expect_used)] // test support: a bad literal name is a test bug
+pub(crate) fn test_nodes() -> RunNodes {
+    let n = |s: &str| NodeName::new(s).expect("a valid node name");
+    RunNodes {
+        learner: n("learner"),
+        plant: n("valve"),
+        runner: n("policy-runner"),
+        recorder: n("recorder"),
+        lab: n("lab"),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn nodes() -> RunNodes {
-        let n = |s: &str| NodeName::new(s).unwrap();
-        RunNodes {
-            learner: n("learner"),
-            plant: n("valve"),
-            runner: n("policy-runner"),
-            recorder: n("recorder"),
-            lab: n("lab"),
-        }
-    }
+    use crate::ownership::test_nodes as nodes;
 
     #[test]
     fn each_protocol_key_has_its_owner() {

@@ -200,16 +200,7 @@ pub fn access_control(keys: &RunKeys, nodes: &RunNodes) -> Value {
 mod tests {
     use super::*;
 
-    fn nodes() -> RunNodes {
-        let n = |s: &str| NodeName::new(s).unwrap();
-        RunNodes {
-            learner: n("learner"),
-            plant: n("valve"),
-            runner: n("policy-runner"),
-            recorder: n("recorder"),
-            lab: n("lab"),
-        }
-    }
+    use crate::ownership::test_nodes as nodes;
 
     /// Whether `cn` may send `message` on `key` to the router, by the
     /// generated block (as Zenoh decides: a subject's allow rules whose key

@@ -395,6 +395,7 @@ pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
     };
 
     // The bus: an embedded router, or a client of an existing network.
+    let nodes = launch::run_nodes(&opts, &resolved)?;
     let mut zargs = ZenohArgs::new(keys.run().clone());
     zargs.secure = opts.secure.clone();
     let child_connect = if opts.connect.is_empty() {
@@ -404,7 +405,7 @@ pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
             None => format!("{link}/127.0.0.1:{}", free_loopback_port()?),
         };
         // In secure mode the router enforces who writes what.
-        zargs.enforce = Some(launch::run_nodes(&opts, &resolved)?);
+        zargs.enforce = Some(nodes.clone());
         zargs.mode = ZenohMode::Router;
         zargs.listen = vec![listen.clone()];
         vec![listen]
@@ -413,14 +414,10 @@ pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
         zargs.connect = opts.connect.clone();
         opts.connect.clone()
     };
-    let lab_node = NodeName::new(LAB).map_err(BusError::from)?;
+    let lab_node = nodes.lab.clone();
     let session = open_node_session(&zargs, &lab_node).await?;
     let dims = Dims::new(exp.state_dim(), exp.action_dim());
-    let owners = bus::auth::Owners {
-        learner: NodeName::new(LEARNER).map_err(BusError::from)?,
-        runner: NodeName::new(RUNNER).map_err(BusError::from)?,
-        plant: NodeName::new(launch::plant_node_of(&opts, &resolved)).map_err(BusError::from)?,
-    };
+    let owners = bus::auth::Owners::from(&nodes);
     let auth = bus::Auth::new(keys.clone(), lab_node.clone(), owners, secret.clone());
     let bus = Bus {
         episodes: TypedSubscriber::declare(&session, keys.episode(), dims)

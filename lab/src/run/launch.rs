@@ -17,7 +17,7 @@ pub fn plant_node<'a>(run: &Run<'a>) -> &'a str {
 }
 
 /// [`plant_node`] of these options and resolution.
-pub fn plant_node_of<'a>(opts: &'a RunOptions, resolved: &'a Resolved) -> &'a str {
+fn plant_node_of<'a>(opts: &'a RunOptions, resolved: &'a Resolved) -> &'a str {
     opts.plant_node
         .as_ref()
         .map_or(resolved.plant.node(), NodeName::as_str)
