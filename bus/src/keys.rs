@@ -13,6 +13,11 @@
 //! | `pilco/<run>/status/<node>` | [`StatusMsg`](crate::StatusMsg) |
 //! | `pilco/<run>/alive/<node>` | liveliness token, no payload |
 //!
+//! A study spread over machines (`lab study --workers`, `lab worker`) has
+//! its own namespace `pilco/study-<id>/` ([`StudyKeys`]): `work`, the
+//! coordinator's queryable (workers ask it for runs and report them there),
+//! and `alive/<worker>`, each worker's liveliness token.
+//!
 //! This module is plain text and needs no transport: names are validated
 //! strings, [`RunKeys::key_str`] spells a channel's key and
 //! [`RunKeys::classify`] reads one back. With the `transport` feature
@@ -321,6 +326,57 @@ impl RunKeys {
     }
 }
 
+/// Prefix of a study's namespace: `pilco/study-<id>/`.
+pub const STUDY_PREFIX: &str = "study-";
+
+/// The keys of a study spread over machines: the run namespace
+/// `study-<id>` (so liveliness uses the same [`RunKeys`] machinery as a
+/// run: `pilco/study-<id>/alive/<worker>`), and `pilco/study-<id>/work`,
+/// the coordinator's queryable.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StudyKeys {
+    id: String,
+    run: RunKeys,
+}
+
+impl StudyKeys {
+    /// The keys of study `id` (a valid run-name chunk once prefixed).
+    pub fn new(id: &str) -> Result<Self, NameError> {
+        Ok(StudyKeys {
+            id: id.to_owned(),
+            run: RunKeys::for_run(&format!("{STUDY_PREFIX}{id}"))?,
+        })
+    }
+
+    /// The study id.
+    pub fn id(&self) -> &str {
+        &self.id
+    }
+
+    /// The study's namespace as a run's keys (for its liveliness tokens).
+    pub fn run_keys(&self) -> &RunKeys {
+        &self.run
+    }
+
+    /// `pilco/study-<id>/work`: the coordinator's queryable.
+    pub fn work_str(&self) -> String {
+        format!("{}/work", self.run.prefix_str())
+    }
+
+    /// `pilco/*/work`: every study's queryable (a worker looking for one).
+    pub fn any_work_str() -> String {
+        format!("{ROOT}/*/work")
+    }
+
+    /// The study whose `work` key `key` is, if it is one.
+    pub fn from_work_key(key: &str) -> Option<Self> {
+        let rest = key.strip_prefix(ROOT)?.strip_prefix('/')?;
+        let (run, tail) = rest.split_once('/')?;
+        let id = run.strip_prefix(STUDY_PREFIX)?;
+        (tail == "work").then(|| Self::new(id).ok()).flatten()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -365,6 +421,19 @@ mod tests {
         assert_eq!(keys.classify(&other.key_str(&Channel::State)), None);
         assert_eq!(keys.classify("pilco/r1/bogus"), None);
         assert_eq!(keys.classify("pilco/r1/status/a/b"), None);
+    }
+
+    #[test]
+    fn study_keys_round_trip() {
+        let k = StudyKeys::new("valve-20261221-020000").unwrap();
+        assert_eq!(k.work_str(), "pilco/study-valve-20261221-020000/work");
+        assert_eq!(k.run_keys().run().as_str(), "study-valve-20261221-020000");
+        assert_eq!(StudyKeys::from_work_key(&k.work_str()), Some(k));
+        assert_eq!(StudyKeys::from_work_key("pilco/valve-1/work"), None);
+        assert_eq!(StudyKeys::from_work_key("pilco/study-x/state"), None);
+        assert_eq!(StudyKeys::from_work_key("pilco/study-x/work/y"), None);
+        assert!(StudyKeys::new("a/b").is_err());
+        assert_eq!(StudyKeys::any_work_str(), "pilco/*/work");
     }
 
     #[test]

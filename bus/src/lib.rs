@@ -180,7 +180,7 @@ pub use codec::{
     DecodeErrorKind, EncodeError, EncodingText, WireFormat,
 };
 pub use error::BusError;
-pub use keys::{Channel, NameError, NodeName, RunKeys, RunName};
+pub use keys::{Channel, NameError, NodeName, RunKeys, RunName, StudyKeys};
 pub use messages::{
     ActionBounds, ActionMsg, ControllerParams, Delivery, Dims, EpisodeMode, EpisodeRequest,
     Message, Phase, PolicyMsg, RolloutMsg, StateMsg, StatusMsg, Timing, ValidationError,

@@ -2,6 +2,10 @@
 
 use anyhow::Result;
 use clap::{Args, Parser, Subcommand};
+use lab::study::distributed::{
+    default_worker_name, run_distributed, run_worker, CoordinatorOptions, WorkerError,
+    WorkerOptions,
+};
 use lab::study::runner::{
     default_jobs, parse_means, parse_seeds, run_study, write_report, Launcher, Study, StudyError,
     StudyRequest,
@@ -56,7 +60,28 @@ enum Command {
     /// Example: lab study valve --seeds 1-20 --means linear,identity,zero
     ///
     /// Example: lab study robotino-mug --seeds 1-4 --means linear,identity --then robotino-can
+    ///
+    /// With --workers the runs are computed by `lab worker` processes on
+    /// any hosts that reach this one over Zenoh (--listen, default
+    /// tcp/0.0.0.0:7447, or --connect to an existing router): each run is
+    /// handed to one worker at a time, recorded here into its run folder,
+    /// and its results are built here from that log; a run whose worker
+    /// disappears (its liveliness token goes away) is discarded and handed
+    /// to another. The numbers are those of the same study on one machine.
+    ///
+    /// Example: lab study valve --seeds 1-20 --means linear,identity,zero --workers --listen tcp/0.0.0.0:7447
     Study(StudyArgs),
+    /// Compute runs of a study started elsewhere with `lab study --workers`:
+    /// joins its Zenoh network, asks the coordinator for a run whenever a
+    /// slot is free (--jobs), runs it as `lab run` does (plant, runner and
+    /// learner here, connected to the study's network; the coordinator
+    /// records it), and reports it. Runs only what the coordinator of the
+    /// study it joined hands it (study id, version, its own name, run
+    /// namespace, mean and seed checked; the plant must be a program of the
+    /// worker's own binary directory). Ends when the coordinator leaves.
+    ///
+    /// Example: lab worker --connect tcp/study-host:7447 --jobs 2
+    Worker(WorkerArgs),
     /// Make a development CA and one TLS certificate per node for secure
     /// mode (`lab run --secure DIR`): DIR/ca.pem, DIR/ca-key.pem and, per
     /// node, DIR/<node>.pem (common name = the node name, SAN localhost and
@@ -115,8 +140,53 @@ struct StudyArgs {
     #[arg(long, value_name = "DIR")]
     bin_dir: Option<PathBuf>,
     /// Secure mode for every run, with the keys in DIR (`lab run --secure`).
-    #[arg(long, value_name = "DIR")]
+    #[arg(long, value_name = "DIR", conflicts_with = "workers")]
     secure: Option<PathBuf>,
+    /// Hand the runs to `lab worker` processes over Zenoh instead of
+    /// running them here (--jobs is then unused: each worker has its own).
+    #[arg(long)]
+    workers: bool,
+    /// With --workers: where the embedded router listens (default
+    /// tcp/0.0.0.0:7447); repeatable.
+    #[arg(long, value_name = "ENDPOINT", requires = "workers")]
+    listen: Vec<String>,
+    /// With --workers: join this existing Zenoh router instead of
+    /// embedding one; repeatable.
+    #[arg(
+        long,
+        value_name = "ENDPOINT",
+        requires = "workers",
+        conflicts_with = "listen"
+    )]
+    connect: Vec<String>,
+}
+
+#[derive(Debug, Args)]
+struct WorkerArgs {
+    /// The study's Zenoh endpoint (the coordinator's --listen, or the
+    /// router it connects to), e.g. tcp/HOST:7447; repeatable.
+    #[arg(long, value_name = "ENDPOINT", required = true)]
+    connect: Vec<String>,
+    /// The study to join (its folder's name); default: the only one on
+    /// the network.
+    #[arg(long, value_name = "ID")]
+    study: Option<String>,
+    /// This worker's name (its liveliness token; default <host>-<pid>).
+    #[arg(long, value_name = "NAME")]
+    name: Option<bus::NodeName>,
+    /// Runs at a time.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
+    jobs: u32,
+    /// Where this worker's run folders and logs go (the results go to
+    /// the coordinator).
+    #[arg(long, value_name = "DIR", default_value = "worker-runs")]
+    work_dir: PathBuf,
+    /// Where the binaries are (default: next to lab); passed to every run.
+    #[arg(long, value_name = "DIR")]
+    bin_dir: Option<PathBuf>,
+    /// Seconds to look for the study (and its coordinator) before giving up.
+    #[arg(long, value_name = "SECS", default_value_t = 60)]
+    find_timeout_secs: u64,
 }
 
 #[derive(Debug, Args)]
@@ -322,6 +392,14 @@ async fn study(args: StudyArgs) -> Result<(), StudyError> {
                 .as_deref()
                 .map(lab::resolve::find_experiment)
                 .transpose()?;
+            if args.workers && then.is_some() {
+                return Err(StudyError::Flag {
+                    flag: "--workers",
+                    reason:
+                        "a --then study cannot be spread over workers yet; run it without --workers"
+                            .into(),
+                });
+            }
             let exp = learner::Experiment::load(&experiment)?;
             let request = StudyRequest {
                 experiment,
@@ -359,7 +437,28 @@ async fn study(args: StudyArgs) -> Result<(), StudyError> {
         },
         study.request.jobs
     );
-    let file = run_study(&study, &Launcher { lab, extra }).await?;
+    let file = if args.workers {
+        let bin_dir = match &args.bin_dir {
+            Some(d) => d.clone(),
+            None => lab
+                .parent()
+                .map_or_else(|| PathBuf::from("."), std::path::Path::to_path_buf),
+        };
+        let listen = if args.listen.is_empty() && args.connect.is_empty() {
+            vec!["tcp/0.0.0.0:7447".to_owned()]
+        } else {
+            args.listen.clone()
+        };
+        let opts = CoordinatorOptions {
+            listen,
+            connect: args.connect.clone(),
+            bin_dir,
+            alive_timeout: Duration::from_secs(60),
+        };
+        run_distributed(&study, &opts).await?
+    } else {
+        run_study(&study, &Launcher { lab, extra }).await?
+    };
     let written = write_report(&study.dir, &file)?;
     let failed = file
         .runs
@@ -373,6 +472,29 @@ async fn study(args: StudyArgs) -> Result<(), StudyError> {
         written.len()
     );
     Ok(())
+}
+
+async fn worker(args: WorkerArgs) -> Result<(), WorkerError> {
+    let lab = std::env::current_exe()
+        .map_err(|e| WorkerError::Local(format!("locating the lab binary: {e}")))?;
+    let name = match args.name {
+        Some(n) => n,
+        None => bus::NodeName::new(&default_worker_name()).map_err(|e| {
+            WorkerError::Local(format!("the default worker name: {e}; pass --name"))
+        })?,
+    };
+    let work_dir = args.work_dir.join(name.as_str());
+    let opts = WorkerOptions {
+        connect: args.connect,
+        study: args.study,
+        name,
+        jobs: args.jobs as usize,
+        work_dir,
+        lab,
+        bin_dir: args.bin_dir,
+        find_timeout: Duration::from_secs(args.find_timeout_secs),
+    };
+    run_worker(&opts).await.map(|_| ())
 }
 
 fn keys(args: KeysArgs) -> Result<(), lab::keys::KeysError> {
@@ -402,6 +524,9 @@ async fn main() -> ExitCode {
         Command::Study(args) => study(args)
             .await
             .map_err(|e| (matches!(e, StudyError::Interrupted(_)), e.to_string())),
+        Command::Worker(args) => worker(args)
+            .await
+            .map_err(|e| (matches!(e, WorkerError::Interrupted), e.to_string())),
         Command::Keys(args) => keys(args).map_err(|e| (false, e.to_string())),
     };
     match result {

@@ -48,7 +48,7 @@ mod monitor;
 mod recording;
 mod stall;
 use monitor::{episode_line, Monitor};
-pub use recording::{resume_config, LOG_FILE, RECORDER};
+pub use recording::{resume_config, start_recorder, RecorderStart, Resume, LOG_FILE, RECORDER};
 pub use stall::StallLimits;
 
 /// Node names of the processes `lab` starts.
@@ -311,18 +311,13 @@ fn plot_paths(dir: &Path, resolved: &Resolved, monitor: &Monitor, e: &EpisodeSum
     crate::plant::plot_episode_in_background(dir, &resolved.plant, &plant_toml, e.index, &r.states);
 }
 
+/// Ctrl-C, SIGTERM, or (started by a supervisor that set
+/// [`bus::cli::PARENT_PID_ENV`], e.g. `lab worker`) the supervisor's death:
+/// a `lab run` whose worker is SIGKILLed stops its processes too.
 async fn shutdown_signal() {
-    let term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate());
-    match term {
-        Ok(mut term) => {
-            tokio::select! {
-                _ = tokio::signal::ctrl_c() => {}
-                _ = term.recv() => {}
-            }
-        }
-        Err(_) => {
-            let _ = tokio::signal::ctrl_c().await;
-        }
+    if let Err(e) = bus::cli::shutdown_signal().await {
+        tracing::warn!(reason = %e, "no signal handler; falling back to Ctrl-C only");
+        let _ = tokio::signal::ctrl_c().await;
     }
 }
 
@@ -696,21 +691,65 @@ async fn watch(
 
 /// The run's `summary.json`.
 fn summarise(run: &Run<'_>, monitor: &Monitor, wall: Duration) -> Summary {
-    let exp = &run.resolved.experiment;
+    let about = RunAbout {
+        run: run.keys.run().to_string(),
+        realtime: run.opts.realtime,
+        started: run.started,
+        wall,
+        from: run.opts.from.clone(),
+    };
+    summary_of(run.resolved, &about, monitor)
+}
+
+/// What a run's summary says about it besides its episodes.
+#[derive(Debug, Clone)]
+pub struct RunAbout {
+    /// The run namespace.
+    pub run: String,
+    /// Whether the plant stepped in real time.
+    pub realtime: bool,
+    /// When it started.
+    pub started: chrono::DateTime<chrono::Utc>,
+    /// Its wall time.
+    pub wall: Duration,
+    /// The run it started from (`--from`).
+    pub from: Option<PathBuf>,
+}
+
+fn summary_of(resolved: &Resolved, about: &RunAbout, monitor: &Monitor) -> Summary {
+    let exp = &resolved.experiment;
     let last = monitor.episodes.last();
     Summary {
         experiment: exp.name.clone(),
-        run: run.keys.run().to_string(),
+        run: about.run.clone(),
         seed: exp.seed,
         mean: exp.model.mean.to_string(),
-        realtime: run.opts.realtime,
-        started: run.started.to_rfc3339(),
-        wall_secs: wall.as_secs_f64(),
+        realtime: about.realtime,
+        started: about.started.to_rfc3339(),
+        wall_secs: about.wall.as_secs_f64(),
         final_cost: last.map(|e| e.cost),
         final_success: last.and_then(|e| e.success),
-        success_unit: run.resolved.plant.declared_unit().map(str::to_owned),
+        success_unit: resolved.plant.declared_unit().map(str::to_owned),
         total_transitions: last.map_or(0, |e| e.total_transitions),
-        from_run: run.opts.from.as_ref().map(|d| d.display().to_string()),
+        from_run: about.from.as_ref().map(|d| d.display().to_string()),
         episodes: monitor.episodes.clone(),
     }
+}
+
+/// Writes a run's results (`summary.json`, `rollouts.json`,
+/// `policies.json`, the learning curve) in `dir` from its `log.mcap` alone,
+/// read up to its cut: what a study's coordinator does for a run a worker
+/// computed elsewhere, the log having been recorded on the coordinator's
+/// disk. The episodes are paired by the same rule as live
+/// ([`recording::monitor_from_log`]), so the numbers are those `lab run`
+/// would have written; only the timings come from the log's receive times.
+pub fn write_results_from_log(
+    dir: &Path,
+    resolved: &Resolved,
+    about: &RunAbout,
+) -> Result<Summary, LabError> {
+    let monitor = recording::monitor_from_log(dir, resolved);
+    let summary = summary_of(resolved, about, &monitor);
+    results::write_all(dir, &summary, &monitor.rollouts, &monitor.policies)?;
+    Ok(summary)
 }

@@ -25,7 +25,10 @@
 //!   at the data: a paired Wilcoxon signed-rank test of the final episode's
 //!   real cost, the baseline mean (`linear`) against each other mean, over
 //!   the seeds both finished.
+//! * [`distributed`]: a study spread over machines through Zenoh (`lab
+//!   study --workers`, `lab worker`).
 
+pub mod distributed;
 pub mod figures;
 pub mod report;
 pub mod runner;

@@ -73,9 +73,20 @@ pub enum StudyError {
     /// Stopped by Ctrl-C or SIGTERM.
     #[error("interrupted; `lab study --resume {0}` runs what is missing")]
     Interrupted(String),
+    /// The study's Zenoh network failed (`--workers`).
+    #[error(transparent)]
+    Bus(#[from] bus::BusError),
+    /// The coordinator's part of one run failed (`--workers`: its recorder).
+    #[error("run {run}: {reason}")]
+    Run {
+        /// The run.
+        run: String,
+        /// What failed.
+        reason: String,
+    },
 }
 
-fn file_err(path: &Path, reason: impl std::fmt::Display) -> StudyError {
+pub(super) fn file_err(path: &Path, reason: impl std::fmt::Display) -> StudyError {
     StudyError::File {
         path: path.display().to_string(),
         reason: reason.to_string(),
@@ -323,7 +334,7 @@ fn write_atomic(path: &Path, text: &str) -> Result<(), StudyError> {
 /// The summary of a finished run folder, if it has a complete one: every
 /// episode of `exp` (a `--then` run, started `--from` another, has only
 /// the learned ones).
-fn finished(dir: &Path, exp: &Experiment, then: bool) -> Option<Summary> {
+pub(super) fn finished(dir: &Path, exp: &Experiment, then: bool) -> Option<Summary> {
     let s = crate::results::read_summary(dir).ok()??;
     let want = if then {
         exp.protocol.learn_episodes
@@ -407,7 +418,7 @@ impl Study {
         keys
     }
 
-    fn experiment_of(&self, key: &RunKey) -> &Experiment {
+    pub(super) fn experiment_of(&self, key: &RunKey) -> &Experiment {
         match (&self.then, key.then) {
             (Some(t), true) => t,
             _ => &self.experiment,
@@ -420,7 +431,7 @@ impl Study {
     }
 
     /// `study.json` for the runs so far.
-    fn file(&self, runs: &[StudyRun]) -> Result<StudyFile, StudyError> {
+    pub(super) fn file(&self, runs: &[StudyRun]) -> Result<StudyFile, StudyError> {
         let mut runs = runs.to_vec();
         let order = |k: &RunKey| {
             let mean = self.request.means.iter().position(|m| *m == k.mean);
@@ -440,7 +451,7 @@ impl Study {
         })
     }
 
-    fn write(&self, runs: &[StudyRun]) -> Result<(), StudyError> {
+    pub(super) fn write(&self, runs: &[StudyRun]) -> Result<(), StudyError> {
         let path = self.dir.join(STUDY_JSON);
         let text =
             serde_json::to_string_pretty(&self.file(runs)?).map_err(|e| file_err(&path, e))?;
@@ -507,7 +518,7 @@ impl Launcher {
 }
 
 /// The study's progress bar: runs done, running and failed, with the ETA.
-fn progress(total: usize) -> ProgressBar {
+pub(super) fn progress(total: usize) -> ProgressBar {
     let bar = ProgressBar::new(total as u64);
     bar.set_style(
         ProgressStyle::with_template(
@@ -519,45 +530,78 @@ fn progress(total: usize) -> ProgressBar {
     bar
 }
 
-async fn shutdown_signal() {
+pub(super) async fn shutdown_signal() {
     if bus::cli::shutdown_signal().await.is_err() {
         // No handler could be installed: never resolve (the study runs on).
         std::future::pending::<()>().await;
     }
 }
 
-/// Runs every missing run of `study`, `jobs` at a time; returns
-/// `study.json` as written.
-pub async fn run_study(study: &Study, launcher: &Launcher) -> Result<StudyFile, StudyError> {
+/// Sets aside the folder of an interrupted or failed attempt of `key`
+/// (`<name>.attempt-<k>`), so that it is run again from scratch and the
+/// failed attempt stays there to look at.
+pub(super) fn set_aside(study: &Study, key: &RunKey) -> Result<(), StudyError> {
+    let runs_dir = study.dir.join(RUNS_DIR);
+    let dir = study.run_dir(key);
+    if dir.exists() {
+        let aside = (1..)
+            .map(|k| runs_dir.join(format!("{}.attempt-{k}", key.dir_name())))
+            .find(|p| !p.exists())
+            .unwrap_or_else(|| runs_dir.join(format!("{}.old", key.dir_name())));
+        std::fs::rename(&dir, &aside).map_err(|e| file_err(&dir, e))?;
+    }
+    Ok(())
+}
+
+/// The study's runs already done (their entries) and those to run, in
+/// order; earlier attempts of the latter set aside; `study.json` written.
+pub(super) fn plan(study: &Study) -> Result<(Vec<StudyRun>, Vec<RunKey>), StudyError> {
     let runs_dir = study.dir.join(RUNS_DIR);
     std::fs::create_dir_all(&runs_dir).map_err(|e| file_err(&runs_dir, e))?;
-    let keys = study.keys();
     let mut results: Vec<StudyRun> = Vec::new();
     let mut todo: Vec<RunKey> = Vec::new();
-    for key in &keys {
-        let dir = study.run_dir(key);
-        match finished(&dir, study.experiment_of(key), key.then) {
-            Some(summary) => results.push(StudyRun {
-                key: key.clone(),
-                status: RunStatus::Done,
-                dir: format!("{RUNS_DIR}/{}", key.dir_name()),
-                error: None,
-                summary: Some(summary),
-            }),
+    for key in study.keys() {
+        match finished(&study.run_dir(&key), study.experiment_of(&key), key.then) {
+            Some(summary) => results.push(StudyRun::done(key, summary)),
             None => {
-                if dir.exists() {
-                    // An interrupted or failed attempt: kept aside, rerun.
-                    let aside = (1..)
-                        .map(|k| runs_dir.join(format!("{}.attempt-{k}", key.dir_name())))
-                        .find(|p| !p.exists())
-                        .unwrap_or_else(|| runs_dir.join(format!("{}.old", key.dir_name())));
-                    std::fs::rename(&dir, &aside).map_err(|e| file_err(&dir, e))?;
-                }
-                todo.push(key.clone());
+                set_aside(study, &key)?;
+                todo.push(key);
             }
         }
     }
     study.write(&results)?;
+    Ok((results, todo))
+}
+
+impl StudyRun {
+    /// A finished run's entry.
+    pub fn done(key: RunKey, summary: Summary) -> Self {
+        StudyRun {
+            dir: format!("{RUNS_DIR}/{}", key.dir_name()),
+            key,
+            status: RunStatus::Done,
+            error: None,
+            summary: Some(summary),
+        }
+    }
+
+    /// A failed run's entry.
+    pub fn failed(key: RunKey, error: String) -> Self {
+        StudyRun {
+            dir: format!("{RUNS_DIR}/{}", key.dir_name()),
+            key,
+            status: RunStatus::Failed,
+            error: Some(error),
+            summary: None,
+        }
+    }
+}
+
+/// Runs every missing run of `study`, `jobs` at a time; returns
+/// `study.json` as written.
+pub async fn run_study(study: &Study, launcher: &Launcher) -> Result<StudyFile, StudyError> {
+    let (mut results, mut todo) = plan(study)?;
+    let keys = study.keys();
     let bar = progress(keys.len());
     bar.set_position(results.len() as u64);
     let t0 = Instant::now();
@@ -634,13 +678,7 @@ pub async fn run_study(study: &Study, launcher: &Launcher) -> Result<StudyFile, 
             None
         };
         let entry = match summary {
-            Some(summary) => StudyRun {
-                dir: format!("{RUNS_DIR}/{}", key.dir_name()),
-                key,
-                status: RunStatus::Done,
-                error: None,
-                summary: Some(summary),
-            },
+            Some(summary) => StudyRun::done(key, summary),
             None => {
                 failed += 1;
                 let tail = children.tail(&exit.name).join("\n");
@@ -654,13 +692,7 @@ pub async fn run_study(study: &Study, launcher: &Launcher) -> Result<StudyFile, 
                     key.dir_name(),
                     describe(exit.status)
                 ));
-                StudyRun {
-                    dir: format!("{RUNS_DIR}/{}", key.dir_name()),
-                    key,
-                    status: RunStatus::Failed,
-                    error: Some(error),
-                    summary: None,
-                }
+                StudyRun::failed(key, error)
             }
         };
         results.push(entry);
