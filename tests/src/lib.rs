@@ -197,6 +197,19 @@ pub fn assert_json_channel(log: &runlog::LogFile, suffix: &str, type_name: &str)
     );
 }
 
+/// A `lab` command with `args`: info-level logs, stdin closed, stdout and
+/// stderr piped, killed when dropped.
+pub fn lab_command(args: &[&std::ffi::OsStr]) -> Command {
+    let mut cmd = Command::new(bin("lab"));
+    cmd.args(args)
+        .env("RUST_LOG", "info,zenoh=warn")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .kill_on_drop(true);
+    cmd
+}
+
 /// A `lab run` command: embedded router on `tcp/127.0.0.1:<port>`, run
 /// namespace `run`, results under `out`; stdout and stderr piped.
 pub fn lab_run(experiment: &Path, out: &Path, run: &str, port: u16) -> Command {
@@ -206,20 +219,13 @@ pub fn lab_run(experiment: &Path, out: &Path, run: &str, port: u16) -> Command {
 /// [`lab_run`] with the embedded router listening on `listen` (e.g. a
 /// `tls/` endpoint for secure mode).
 pub fn lab_run_on(experiment: &Path, out: &Path, run: &str, listen: &str) -> Command {
-    let mut cmd = Command::new(bin("lab"));
-    cmd.arg("run")
-        .arg(experiment)
-        .arg("--out")
+    // Info-level logs of lab and (through it) of every child.
+    let mut cmd = lab_command(&["run".as_ref(), experiment.as_os_str()]);
+    cmd.arg("--out")
         .arg(out)
         .args(["--run", run])
         .arg("--listen")
-        .arg(listen)
-        // Info-level logs of lab and (through it) of every child.
-        .env("RUST_LOG", "info,zenoh=warn")
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .kill_on_drop(true);
+        .arg(listen);
     cmd
 }
 

@@ -18,36 +18,14 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test code: panics are the assertions
 
 use e2e_tests::{
-    assert_success, bin, client, finish, free_port, read_json, temp_dir, valve_experiment,
-    wait_listening, EVENT_WAIT, RUN_WAIT,
+    assert_success, client, finish, free_port, lab_command as lab, read_json, run_dir as study_dir,
+    temp_dir, valve_experiment, wait_listening, EVENT_WAIT, RUN_WAIT,
 };
 use serde_json::Value;
 use std::ffi::OsStr;
-use std::path::{Path, PathBuf};
-use std::process::Stdio;
+use std::path::Path;
 use tokio::io::{AsyncBufReadExt, BufReader};
-use tokio::process::{Child, Command};
-
-fn lab(args: &[&OsStr]) -> Command {
-    let mut cmd = Command::new(bin("lab"));
-    cmd.args(args)
-        .env("RUST_LOG", "info,zenoh=warn")
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .kill_on_drop(true);
-    cmd
-}
-
-fn study_dir(out: &Path) -> PathBuf {
-    let dirs: Vec<PathBuf> = std::fs::read_dir(out)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.is_dir())
-        .collect();
-    assert_eq!(dirs.len(), 1, "{dirs:?}");
-    dirs[0].clone()
-}
+use tokio::process::Child;
 
 /// `study.json`'s runs by (mean, seed), with what may differ between
 /// machines removed (see the module docs).

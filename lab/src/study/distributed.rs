@@ -963,11 +963,13 @@ async fn find_study(
                 return StudyKeys::new(one).map_err(|e| WorkerError::Study(e.to_string()));
             }
             [] if Instant::now() < deadline => tokio::time::sleep(Duration::from_secs(1)).await,
-            [] => return Err(WorkerError::Study(format!(
+            [] => {
+                return Err(WorkerError::Study(format!(
                 "no study answered on {} within {:?} (is `lab study … --workers` running there?)",
                 opts.connect.join(", "),
                 opts.find_timeout
-            ))),
+            )))
+            }
             many => {
                 return Err(WorkerError::Study(format!(
                     "several studies on this network ({}): pass --study ID",
