@@ -78,7 +78,8 @@ enum Command {
     /// records it), and reports it. Runs only what the coordinator of the
     /// study it joined hands it (study id, version, its own name, run
     /// namespace, mean and seed checked; the plant must be a program of the
-    /// worker's own binary directory). Ends when the coordinator leaves.
+    /// worker's own binary directory). Ends when the study is finished, or
+    /// when its coordinator leaves.
     ///
     /// Example: lab worker --connect tcp/study-host:7447 --jobs 2
     Worker(WorkerArgs),
