@@ -451,6 +451,7 @@ mod tests {
         for (channel, expected) in [
             (Channel::Episode, Some("l")),
             (Channel::Policy, Some("l")),
+            (Channel::Prediction, Some("l")),
             (Channel::State, Some("p")),
             (Channel::Rollout, Some("p")),
             (Channel::Action, Some("r")),

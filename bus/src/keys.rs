@@ -10,6 +10,7 @@
 //! | `pilco/<run>/action` | [`ActionMsg`](crate::ActionMsg) |
 //! | `pilco/<run>/rollout` | [`RolloutMsg`](crate::RolloutMsg) |
 //! | `pilco/<run>/policy` | [`PolicyMsg`](crate::PolicyMsg) (publication and queryable) |
+//! | `pilco/<run>/prediction` | [`PredictionMsg`](crate::PredictionMsg) |
 //! | `pilco/<run>/status/<node>` | [`StatusMsg`](crate::StatusMsg) |
 //! | `pilco/<run>/alive/<node>` | liveliness token, no payload |
 //!
@@ -216,6 +217,8 @@ pub enum Channel {
     Rollout,
     /// `policy`: [`PolicyMsg`](crate::PolicyMsg).
     Policy,
+    /// `prediction`: [`PredictionMsg`](crate::PredictionMsg).
+    Prediction,
     /// `status/<node>`: [`StatusMsg`](crate::StatusMsg).
     Status(NodeName),
     /// `alive/<node>`: liveliness token.
@@ -231,6 +234,7 @@ impl Channel {
             Channel::Action => "action".into(),
             Channel::Rollout => "rollout".into(),
             Channel::Policy => "policy".into(),
+            Channel::Prediction => "prediction".into(),
             Channel::Status(node) => format!("status/{node}"),
             Channel::Alive(node) => format!("alive/{node}"),
         }
@@ -308,6 +312,7 @@ impl RunKeys {
             "action" => Some(Channel::Action),
             "rollout" => Some(Channel::Rollout),
             "policy" => Some(Channel::Policy),
+            "prediction" => Some(Channel::Prediction),
             _ => {
                 let (kind, node) = rest.split_once('/')?;
                 let node = NodeName::new(node).ok()?;
@@ -336,6 +341,10 @@ mod tests {
         assert_eq!(keys.key_str(&Channel::Rollout), "pilco/valve-42/rollout");
         assert_eq!(keys.key_str(&Channel::Policy), "pilco/valve-42/policy");
         assert_eq!(
+            keys.key_str(&Channel::Prediction),
+            "pilco/valve-42/prediction"
+        );
+        assert_eq!(
             keys.key_str(&Channel::Status(node.clone())),
             "pilco/valve-42/status/sim-valve"
         );
@@ -356,6 +365,7 @@ mod tests {
             Channel::Action,
             Channel::Rollout,
             Channel::Policy,
+            Channel::Prediction,
             Channel::Status(node.clone()),
             Channel::Alive(node),
         ] {

@@ -33,6 +33,7 @@
 //! | `pilco/<run>/action` | runner → plant | [`ActionMsg`] | reliable, block, express |
 //! | `pilco/<run>/rollout` | plant → learner | [`RolloutMsg`] | reliable, block |
 //! | `pilco/<run>/policy` | learner → runner; also a queryable | [`PolicyMsg`] | reliable, block |
+//! | `pilco/<run>/prediction` | learner → lab, recorder | [`PredictionMsg`] | reliable, block |
 //! | `pilco/<run>/status/<node>` | any → lab | [`StatusMsg`] | may drop |
 //! | `pilco/<run>/alive/<node>` | liveliness token | none | |
 //!
@@ -47,7 +48,7 @@
 //! | JSON | `application/json;pilco/<Type>/v1` |
 //!
 //! with `<Type>` one of `EpisodeRequest`, `StateMsg`, `ActionMsg`,
-//! `RolloutMsg`, `PolicyMsg`, `StatusMsg`. Every receiver accepts both
+//! `RolloutMsg`, `PolicyMsg`, `StatusMsg`, `PredictionMsg`. Every receiver accepts both
 //! formats, chosen per sample by the encoding, and rejects (logging the key
 //! and the reason at error level, then carrying on) an unknown encoding, a
 //! missing or foreign schema tag, another schema version, a payload that
@@ -183,8 +184,8 @@ pub use error::BusError;
 pub use keys::{Channel, NameError, NodeName, RunKeys, RunName};
 pub use messages::{
     ActionBounds, ActionMsg, ControllerParams, Delivery, Dims, EpisodeMode, EpisodeRequest,
-    Message, Phase, PolicyMsg, RolloutMsg, StateMsg, StatusMsg, Timing, ValidationError,
-    SCHEMA_VERSION,
+    Message, ModelKind, Phase, PolicyMsg, PredictionMsg, RolloutMsg, StateMsg, StatusMsg, Timing,
+    ValidationError, MAX_PREDICTION_STATE_DIM, SCHEMA_VERSION,
 };
 pub use ownership::{Role, RunNodes, Write, Writer};
 pub use registry::{AnyMessage, KnownType, SchemaError};

@@ -351,6 +351,83 @@ pub struct StatusMsg {
     pub message: String,
 }
 
+/// Which dynamics model made a [`PredictionMsg`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+#[non_exhaustive]
+pub enum ModelKind {
+    /// The full Gaussian process (every transition a support point).
+    Full,
+    /// The sparse GP (FITC) with `inducing` inducing inputs.
+    Sparse,
+}
+
+/// Largest state dimension a [`PredictionMsg`] may carry when the receiver
+/// does not know the plant's (it bounds the covariance rows' length check).
+pub const MAX_PREDICTION_STATE_DIM: usize = 1024;
+
+/// `pilco/<run>/prediction`, learner → lab, recorder: what the learner's
+/// model predicts for the policy it publishes (published just before the
+/// [`PolicyMsg`] of the same version). The state distribution over the
+/// horizon, `x_t ~ N(m_t, S_t)` for `t = 0..=H` (`m_0`, `S_0`: the start
+/// distribution), under the optimised policy and the trained model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PredictionMsg {
+    /// The version of the policy this prediction is of.
+    pub policy_version: u64,
+    /// The index of the episode the policy is learned for (as in the
+    /// learner's [`StatusMsg::episode`] of the iteration).
+    pub episode: u64,
+    /// The model that made the prediction.
+    pub model: ModelKind,
+    /// Inducing inputs of the sparse model (`model = sparse` only).
+    #[serde(default)]
+    pub inducing: Option<u32>,
+    /// Transitions the model was trained on.
+    pub transitions: u64,
+    /// Predicted expected cost `J(θ)` of the policy.
+    pub predicted_j: f64,
+    /// Negative log marginal likelihood of the trained model (FITC's for
+    /// the sparse model), summed over outputs.
+    pub nlml: f64,
+    /// Predicted state means `m_0 .. m_H`, each `state_dim` long.
+    pub means: Vec<Vec<f64>>,
+    /// Predicted state covariances `S_0 .. S_H`, each row-major,
+    /// `state_dim²` long, symmetric with a nonnegative diagonal.
+    pub covariances: Vec<Vec<f64>>,
+}
+
+impl ModelKind {
+    /// The model for humans: `"full GP"` or `"sparse GP (FITC, M = 300)"`.
+    pub fn describe(self, inducing: Option<u32>) -> String {
+        match (self, inducing) {
+            (ModelKind::Sparse, Some(m)) => format!("sparse GP (FITC, M = {m})"),
+            (ModelKind::Sparse, None) => "sparse GP (FITC)".to_owned(),
+            (ModelKind::Full, _) => "full GP".to_owned(),
+        }
+    }
+}
+
+impl PredictionMsg {
+    /// Which model made it, for humans ([`ModelKind::describe`]).
+    pub fn model_description(&self) -> String {
+        self.model.describe(self.inducing)
+    }
+
+    /// The predicted variances of state `i` over the horizon (the diagonal
+    /// of each `S_t`), if `i` is a state index.
+    pub fn variances(&self, i: usize) -> Option<Vec<f64>> {
+        let d = self.means.first()?.len();
+        if i >= d {
+            return None;
+        }
+        self.covariances
+            .iter()
+            .map(|s| s.get(i * d + i).copied())
+            .collect()
+    }
+}
+
 // ---------------------------------------------------------------------------
 // Validation helpers.
 
@@ -616,6 +693,66 @@ impl Message for StatusMsg {
     }
 }
 
+impl Message for PredictionMsg {
+    const TYPE_NAME: &'static str = "PredictionMsg";
+    const DELIVERY: Delivery = Delivery::Reliable;
+
+    fn validate(&self, dims: &Dims) -> Result<(), ValidationError> {
+        let d = check_rows("means", &self.means, dims.state_dim)?;
+        if dims.state_dim.is_none() && d > MAX_PREDICTION_STATE_DIM {
+            return Err(ValidationError::OutOfRange {
+                field: "means[0]".into(),
+                reason: format!(
+                    "{d} states, more than the {MAX_PREDICTION_STATE_DIM} a prediction may carry"
+                ),
+            });
+        }
+        check_len(
+            "covariances",
+            self.covariances.len(),
+            self.means.len(),
+            "one covariance per mean",
+        )?;
+        check_rows("covariances", &self.covariances, Some(d * d))?;
+        for (t, s) in self.covariances.iter().enumerate() {
+            for i in 0..d {
+                if s[i * d + i] < 0.0 {
+                    return Err(ValidationError::OutOfRange {
+                        field: format!("covariances[{t}][{}]", i * d + i),
+                        reason: format!("variance {} is negative", s[i * d + i]),
+                    });
+                }
+                for j in 0..i {
+                    let (a, b) = (s[i * d + j], s[j * d + i]);
+                    let scale = a.abs().max(b.abs()).max(f64::MIN_POSITIVE);
+                    if (a - b).abs() > 1e-9 * scale {
+                        return Err(ValidationError::OutOfRange {
+                            field: format!("covariances[{t}][{}]", i * d + j),
+                            reason: format!("not symmetric: {a} against {b} at [{}]", j * d + i),
+                        });
+                    }
+                }
+            }
+        }
+        check_scalar("predicted_j", self.predicted_j)?;
+        check_scalar("nlml", self.nlml)?;
+        match (self.model, self.inducing) {
+            (ModelKind::Sparse, None) => Err(ValidationError::Empty {
+                field: "inducing".into(),
+            }),
+            (ModelKind::Sparse, Some(0)) => Err(ValidationError::OutOfRange {
+                field: "inducing".into(),
+                reason: "a sparse model has at least one inducing input".into(),
+            }),
+            (ModelKind::Full, Some(m)) => Err(ValidationError::OutOfRange {
+                field: "inducing".into(),
+                reason: format!("{m} inducing inputs given for the full GP, which has none"),
+            }),
+            _ => Ok(()),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -630,6 +767,76 @@ mod tests {
             step_costs: vec![1.0, 0.5, 0.0],
             cost: 1.5,
         }
+    }
+
+    fn prediction() -> PredictionMsg {
+        PredictionMsg {
+            policy_version: 1,
+            episode: 1,
+            model: ModelKind::Full,
+            inducing: None,
+            transitions: 15,
+            predicted_j: 4.5,
+            nlml: -20.0,
+            means: vec![vec![10.0, 0.0], vec![31.5, 60.0]],
+            covariances: vec![vec![0.04, 0.0, 0.0, 1.0], vec![2.25, 0.5, 0.5, 16.0]],
+        }
+    }
+
+    #[test]
+    fn prediction_validation_names_what_is_wrong() {
+        prediction().validate(&Dims::new(2, 1)).unwrap();
+        prediction().validate(&Dims::ANY).unwrap();
+        assert_eq!(prediction().variances(1), Some(vec![1.0, 16.0]));
+        assert_eq!(prediction().variances(2), None);
+        let sparse = PredictionMsg {
+            model: ModelKind::Sparse,
+            inducing: Some(40),
+            ..prediction()
+        };
+        sparse.validate(&Dims::ANY).unwrap();
+        assert_eq!(sparse.model_description(), "sparse GP (FITC, M = 40)");
+        assert_eq!(prediction().model_description(), "full GP");
+        let err = |m: PredictionMsg, dims: Dims| m.validate(&dims).unwrap_err().to_string();
+        let mut m = prediction();
+        m.covariances[1][3] = -1.0;
+        assert!(err(m, Dims::ANY).contains("covariances[1][3]"));
+        let mut m = prediction();
+        m.covariances[1][1] = 0.7;
+        let e = err(m, Dims::ANY);
+        assert!(
+            e.contains("covariances[1][2]") && e.contains("not symmetric"),
+            "{e}"
+        );
+        let mut m = prediction();
+        m.covariances.pop();
+        assert!(err(m, Dims::ANY).contains("one covariance per mean"));
+        let mut m = prediction();
+        m.covariances[0].pop();
+        assert!(err(m, Dims::ANY).contains("covariances[0]"));
+        assert!(err(prediction(), Dims::new(3, 1)).contains("means[0]"));
+        let mut m = prediction();
+        m.means[1][0] = f64::NAN;
+        assert!(err(m, Dims::ANY).contains("means[1][0]"));
+        let mut m = prediction();
+        m.predicted_j = f64::INFINITY;
+        assert!(err(m, Dims::ANY).contains("predicted_j"));
+        let m = PredictionMsg {
+            model: ModelKind::Sparse,
+            ..prediction()
+        };
+        assert!(err(m, Dims::ANY).contains("inducing"));
+        let m = PredictionMsg {
+            inducing: Some(3),
+            ..prediction()
+        };
+        assert!(err(m, Dims::ANY).contains("full GP"));
+        let m = PredictionMsg {
+            means: Vec::new(),
+            covariances: Vec::new(),
+            ..prediction()
+        };
+        assert!(err(m, Dims::ANY).contains("`means` is empty"));
     }
 
     #[test]

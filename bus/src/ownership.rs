@@ -6,6 +6,7 @@
 //! |---|---|---|
 //! | `episode` | the learner | put |
 //! | `policy` | the learner | put, and the queryable (declaration and replies) |
+//! | `prediction` | the learner | put |
 //! | `state`, `rollout` | the plant | put |
 //! | `action` | the runner | put |
 //! | `status/<node>` | `<node>` | put |
@@ -67,10 +68,11 @@ pub enum Writer {
 
 /// The channels written by one role (not counting every node's own
 /// `status/<node>` and `alive/<node>`), with how.
-const ROLE_WRITES: [(Channel, Role, Write); 6] = [
+const ROLE_WRITES: [(Channel, Role, Write); 7] = [
     (Channel::Episode, Role::Learner, Write::Put),
     (Channel::Policy, Role::Learner, Write::Put),
     (Channel::Policy, Role::Learner, Write::Queryable),
+    (Channel::Prediction, Role::Learner, Write::Put),
     (Channel::State, Role::Plant, Write::Put),
     (Channel::Rollout, Role::Plant, Write::Put),
     (Channel::Action, Role::Runner, Write::Put),
@@ -167,6 +169,10 @@ mod tests {
                 (Writer::Role(Role::Learner), Write::Put),
                 (Writer::Role(Role::Learner), Write::Queryable)
             ]
+        );
+        assert_eq!(
+            Channel::Prediction.writers(),
+            [(Writer::Role(Role::Learner), Write::Put)]
         );
         assert_eq!(
             Channel::State.writers(),

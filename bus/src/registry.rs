@@ -1,7 +1,7 @@
 //! The registry of wire types: every message type of the protocol, by name,
 //! schema name and encoding, and decoding of any of them.
 //!
-//! [`KnownType`] names the six message types at [`SCHEMA_VERSION`];
+//! [`KnownType`] names the seven message types at [`SCHEMA_VERSION`];
 //! [`AnyMessage`] holds a decoded message of any of them. A log reader, a
 //! recorder or a bridge that sees a payload with its encoding text finds
 //! the type and decodes it here, without a transport. Names:
@@ -21,8 +21,8 @@ use crate::codec::{
     decode_parts, encoding_text, parse_encoding, DecodeError, EncodingText, WireFormat,
 };
 use crate::messages::{
-    ActionMsg, Delivery, Dims, EpisodeRequest, Message, PolicyMsg, RolloutMsg, StateMsg, StatusMsg,
-    SCHEMA_VERSION,
+    ActionMsg, Delivery, Dims, EpisodeRequest, Message, PolicyMsg, PredictionMsg, RolloutMsg,
+    StateMsg, StatusMsg, SCHEMA_VERSION,
 };
 use serde_json::Value;
 use std::fmt;
@@ -44,6 +44,8 @@ pub enum KnownType {
     PolicyMsg,
     /// [`StatusMsg`].
     StatusMsg,
+    /// [`PredictionMsg`].
+    PredictionMsg,
 }
 
 /// Runs `$body` with `$m` bound to the Rust type of `$kt`.
@@ -74,6 +76,10 @@ macro_rules! with_type {
                 type $m = $crate::messages::StatusMsg;
                 $body
             }
+            KnownType::PredictionMsg => {
+                type $m = $crate::messages::PredictionMsg;
+                $body
+            }
         }
     };
 }
@@ -84,13 +90,14 @@ pub(crate) use with_type;
 
 impl KnownType {
     /// Every known type.
-    pub const ALL: [KnownType; 6] = [
+    pub const ALL: [KnownType; 7] = [
         KnownType::EpisodeRequest,
         KnownType::StateMsg,
         KnownType::ActionMsg,
         KnownType::RolloutMsg,
         KnownType::PolicyMsg,
         KnownType::StatusMsg,
+        KnownType::PredictionMsg,
     ];
 
     /// The bus type name, e.g. `StateMsg` ([`Message::TYPE_NAME`]).
@@ -203,6 +210,8 @@ pub enum AnyMessage {
     PolicyMsg(PolicyMsg),
     /// `status/<node>`.
     StatusMsg(StatusMsg),
+    /// `prediction`.
+    PredictionMsg(PredictionMsg),
 }
 
 macro_rules! any_from {
@@ -243,7 +252,8 @@ any_from!(
     ActionMsg,
     RolloutMsg,
     PolicyMsg,
-    StatusMsg
+    StatusMsg,
+    PredictionMsg
 );
 
 #[cfg(test)]
@@ -318,6 +328,18 @@ pub(crate) mod tests {
                 message: "hello".into(),
             }
             .into(),
+            crate::messages::PredictionMsg {
+                policy_version: 2,
+                episode: 3,
+                model: crate::messages::ModelKind::Sparse,
+                inducing: Some(40),
+                transitions: 45,
+                predicted_j: 3.25,
+                nlml: -12.5,
+                means: vec![vec![10.0, 0.0], vec![20.0, 1.5]],
+                covariances: vec![vec![0.04, 0.0, 0.0, 1.0], vec![0.5, 0.1, 0.1, 2.0]],
+            }
+            .into(),
         ]
     }
 
@@ -338,6 +360,7 @@ pub(crate) mod tests {
         assert_eq!(KnownType::StateMsg.delivery(), Delivery::Interactive);
         assert_eq!(KnownType::StatusMsg.delivery(), Delivery::BestEffort);
         assert_eq!(KnownType::RolloutMsg.delivery(), Delivery::Reliable);
+        assert_eq!(KnownType::PredictionMsg.delivery(), Delivery::Reliable);
     }
 
     #[cfg(feature = "transport")]

@@ -24,7 +24,7 @@
 //! variant order as declared), which the recorder's CSV export flattens
 //! messages by.
 
-use crate::messages::{ControllerParams, EpisodeMode, Message, Phase, SCHEMA_VERSION};
+use crate::messages::{ControllerParams, EpisodeMode, Message, ModelKind, Phase, SCHEMA_VERSION};
 use crate::registry::{with_type, KnownType, SchemaError};
 use serde_json::{json, Map, Value};
 use serde_reflection::{
@@ -212,6 +212,9 @@ fn trace_shape<M: Message>() -> Result<Shape, String> {
     let (_, phases) = tracer
         .trace_simple_type::<Phase>()
         .map_err(|e| e.to_string())?;
+    let (_, models) = tracer
+        .trace_simple_type::<ModelKind>()
+        .map_err(|e| e.to_string())?;
     let (format, samples) = tracer.trace_simple_type::<M>().map_err(|e| e.to_string())?;
     let registry = tracer.registry().map_err(|e| e.to_string())?;
 
@@ -242,7 +245,7 @@ fn trace_shape<M: Message>() -> Result<Shape, String> {
     probe(&format, samples, &|v| {
         serde_json::from_value::<M>(v).is_ok()
     });
-    let enum_probes: [(&str, Vec<Value>, Check<'_>); 3] = [
+    let enum_probes: [(&str, Vec<Value>, Check<'_>); 4] = [
         (
             "EpisodeMode",
             modes
@@ -266,6 +269,14 @@ fn trace_shape<M: Message>() -> Result<Shape, String> {
                 .filter_map(|s| serde_json::to_value(s).ok())
                 .collect(),
             &|v| serde_json::from_value::<Phase>(v).is_ok(),
+        ),
+        (
+            "ModelKind",
+            models
+                .iter()
+                .filter_map(|s| serde_json::to_value(s).ok())
+                .collect(),
+            &|v| serde_json::from_value::<ModelKind>(v).is_ok(),
         ),
     ];
     for (name, samples, check) in enum_probes {

@@ -254,8 +254,9 @@ mod tests {
         assert_eq!(acl["enabled"], true);
         let k = |s: &str| format!("pilco/r1/{s}");
         let everyone = ["learner", "valve", "policy-runner", "recorder", "lab"];
-        let cases: [(&str, &str, &[&str]); 11] = [
+        let cases: [(&str, &str, &[&str]); 12] = [
             ("put", &k("episode"), &["learner"]),
+            ("put", &k("prediction"), &["learner"]),
             ("put", &k("policy"), &["learner"]),
             ("declare_queryable", &k("policy"), &["learner"]),
             ("reply", &k("policy"), &["learner"]),

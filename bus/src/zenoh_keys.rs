@@ -41,6 +41,7 @@ pub(crate) struct ZenohKeys {
     action: OwnedKeyExpr,
     rollout: OwnedKeyExpr,
     policy: OwnedKeyExpr,
+    prediction: OwnedKeyExpr,
     status_prefix: OwnedKeyExpr,
     alive_prefix: OwnedKeyExpr,
     status_all: OwnedKeyExpr,
@@ -60,6 +61,7 @@ impl ZenohKeys {
             action: &prefix / chunk("action")?,
             rollout: &prefix / chunk("rollout")?,
             policy: &prefix / chunk("policy")?,
+            prediction: &prefix / chunk("prediction")?,
             status_all: &status_prefix / chunk("*")?,
             alive_all: &alive_prefix / chunk("*")?,
             all: &prefix / chunk("**")?,
@@ -113,6 +115,11 @@ impl RunKeys {
     /// `pilco/<run>/policy`.
     pub fn policy(&self) -> KeyExpr<'static> {
         self.zenoh().policy.clone().into()
+    }
+
+    /// `pilco/<run>/prediction`.
+    pub fn prediction(&self) -> KeyExpr<'static> {
+        self.zenoh().prediction.clone().into()
     }
 
     /// `pilco/<run>/status/<node>`.
@@ -178,6 +185,7 @@ mod tests {
             (Channel::Action, keys.action()),
             (Channel::Rollout, keys.rollout()),
             (Channel::Policy, keys.policy()),
+            (Channel::Prediction, keys.prediction()),
             (Channel::Status(node.clone()), keys.status(&node)),
             (Channel::Alive(node.clone()), keys.alive(&node)),
         ] {
@@ -196,6 +204,7 @@ mod tests {
             keys.action(),
             keys.rollout(),
             keys.policy(),
+            keys.prediction(),
             keys.status(&node),
             keys.alive(&node),
         ] {
@@ -215,6 +224,7 @@ mod tests {
         assert_eq!(keys.classify(&keys.action()), Some(Channel::Action));
         assert_eq!(keys.classify(&keys.rollout()), Some(Channel::Rollout));
         assert_eq!(keys.classify(&keys.policy()), Some(Channel::Policy));
+        assert_eq!(keys.classify(&keys.prediction()), Some(Channel::Prediction));
         assert_eq!(
             keys.classify(&keys.status(&node)),
             Some(Channel::Status(node.clone()))

@@ -21,8 +21,8 @@
 
 use bus::codec::{decode_parts, encode_payload};
 use bus::messages::{
-    ActionBounds, ActionMsg, ControllerParams, Dims, EpisodeMode, EpisodeRequest, Message, Phase,
-    PolicyMsg, RolloutMsg, StateMsg, StatusMsg, Timing,
+    ActionBounds, ActionMsg, ControllerParams, Dims, EpisodeMode, EpisodeRequest, Message,
+    ModelKind, Phase, PolicyMsg, PredictionMsg, RolloutMsg, StateMsg, StatusMsg, Timing,
 };
 use bus::schema::{shape, Container, Shape, Ty, Variant};
 use bus::{KnownType, WireFormat};
@@ -212,6 +212,20 @@ fn examples() -> Vec<Example> {
                     secs: 0.75,
                 }],
                 message: String::new(),
+            },
+        ),
+        example(
+            "PredictionMsg",
+            PredictionMsg {
+                policy_version: 1,
+                episode: 1,
+                model: ModelKind::Full,
+                inducing: None,
+                transitions: 15,
+                predicted_j: 4.5,
+                nlml: -20.25,
+                means: vec![vec![10.0, 0.0], vec![31.5, 60.0]],
+                covariances: vec![vec![0.04, 0.0, 0.0, 1.0], vec![2.25, 0.5, 0.5, 16.0]],
             },
         ),
     ]
