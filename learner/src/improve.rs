@@ -273,17 +273,52 @@ pub struct Improvement {
     pub status: String,
     /// Predicted state means `m_0 .. m_H` of the optimised policy.
     pub predicted_means: Vec<Vec<f64>>,
+    /// Predicted state covariances `S_0 .. S_H` of the optimised policy,
+    /// each row-major (`D²` long).
+    pub predicted_covariances: Vec<Vec<f64>>,
 }
 
 impl Improvement {
     /// Which model was trained, for status lines and summaries:
     /// `"full GP"`, `"sparse GP (FITC, M = 200)"`, or `"no model"`.
     pub fn model_description(&self) -> String {
-        match (self.model_kind, self.inducing) {
-            ("sparse", Some(m)) => format!("sparse GP (FITC, M = {m})"),
-            ("full", _) => "full GP".to_owned(),
-            (other, _) => format!("{other} model"),
+        let inducing = self.inducing.and_then(|m| u32::try_from(m).ok());
+        match self.model_kind {
+            "sparse" => bus::ModelKind::Sparse.describe(inducing),
+            "full" => bus::ModelKind::Full.describe(None),
+            other => format!("{other} model"),
         }
+    }
+
+    /// What the model predicts for the optimised policy, as the learner
+    /// publishes it on `pilco/<run>/prediction` with the policy of version
+    /// `policy_version`, learned for episode `episode`; `None` when there is
+    /// no prediction (a failed iteration) or its numbers are not finite.
+    pub fn prediction(&self, policy_version: u64, episode: u32) -> Option<bus::PredictionMsg> {
+        if self.predicted_means.is_empty() {
+            return None;
+        }
+        let model = match self.model_kind {
+            "sparse" => bus::ModelKind::Sparse,
+            "full" => bus::ModelKind::Full,
+            _ => return None,
+        };
+        let msg = bus::PredictionMsg {
+            policy_version,
+            episode: u64::from(episode),
+            model,
+            inducing: match model {
+                bus::ModelKind::Sparse => self.inducing.and_then(|m| u32::try_from(m).ok()),
+                _ => None,
+            },
+            transitions: self.transitions as u64,
+            predicted_j: self.predicted_j,
+            nlml: self.nlml,
+            means: self.predicted_means.clone(),
+            covariances: self.predicted_covariances.clone(),
+        };
+        use bus::Message as _;
+        msg.validate(&bus::Dims::ANY).ok().map(|()| msg)
     }
 
     /// The record of an iteration that failed with `reason` and kept
@@ -303,6 +338,7 @@ impl Improvement {
             iterations: 0,
             status: format!("failed, previous policy kept: {reason}"),
             predicted_means: Vec::new(),
+            predicted_covariances: Vec::new(),
         }
     }
 }
@@ -404,6 +440,7 @@ struct RunOutcome {
     iterations: usize,
     status: String,
     means: Vec<Vec<f64>>,
+    covariances: Vec<Vec<f64>>,
 }
 
 fn optimise_one<C: PilcoController>(
@@ -426,9 +463,7 @@ fn optimise_one<C: PilcoController>(
         minimize(&mut objective, &theta0, &config.optim)
             .map_err(|e| ImproveError::Search(SearchFailure(e.to_string())))?
     };
-    let means = search
-        .trajectory_means(&result.x)
-        .map_err(ImproveError::Search)?;
+    let (means, covariances) = search.trajectory(&result.x).map_err(ImproveError::Search)?;
     let controller = search.into_controller();
     Ok((
         RunOutcome {
@@ -439,6 +474,7 @@ fn optimise_one<C: PilcoController>(
             iterations: result.iterations,
             status: result.status.to_string(),
             means,
+            covariances,
         },
         controller,
     ))
@@ -582,6 +618,7 @@ pub fn improve(
         iterations: out.iterations,
         status,
         predicted_means: out.means,
+        predicted_covariances: out.covariances,
     })
 }
 
@@ -631,14 +668,24 @@ mod search {
         ) -> Result<(f64, Vec<f64>), SearchFailure> {
             self.0.value_and_grad(theta).map_err(fail)
         }
-        pub(super) fn trajectory_means(
+        /// The predicted means `m_0 .. m_H` and covariances `S_0 .. S_H`
+        /// (row-major) at `theta`.
+        #[allow(clippy::type_complexity)]
+        pub(super) fn trajectory(
             &mut self,
             theta: &[f64],
-        ) -> Result<Vec<Vec<f64>>, SearchFailure> {
-            self.0
-                .predict_trajectory(theta)
-                .map(|p| p.means)
-                .map_err(fail)
+        ) -> Result<(Vec<Vec<f64>>, Vec<Vec<f64>>), SearchFailure> {
+            let p = self.0.predict_trajectory(theta).map_err(fail)?;
+            let covs = p
+                .covs
+                .iter()
+                .map(|s| {
+                    (0..s.nrows())
+                        .flat_map(|i| (0..s.ncols()).map(move |j| s[(i, j)]))
+                        .collect()
+                })
+                .collect();
+            Ok((p.means, covs))
         }
         pub(super) fn into_controller(self) -> C {
             self.0.into_controller()

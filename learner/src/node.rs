@@ -32,7 +32,8 @@ use bus::zenoh::sample::SampleKind;
 use bus::zenoh::{Session, Wait};
 use bus::{
     declare_alive, encode, BusError, Channel, Dims, EpisodeRequest, NodeName, Phase, PolicyMsg,
-    RolloutMsg, RunKeys, StatusMsg, Timing, TypedPublisher, TypedSubscriber, WireFormat,
+    PredictionMsg, RolloutMsg, RunKeys, StatusMsg, Timing, TypedPublisher, TypedSubscriber,
+    WireFormat,
 };
 use std::collections::BTreeSet;
 use std::fmt;
@@ -131,6 +132,7 @@ pub struct LearnerNode {
     dims: Dims,
     episodes: TypedPublisher<EpisodeRequest>,
     policies: TypedPublisher<PolicyMsg>,
+    predictions: TypedPublisher<PredictionMsg>,
     status: TypedPublisher<StatusMsg>,
     rollouts: TypedSubscriber<RolloutMsg>,
     /// Declared once the participants are alive (see [`LearnerNode::run`]).
@@ -190,6 +192,9 @@ impl LearnerNode {
         let policies = TypedPublisher::declare(&session, keys.policy(), format, dims)
             .await?
             .signed(&auth);
+        let predictions = TypedPublisher::declare(&session, keys.prediction(), format, dims)
+            .await?
+            .signed(&auth);
         let status = TypedPublisher::declare(&session, keys.status(&config.node), format, dims)
             .await?
             .signed(&auth);
@@ -235,6 +240,7 @@ impl LearnerNode {
             dims,
             episodes,
             policies,
+            predictions,
             status,
             rollouts,
             liveliness: None,
@@ -319,6 +325,13 @@ impl LearnerNode {
                         status = %improvement.status,
                         "policy published"
                     );
+                    // The prediction first: whoever sees the policy can
+                    // already have what the model expects of it.
+                    if done.failure.is_none() {
+                        if let Some(p) = improvement.prediction(policy.version, iteration.index) {
+                            self.predictions.put(&p).await?;
+                        }
+                    }
                     self.publish_policy(&policy).await?;
                 }
             }

@@ -78,7 +78,7 @@ use crate::experiment::{Experiment, ExperimentError};
 use crate::improve::{ImproveError, Improvement, Progress};
 use crate::protocol::{Paired, Pairing, Protocol, ProtocolError, Schedule, Step};
 use bus::{AnyMessage, Dims, KnownType};
-use bus::{EpisodeMode, EpisodeRequest, PolicyMsg, RolloutMsg, StatusMsg};
+use bus::{EpisodeMode, EpisodeRequest, PolicyMsg, PredictionMsg, RolloutMsg, StatusMsg};
 use policy_wire::Controller;
 use runlog::read::LogFile;
 use runlog::{LogError as RecorderError, RecordedChannel, META_EXPERIMENT, META_RECORDING};
@@ -188,6 +188,24 @@ pub enum LoggedEvent {
     Policy(PolicyMsg),
     /// A status message.
     Status(StatusMsg),
+    /// The learner's prediction for a policy it published.
+    Prediction(PredictionMsg),
+}
+
+/// One file of a run's log chain: its `pilco.recording` metadata and the
+/// receive times of its first and last messages.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LoggedSegment {
+    /// The file.
+    pub path: PathBuf,
+    /// Its `pilco.recording` metadata (run, `started_unix_ns`, what `lab`
+    /// added with `--meta`).
+    pub recording: BTreeMap<String, String>,
+    /// Receive time of its first message, ns since the UNIX epoch.
+    pub first_ns: Option<u64>,
+    /// Receive time of its last message (up to a cut), ns since the UNIX
+    /// epoch.
+    pub last_ns: Option<u64>,
 }
 
 /// What a log says about a run.
@@ -207,6 +225,11 @@ pub struct LoggedRun {
     /// The protocol messages in file order with their receive times (ns),
     /// for whoever rebuilds progress or summaries.
     pub events: Vec<(u64, LoggedEvent)>,
+    /// The learner's predictions, one per policy version (the first
+    /// publication), by ascending version.
+    pub predictions: Vec<PredictionMsg>,
+    /// The files of the chain, oldest first, with their metadata and times.
+    pub segments: Vec<LoggedSegment>,
     /// Files read only up to a cut, and why.
     pub unfinished: Vec<(PathBuf, String)>,
     /// Channels that were skipped (topic, why).
@@ -325,6 +348,8 @@ struct RunReader {
     experiment_toml: Option<String>,
     episodes: Vec<LoggedEpisode>,
     policies: BTreeMap<u64, PolicyMsg>,
+    predictions: BTreeMap<u64, PredictionMsg>,
+    segments: Vec<LoggedSegment>,
     events: Vec<(u64, LoggedEvent)>,
     unfinished: Vec<(PathBuf, String)>,
     skipped: Vec<(String, String)>,
@@ -338,9 +363,14 @@ impl RunReader {
                 .push((log.path().to_owned(), why.to_owned()));
         }
         let mut run = None;
+        let mut segment = LoggedSegment {
+            path: log.path().to_owned(),
+            ..LoggedSegment::default()
+        };
         for m in log.metadata()? {
             if m.name == META_RECORDING {
                 run = m.metadata.get("run").cloned();
+                segment.recording.clone_from(&m.metadata);
             } else if m.name == META_EXPERIMENT {
                 if let Some(text) = m.metadata.get("content") {
                     self.experiment_toml = Some(text.clone());
@@ -392,6 +422,7 @@ impl RunReader {
                             | KnownType::RolloutMsg
                             | KnownType::PolicyMsg
                             | KnownType::StatusMsg
+                            | KnownType::PredictionMsg
                     ),
                     None => {
                         let why = format!(
@@ -409,6 +440,12 @@ impl RunReader {
                     }
                 }
             });
+            segment.first_ns.get_or_insert(message.log_time);
+            segment.last_ns = Some(
+                segment
+                    .last_ns
+                    .map_or(message.log_time, |t| t.max(message.log_time)),
+            );
             if !read {
                 continue;
             }
@@ -460,9 +497,16 @@ impl RunReader {
                     self.events.push((at, LoggedEvent::Policy(p)));
                 }
                 AnyMessage::StatusMsg(s) => self.events.push((at, LoggedEvent::Status(s))),
+                AnyMessage::PredictionMsg(p) => {
+                    self.predictions
+                        .entry(p.policy_version)
+                        .or_insert_with(|| p.clone());
+                    self.events.push((at, LoggedEvent::Prediction(p)));
+                }
                 _ => {}
             }
         }
+        self.segments.push(segment);
         Ok(())
     }
 
@@ -489,6 +533,8 @@ impl RunReader {
             experiment_toml: self.experiment_toml,
             episodes: self.episodes,
             policies: self.policies.into_values().collect(),
+            predictions: self.predictions.into_values().collect(),
+            segments: self.segments,
             events: self.events,
             unfinished: self.unfinished,
             skipped: self.skipped,
