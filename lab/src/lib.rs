@@ -12,11 +12,16 @@
 //!   progress, results).
 //! * [`keys`]: `lab keys`, a development CA and per-node certificates for
 //!   secure mode.
-//! * [`results`]: `summary.json`, `rollouts.json`, `policies.json`, the
-//!   learning curve (SVG and PNG).
+//! * [`results`]: `summary.json`, `rollouts.json`, `policies.json`,
+//!   `predictions.json`, the learning curve, predicted `J` against real
+//!   cost and the predicted trajectories (SVG and PNG). A recorded run's
+//!   results are rebuilt from its `log.mcap` ([`run::rebuild_from_log`]),
+//!   at the end of `lab run` and by `lab report`, identically.
 //! * [`study`]: what a study of prior means over seeds computes from its
 //!   runs: box-plot statistics and the paired Wilcoxon signed-rank test,
-//!   the figures (SVG and PNG) and `report.md`.
+//!   the figures (SVG and PNG) and `report.md`; `lab report`
+//!   ([`study::rebuild`]) rebuilds a run's or a study's results from the
+//!   logs alone.
 //!
 //! Depends on `bus` (wire contract), `learner` (the experiment schema) and
 //! `plant-spec` (the sections a plant reads, the success criterion, the

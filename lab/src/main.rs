@@ -26,7 +26,10 @@ enum Command {
     /// Run an experiment: start a Zenoh router and the experiment's
     /// processes (plant, policy-runner, learner), show progress, and write
     /// the results to <out>/<name>-<timestamp>/ (config.toml, summary.json,
-    /// rollouts.json, policies.json, learning-curve.svg/.png, logs/).
+    /// rollouts.json, policies.json, predictions.json, learning-curve,
+    /// predicted-vs-real and predicted-trajectory as .svg/.png, logs/). A
+    /// recorded run's results are rebuilt from its log.mcap when it ends
+    /// (every duration is the log's), as `lab report` rebuilds them.
     ///
     /// The run is recorded to <run dir>/log.mcap (see `recorder record
     /// --help` for what is in it) unless --no-record. An interrupted run
@@ -48,7 +51,9 @@ enum Command {
     /// run`, its own processes and run folder), J at a time, and write
     /// studies/<name>-<time>/ with study.json, report.md and the figures
     /// (box plots of the real cost per episode, success rate, predicted J
-    /// against real cost).
+    /// against real cost, and one median run per mean's real rollout
+    /// against the learner's predicted mean ± 2σ); `lab report` rebuilds
+    /// them from the runs' logs.
     ///
     /// A failed run is recorded and the study goes on; Ctrl-C stops every
     /// run cleanly, and --resume <study dir> runs only what is missing.
@@ -70,6 +75,29 @@ enum Command {
     ///
     /// Example: lab keys keys --node robot-7
     Keys(KeysArgs),
+    /// Rebuild every summary, figure and report of a run or a study folder
+    /// from its log.mcap files alone (nothing is rerun).
+    ///
+    /// A run folder (it has a log.mcap): summary.json, rollouts.json,
+    /// policies.json, predictions.json, the learning curve,
+    /// predicted-vs-real (predicted J against real cost) and
+    /// predicted-trajectory (the real rollout against the learner's
+    /// predicted mean ± 2σ), exactly as `lab run` wrote them: every
+    /// duration comes from the log's receive times. A study folder (it has
+    /// a study.toml): each run folder's results, then study.json (byte for
+    /// byte what `lab study` wrote, given the same lab version and
+    /// experiment files), figures/ and report.md.
+    ///
+    /// Example: lab report studies/valve-20261221-020000
+    ///
+    /// Example: lab report runs/valve-20261221-020000
+    Report(ReportArgs),
+}
+
+#[derive(Debug, Args)]
+struct ReportArgs {
+    /// The run folder (with log.mcap) or study folder (with study.toml).
+    folder: PathBuf,
 }
 
 #[derive(Debug, Args)]
@@ -375,6 +403,35 @@ async fn study(args: StudyArgs) -> Result<(), StudyError> {
     Ok(())
 }
 
+fn report(args: &ReportArgs) -> Result<(), StudyError> {
+    match lab::study::rebuild::report(&args.folder)? {
+        lab::study::rebuild::Rewritten::Run { dir, episodes } => println!(
+            "rebuilt {} from its log: {episodes} episodes; summary.json and figures rewritten",
+            dir.display()
+        ),
+        lab::study::rebuild::Rewritten::Study {
+            dir,
+            runs,
+            missing,
+            files,
+        } => {
+            if !missing.is_empty() {
+                println!(
+                    "not finished, left out (lab study --resume runs them): {}",
+                    missing.join(", ")
+                );
+            }
+            println!(
+                "rebuilt {} from its logs: {runs} runs in study.json; report {} ({} files)",
+                dir.display(),
+                dir.join("report.md").display(),
+                files.len()
+            );
+        }
+    }
+    Ok(())
+}
+
 fn keys(args: KeysArgs) -> Result<(), lab::keys::KeysError> {
     let mut nodes = lab::keys::default_nodes();
     nodes.extend(args.nodes);
@@ -403,6 +460,7 @@ async fn main() -> ExitCode {
             .await
             .map_err(|e| (matches!(e, StudyError::Interrupted(_)), e.to_string())),
         Command::Keys(args) => keys(args).map_err(|e| (false, e.to_string())),
+        Command::Report(args) => report(&args).map_err(|e| (false, e.to_string())),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

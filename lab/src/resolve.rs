@@ -265,6 +265,22 @@ pub fn resolve_with(
     } else {
         experiment.validate()?;
     }
+    resolve_validated(experiment, plants, path)
+}
+
+/// A run's experiment as its log recorded it (`config.toml`, the plant's
+/// settings already resolved), ready for rebuilding the run's results:
+/// the plant is not asked again and has no program here.
+pub fn resolve_logged(experiment: Experiment, source: &Path) -> Result<Resolved, ResolveError> {
+    experiment.validate()?;
+    resolve_validated(experiment, &PassThrough, source)
+}
+
+fn resolve_validated(
+    mut experiment: Experiment,
+    plants: &dyn PlantResolver,
+    path: &Path,
+) -> Result<Resolved, ResolveError> {
     let node = plant_node(&experiment.plant.binary)?;
     let (answer, program) = plants.resolve_plant(&experiment)?;
     experiment.plant.settings = answer.settings.clone();

@@ -1,7 +1,13 @@
 //! What a run leaves in its directory: `summary.json`, `rollouts.json`,
-//! `policies.json` and the learning curve as `learning-curve.svg` and `.png`.
+//! `policies.json`, `predictions.json` (the learner's predicted state
+//! distribution for each policy), the learning curve as
+//! `learning-curve.svg` and `.png`, predicted `J` against real cost
+//! (`predicted-vs-real`, the study's Fig. 3 for one run) and the predicted
+//! trajectories against the real rollouts (`predicted-trajectory`, Fig. 4).
 
-use bus::{EpisodeMode, PolicyMsg, RolloutMsg};
+use crate::study::figures::{self, TrajectoryColumn, TrajectoryFigure, PREDICTED_TRAJECTORY};
+use crate::study::{RunRecord, StudyRuns};
+use bus::{EpisodeMode, PolicyMsg, PredictionMsg, RolloutMsg};
 use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -47,6 +53,11 @@ pub struct LearnTimings {
     pub predicted_j: Option<f64>,
     /// nlml of the model.
     pub nlml: Option<f64>,
+    /// The dynamics model the iteration trained (`"full GP"` or `"sparse
+    /// GP (FITC, M = …)"`), from the learner's prediction; none for an
+    /// iteration that failed (or a log from before predictions).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<String>,
     /// From the previous rollout to this episode's request, as `lab` saw it.
     pub wall_secs: Option<f64>,
 }
@@ -141,17 +152,86 @@ fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), ResultsError> 
     std::fs::write(path, text + "\n").map_err(|e| write_err(path, e))
 }
 
-/// Writes `summary.json`, `rollouts.json`, `policies.json` and the plots
-/// into `dir`.
-pub fn write_all(
-    dir: &Path,
-    summary: &Summary,
-    rollouts: &[RolloutMsg],
-    policies: &[PolicyMsg],
-) -> Result<(), ResultsError> {
+/// The predictions' file name in the run directory.
+pub const PREDICTIONS_FILE: &str = "predictions.json";
+/// The rollouts' file name in the run directory.
+pub const ROLLOUTS_FILE: &str = "rollouts.json";
+
+/// What a run's results are made of (what `lab` saw, or what its log
+/// holds).
+#[derive(Debug, Clone, Copy)]
+pub struct RunResults<'a> {
+    /// `summary.json`.
+    pub summary: &'a Summary,
+    /// The accepted rollouts, parallel to the summary's episodes.
+    pub rollouts: &'a [RolloutMsg],
+    /// The policies, by ascending version.
+    pub policies: &'a [PolicyMsg],
+    /// The learner's predictions, by ascending policy version.
+    pub predictions: &'a [PredictionMsg],
+    /// The run's experiment (its controlled quantity, for the trajectories).
+    pub experiment: &'a learner::Experiment,
+}
+
+/// Most learned episodes the run's trajectory figure draws (the last ones).
+pub const TRAJECTORY_COLUMNS: usize = 4;
+
+/// The run's trajectory figure: its last (up to [`TRAJECTORY_COLUMNS`])
+/// policy episodes that have a prediction, each the real rollout against
+/// the prediction of the policy it ran.
+pub fn run_trajectories(r: &RunResults<'_>) -> TrajectoryFigure {
+    let mut columns: Vec<TrajectoryColumn> = r
+        .summary
+        .episodes
+        .iter()
+        .zip(r.rollouts)
+        .filter(|(e, _)| e.mode == EpisodeMode::Policy)
+        .filter_map(|(e, rollout)| {
+            let prediction = r
+                .predictions
+                .iter()
+                .find(|p| p.policy_version == e.policy_version)?;
+            Some(TrajectoryColumn {
+                title: format!("episode {} (policy v{})", e.index, e.policy_version),
+                real: rollout.states.clone(),
+                prediction: prediction.clone(),
+            })
+        })
+        .collect();
+    let skip = columns.len().saturating_sub(TRAJECTORY_COLUMNS);
+    columns.drain(..skip);
+    TrajectoryFigure {
+        title: format!(
+            "{} ({} mean, seed {}): real rollout against the predicted state distribution",
+            r.summary.experiment, r.summary.mean, r.summary.seed
+        ),
+        coordinates: figures::controlled_coordinates(r.experiment),
+        columns,
+    }
+}
+
+/// Writes `summary.json`, `rollouts.json`, `policies.json`,
+/// `predictions.json` and the plots into `dir`.
+pub fn write_all(dir: &Path, r: &RunResults<'_>) -> Result<(), ResultsError> {
+    let RunResults {
+        summary,
+        rollouts,
+        policies,
+        predictions,
+        ..
+    } = *r;
     write_json(&dir.join(SUMMARY_FILE), summary)?;
-    write_json(&dir.join("rollouts.json"), &rollouts)?;
+    write_json(&dir.join(ROLLOUTS_FILE), &rollouts)?;
     write_json(&dir.join("policies.json"), &policies)?;
+    write_json(&dir.join(PREDICTIONS_FILE), &predictions)?;
+    let one = StudyRuns {
+        experiment: summary.experiment.clone(),
+        means: vec![summary.mean.clone()],
+        runs: vec![RunRecord::from_summary(summary, None)],
+    };
+    figures::write_predicted_vs_real(&one, dir).map_err(|e| write_err(dir, e))?;
+    figures::write_trajectories(&run_trajectories(r), dir, PREDICTED_TRAJECTORY)
+        .map_err(|e| write_err(dir, e))?;
     let points: Vec<(u32, f64, bool)> = summary
         .episodes
         .iter()

@@ -34,8 +34,8 @@ use crate::resolve::{find_experiment, resolve, resolve_with, Overrides, ResolveE
 use crate::results::{self, EpisodeSummary, ResultsError, Summary};
 use bus::{
     declare_alive, open_node_session, ActionMsg, BusError, Dims, EpisodeRequest, LivelinessWatch,
-    NodeName, PolicyMsg, RolloutMsg, RunKeys, StateMsg, StatusMsg, TypedSubscriber, ZenohArgs,
-    ZenohMode,
+    NodeName, PolicyMsg, PredictionMsg, RolloutMsg, RunKeys, StateMsg, StatusMsg, TypedSubscriber,
+    ZenohArgs, ZenohMode,
 };
 use indicatif::{ProgressBar, ProgressStyle};
 use std::net::TcpListener;
@@ -47,8 +47,9 @@ mod launch;
 mod monitor;
 mod recording;
 mod stall;
-use monitor::{episode_line, Monitor};
-pub use recording::{resume_config, LOG_FILE, RECORDER};
+use monitor::episode_line;
+pub use monitor::{Monitor, RunFacts};
+pub use recording::{rebuild_from_log, resume_config, Rebuilt, LOG_FILE, RECORDER};
 pub use stall::StallLimits;
 
 /// Node names of the processes `lab` starts.
@@ -163,6 +164,14 @@ pub enum LabError {
     /// A run cannot be resumed.
     #[error("cannot resume {dir}: {reason}")]
     Resume {
+        /// The run directory.
+        dir: String,
+        /// Why.
+        reason: String,
+    },
+    /// A run's results cannot be rebuilt from its log.
+    #[error("cannot rebuild the results of {dir} from its log: {reason}")]
+    Rebuild {
         /// The run directory.
         dir: String,
         /// Why.
@@ -290,6 +299,7 @@ struct Bus {
     episodes: TypedSubscriber<EpisodeRequest>,
     rollouts: TypedSubscriber<RolloutMsg>,
     policies: TypedSubscriber<PolicyMsg>,
+    predictions: TypedSubscriber<PredictionMsg>,
     statuses: TypedSubscriber<StatusMsg>,
     states: TypedSubscriber<StateMsg>,
     actions: TypedSubscriber<ActionMsg>,
@@ -429,6 +439,9 @@ pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
         policies: TypedSubscriber::declare(&session, keys.policy(), dims)
             .await?
             .verified(&auth),
+        predictions: TypedSubscriber::declare(&session, keys.prediction(), dims)
+            .await?
+            .verified(&auth),
         statuses: TypedSubscriber::declare(&session, keys.status_all(), dims)
             .await?
             .verified(&auth),
@@ -524,11 +537,52 @@ async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
         tracing::debug!(name = %exit.name, status = %describe(exit.status), "stopped");
     }
 
-    if matches!(outcome, Err(LabError::RecorderDied { .. })) {
-        monitor = recording::monitor_from_log(run.dir, run.resolved);
-    }
-    let summary = summarise(&run, &monitor, t0.elapsed());
-    results::write_all(run.dir, &summary, &monitor.rollouts, &monitor.policies)?;
+    // A recorded run's results are what its log holds, rebuilt exactly as
+    // `lab report` rebuilds them (durations from the log's receive times);
+    // a run recorded elsewhere, or not at all, keeps what lab saw.
+    let recorded_here = run.opts.record && !run.opts.no_spawn.iter().any(|n| n == RECORDER);
+    let rebuilt = if recorded_here {
+        match recording::rebuild_from_log(run.dir) {
+            Ok(r) => Some(r),
+            Err(e) => {
+                tracing::warn!(reason = %e, "results from what lab saw instead");
+                None
+            }
+        }
+    } else {
+        None
+    };
+    let (summary, monitor) = match rebuilt {
+        Some(r) => {
+            if r.monitor.done() < monitor.done() {
+                tracing::warn!(
+                    logged = r.monitor.done(),
+                    seen = monitor.done(),
+                    "the log holds fewer episodes than lab saw; the results hold the log's"
+                );
+            }
+            results::write_all(run.dir, &r.results())?;
+            (r.summary, r.monitor)
+        }
+        None => {
+            if matches!(outcome, Err(LabError::RecorderDied { .. })) {
+                // The log is unreadable: it holds nothing to resume from.
+                monitor = Monitor::new(run.resolved);
+            }
+            let summary = summarise(&run, &monitor, t0.elapsed());
+            results::write_all(
+                run.dir,
+                &results::RunResults {
+                    summary: &summary,
+                    rollouts: &monitor.rollouts,
+                    policies: &monitor.policies,
+                    predictions: &monitor.predictions,
+                    experiment: &run.resolved.experiment,
+                },
+            )?;
+            (summary, monitor)
+        }
+    };
     outcome?;
     if (monitor.rollouts.len() as u64) < total {
         return Err(LabError::Incomplete {
@@ -670,6 +724,9 @@ async fn watch(
             policy = bus.policies.recv_valid() => if let Some(p) = policy {
                 monitor.on_policy(p);
             },
+            prediction = bus.predictions.recv_valid() => if let Some(p) = prediction {
+                monitor.on_prediction(p);
+            },
             status = bus.statuses.recv_valid() => if let Some(s) = status {
                 stalls.on_status(&s, Instant::now());
                 monitor.on_status(s);
@@ -694,23 +751,23 @@ async fn watch(
     }
 }
 
-/// The run's `summary.json`.
+/// The run's `summary.json` as `lab` saw it (a run without its own
+/// recording; a recorded run's comes from its log,
+/// [`recording::rebuild_from_log`]).
 fn summarise(run: &Run<'_>, monitor: &Monitor, wall: Duration) -> Summary {
-    let exp = &run.resolved.experiment;
-    let last = monitor.episodes.last();
-    Summary {
-        experiment: exp.name.clone(),
-        run: run.keys.run().to_string(),
-        seed: exp.seed,
-        mean: exp.model.mean.to_string(),
-        realtime: run.opts.realtime,
-        started: run.started.to_rfc3339(),
-        wall_secs: wall.as_secs_f64(),
-        final_cost: last.map(|e| e.cost),
-        final_success: last.and_then(|e| e.success),
-        success_unit: run.resolved.plant.declared_unit().map(str::to_owned),
-        total_transitions: last.map_or(0, |e| e.total_transitions),
-        from_run: run.opts.from.as_ref().map(|d| d.display().to_string()),
-        episodes: monitor.episodes.clone(),
-    }
+    monitor.run_summary(
+        run.resolved,
+        monitor::RunFacts {
+            run: run.keys.run().to_string(),
+            realtime: run.opts.realtime,
+            started: run.started.to_rfc3339(),
+            wall_secs: wall.as_secs_f64(),
+            from_run: from_run(run.opts),
+        },
+    )
+}
+
+/// The `from_run` of the summary (and the log's metadata).
+fn from_run(opts: &RunOptions) -> Option<String> {
+    opts.from.as_ref().map(|d| d.display().to_string())
 }

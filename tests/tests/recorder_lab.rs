@@ -28,6 +28,7 @@ fn schemas() -> serde_json::Value {
         "action": "pilco.ActionMsg.v1",
         "rollout": "pilco.RolloutMsg.v1",
         "policy": "pilco.PolicyMsg.v1",
+        "prediction": "pilco.PredictionMsg.v1",
         "status/learner": "pilco.StatusMsg.v1",
     })
 }

@@ -211,6 +211,8 @@ pub async fn start(run: &Run<'_>) -> Result<Started, LabError> {
                 resume: run.resume,
                 timeout: opts.alive_timeout,
                 spawn: !opts.no_spawn.iter().any(|n| n == recording::RECORDER),
+                realtime: opts.realtime,
+                from_run: super::from_run(opts),
             },
         )
         .await?;

@@ -8,11 +8,26 @@
 
 use super::LEARNER;
 use crate::resolve::Resolved;
-use crate::results::{EpisodeSummary, LearnTimings};
-use bus::{EpisodeRequest, Phase, PolicyMsg, RolloutMsg, StatusMsg};
+use crate::results::{EpisodeSummary, LearnTimings, Summary};
+use bus::{EpisodeRequest, Phase, PolicyMsg, PredictionMsg, RolloutMsg, StatusMsg};
 use learner::protocol::{Paired, Pairing, Schedule};
 use std::collections::BTreeMap;
 use std::time::Instant;
+
+/// What a run's `summary.json` says besides its episodes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunFacts {
+    /// The run namespace.
+    pub run: String,
+    /// Whether the plant stepped in real time.
+    pub realtime: bool,
+    /// Start time (UTC, RFC 3339).
+    pub started: String,
+    /// Wall time of the whole run, seconds.
+    pub wall_secs: f64,
+    /// The run directory it started from (`--from`).
+    pub from_run: Option<String>,
+}
 
 /// Everything `lab` learns about the run from the bus.
 #[derive(Debug)]
@@ -28,6 +43,8 @@ pub struct Monitor {
     pub episodes: Vec<EpisodeSummary>,
     /// The policies seen, by ascending version.
     pub policies: Vec<PolicyMsg>,
+    /// The learner's predictions seen, by ascending policy version.
+    pub predictions: Vec<PredictionMsg>,
     learn: BTreeMap<u32, LearnTimings>,
     learn_wall: BTreeMap<u32, f64>,
     /// Whether the learner said it is done.
@@ -46,6 +63,7 @@ impl Monitor {
             rollouts: Vec::new(),
             episodes: Vec::new(),
             policies: Vec::new(),
+            predictions: Vec::new(),
             learn: BTreeMap::new(),
             learn_wall: BTreeMap::new(),
             learner_done: false,
@@ -212,6 +230,20 @@ impl Monitor {
         }
     }
 
+    /// A prediction was seen: the model of its iteration.
+    pub fn on_prediction(&mut self, prediction: PredictionMsg) {
+        if self
+            .predictions
+            .last()
+            .is_some_and(|l| prediction.policy_version <= l.policy_version)
+        {
+            return;
+        }
+        let index = u32::try_from(prediction.episode).unwrap_or(u32::MAX);
+        self.learn.entry(index).or_default().model = Some(prediction.model_description());
+        self.predictions.push(prediction);
+    }
+
     /// A status was seen.
     pub fn on_status(&mut self, status: StatusMsg) {
         if status.node == LEARNER {
@@ -242,10 +274,33 @@ impl Monitor {
         let r = u64::from(self.schedule.random_episodes());
         let last_version = done.saturating_sub(r);
         self.policies.retain(|p| p.version <= last_version);
+        self.predictions
+            .retain(|p| p.policy_version <= last_version);
         self.pairing = Pairing::default();
         self.requested_at.clear();
         self.last_rollout_at = None;
         self.learner_done = false;
+    }
+
+    /// The run's `summary.json`: its episodes so far and `facts`.
+    pub fn run_summary(&self, resolved: &Resolved, facts: RunFacts) -> Summary {
+        let exp = &resolved.experiment;
+        let last = self.episodes.last();
+        Summary {
+            experiment: exp.name.clone(),
+            run: facts.run,
+            seed: exp.seed,
+            mean: exp.model.mean.to_string(),
+            realtime: facts.realtime,
+            started: facts.started,
+            wall_secs: facts.wall_secs,
+            final_cost: last.map(|e| e.cost),
+            final_success: last.and_then(|e| e.success),
+            success_unit: resolved.plant.declared_unit().map(str::to_owned),
+            total_transitions: last.map_or(0, |e| e.total_transitions),
+            from_run: facts.from_run,
+            episodes: self.episodes.clone(),
+        }
     }
 
     /// The progress bar's message.
@@ -287,8 +342,14 @@ pub fn episode_line(e: &EpisodeSummary, unit: &str) -> String {
         bus::EpisodeMode::Random => "random",
         bus::EpisodeMode::Policy => "policy",
     };
+    let model = e
+        .learn
+        .as_ref()
+        .and_then(|l| l.model.as_deref())
+        .map(|m| format!(", {m}"))
+        .unwrap_or_default();
     format!(
-        "episode {} ({mode}, policy v{}): cost {:.3}, {success}{score}, {} transitions",
+        "episode {} ({mode}, policy v{}{model}): cost {:.3}, {success}{score}, {} transitions",
         e.index, e.policy_version, e.cost, e.total_transitions
     )
 }

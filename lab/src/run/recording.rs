@@ -22,9 +22,10 @@
 //!   and summary are seeded with the logged episodes, so `summary.json`,
 //!   `rollouts.json` and `policies.json` cover the whole run.
 
-use super::{LabError, Monitor, LAB};
+use super::{LabError, Monitor, RunFacts, LAB};
 use crate::children::{describe, ChildSpec, Children};
-use crate::resolve::Resolved;
+use crate::resolve::{resolve_logged, Resolved};
+use crate::results::{RunResults, Summary};
 use bus::{BusError, NodeName, RunKeys};
 use learner::offline::{read_run, LoggedEvent, LoggedRun, RESUMED_AT_EPISODE, RESUMED_FROM};
 use std::ffi::OsString;
@@ -35,6 +36,15 @@ use std::time::Duration;
 pub const RECORDER: &str = "recorder";
 /// The log's file name in the run directory.
 pub const LOG_FILE: &str = "log.mcap";
+/// The `pilco.recording` metadata entry saying the plant stepped in real
+/// time (`true`), written by `lab run`.
+pub const META_REALTIME: &str = "realtime";
+/// The `pilco.recording` metadata entry naming the run directory a `lab
+/// run --from` run started from.
+pub const META_FROM_RUN: &str = "from_run";
+/// The recorder's `pilco.recording` entry of its start time, ns since the
+/// UNIX epoch.
+const META_STARTED_NS: &str = "started_unix_ns";
 
 /// A run being resumed.
 #[derive(Debug)]
@@ -185,6 +195,10 @@ pub struct RecorderStart<'a> {
     pub timeout: Duration,
     /// Whether to spawn it (false: one started elsewhere).
     pub spawn: bool,
+    /// Whether the plant steps in real time (metadata [`META_REALTIME`]).
+    pub realtime: bool,
+    /// The run directory this run starts from (metadata [`META_FROM_RUN`]).
+    pub from_run: Option<String>,
 }
 
 /// Starts the recorder on `dir/log.mcap` (unless `spawn` is false: one
@@ -205,6 +219,8 @@ pub async fn start_recorder(
         resume,
         timeout,
         spawn,
+        realtime,
+        from_run,
     } = start;
     let log = dir.join(LOG_FILE);
     args.splice(
@@ -221,6 +237,15 @@ pub async fn start_recorder(
             "--meta".into(),
             format!("run_dir={}", name.to_string_lossy()).into(),
         ]);
+    }
+    // What the summary needs besides the bus traffic, so that it can be
+    // rebuilt from the log alone.
+    args.extend([
+        "--meta".into(),
+        format!("{META_REALTIME}={realtime}").into(),
+    ]);
+    if let Some(from) = from_run {
+        args.extend(["--meta".into(), format!("{META_FROM_RUN}={from}").into()]);
     }
     if let Some(r) = resume {
         if let Some(name) = r.previous_log.file_name() {
@@ -297,15 +322,98 @@ pub fn recorder_died(
     }
 }
 
-/// The results of a run whose recorder died: what its log holds (read up
-/// to the cut), so that `lab run --resume` continues exactly where the
-/// results end and never runs an episode they hold again.
-pub fn monitor_from_log(dir: &Path, resolved: &Resolved) -> Monitor {
-    let mut monitor = Monitor::new(resolved);
-    if let Ok(logged) = read_run(&dir.join(LOG_FILE), true) {
-        seed_monitor(&mut monitor, &logged, resolved);
+/// A run's results rebuilt from its log alone ([`rebuild_from_log`]).
+#[derive(Debug)]
+pub struct Rebuilt {
+    /// The run's experiment as logged (plant settings resolved).
+    pub resolved: Resolved,
+    /// The episodes, rollouts, policies and predictions the log holds.
+    pub monitor: Monitor,
+    /// `summary.json`.
+    pub summary: Summary,
+    /// Files read only up to a cut (a recorder that died), and why.
+    pub unfinished: Vec<(PathBuf, String)>,
+}
+
+impl Rebuilt {
+    /// The results to write ([`crate::results::write_all`]).
+    pub fn results(&self) -> RunResults<'_> {
+        RunResults {
+            summary: &self.summary,
+            rollouts: &self.monitor.rollouts,
+            policies: &self.monitor.policies,
+            predictions: &self.monitor.predictions,
+            experiment: &self.resolved.experiment,
+        }
     }
-    monitor
+}
+
+/// Rebuilds a run's results from `<dir>/log.mcap` (and the logs it
+/// continues, for a resumed run) alone, nothing rerun: the experiment from
+/// the log's `pilco.experiment`, the episodes paired by the protocol's
+/// rule, success by the logged `[task.success]`, learning timings from the
+/// learner's status, the model from its predictions, every duration from
+/// the log's receive times (a rollout: from its request to it; the
+/// learning before an episode: from the previous rollout to its request;
+/// the run: from each recording's start to its last message, summed over
+/// the chain), the start time from the first recording's, realtime and
+/// `--from` from `lab`'s metadata (absent in logs from before it: not real
+/// time, no `--from`). `lab run` writes its recorded runs' results with
+/// this, and `lab report` rewrites them with it, identically.
+pub fn rebuild_from_log(dir: &Path) -> Result<Rebuilt, LabError> {
+    let bad = |reason: String| LabError::Rebuild {
+        dir: dir.display().to_string(),
+        reason,
+    };
+    let log = dir.join(LOG_FILE);
+    if !log.is_file() {
+        return Err(bad(format!("it has no {LOG_FILE}")));
+    }
+    let logged = read_run(&log, true).map_err(|e| bad(e.to_string()))?;
+    let experiment = logged.experiment().map_err(|e| bad(e.to_string()))?;
+    let resolved = resolve_logged(experiment, &log).map_err(|e| bad(e.to_string()))?;
+    let mut monitor = Monitor::new(&resolved);
+    seed_monitor(&mut monitor, &logged, &resolved);
+    let first = logged.segments.first();
+    let last = logged.segments.last();
+    let meta = |key: &str| last.and_then(|s| s.recording.get(key));
+    let started_ns = |s: &learner::offline::LoggedSegment| {
+        s.recording
+            .get(META_STARTED_NS)
+            .and_then(|v| v.parse::<u64>().ok())
+            .or(s.first_ns)
+    };
+    let started = first
+        .and_then(started_ns)
+        .and_then(|ns| i64::try_from(ns).ok())
+        .map(|ns| chrono::DateTime::from_timestamp_nanos(ns).to_rfc3339())
+        .ok_or_else(|| bad("its recording has no start time".into()))?;
+    let wall_secs = logged
+        .segments
+        .iter()
+        .map(|s| match (started_ns(s), s.last_ns) {
+            (Some(a), Some(b)) => b.saturating_sub(a) as f64 * 1e-9,
+            _ => 0.0,
+        })
+        .sum();
+    let run = logged
+        .run
+        .clone()
+        .ok_or_else(|| bad("its recording names no run".into()))?;
+    let facts = RunFacts {
+        run,
+        realtime: meta(META_REALTIME).is_some_and(|v| v == "true"),
+        started,
+        wall_secs,
+        from_run: meta(META_FROM_RUN).cloned(),
+    };
+    let summary = monitor.run_summary(&resolved, facts);
+    Ok(Rebuilt {
+        resolved,
+        monitor,
+        summary,
+        unfinished: logged.unfinished,
+    })
 }
 
 /// Feeds the resumed run's logged episodes (paired by the protocol's rule
@@ -318,6 +426,7 @@ pub fn seed_monitor(monitor: &mut Monitor, logged: &LoggedRun, resolved: &Resolv
         match event {
             LoggedEvent::Policy(p) => monitor.on_policy(p.clone()),
             LoggedEvent::Status(s) => monitor.on_status(s.clone()),
+            LoggedEvent::Prediction(p) => monitor.on_prediction(p.clone()),
             _ => {}
         }
     }

@@ -181,6 +181,18 @@ pub fn write_all(study: &StudyRuns, dir: &Path) -> Result<Vec<PathBuf>, FigureEr
     Ok(files)
 }
 
+/// Writes only predicted `J` against real cost (`predicted-vs-real`, SVG
+/// and PNG) into `dir`: a single run's Fig. 3.
+pub fn write_predicted_vs_real(study: &StudyRuns, dir: &Path) -> Result<Vec<PathBuf>, FigureError> {
+    std::fs::create_dir_all(dir).map_err(|source| FigureError::CreateDir {
+        path: dir.display().to_string(),
+        source,
+    })?;
+    let mut files = Vec::new();
+    save!(files, dir, PREDICTED_VS_REAL, study, predicted_vs_real);
+    Ok(files)
+}
+
 fn seeds_text(study: &StudyRuns) -> String {
     let mut seeds: Vec<u64> = study.runs.iter().map(|r| r.seed).collect();
     seeds.sort_unstable();
@@ -524,6 +536,306 @@ where
     Ok(())
 }
 
+// ---------------------------------------------------------------------------
+// Fig. 4: the predicted trajectory against the real rollout.
+
+/// File stem of the predicted trajectory against the real rollout.
+pub const PREDICTED_TRAJECTORY: &str = "predicted-trajectory";
+
+/// One controlled state coordinate drawn in the trajectory figure.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Coordinate {
+    /// The state index.
+    pub state: usize,
+    /// Its target (drawn as a line), if any.
+    pub target: Option<f64>,
+    /// Values are drawn `scale ×` the state (e.g. 100: metres in cm).
+    pub scale: f64,
+    /// The unit of the drawn values (e.g. `°`, `cm`); empty if unknown.
+    pub unit: String,
+}
+
+/// The controlled quantity of an experiment, coordinate by coordinate:
+/// the states its `[task.success]` compares with their targets, in the
+/// criterion's unit and scale (the valve: the angle in °; the Robotino:
+/// the TCP's x, y and z in cm). Per coordinate, because each coordinate's
+/// predicted marginal is exactly the Gaussian `N(m_t[i], S_t[i][i])` of
+/// the moment-matched prediction, while a nonlinear function of several
+/// (the TCP's distance to the goal) would need a further approximation.
+/// Without a `[task.success]`: every state the cost weighs, in the state's
+/// own units.
+pub fn controlled_coordinates(exp: &learner::Experiment) -> Vec<Coordinate> {
+    if let Some(s) = &exp.task.success {
+        return s
+            .states
+            .iter()
+            .zip(&s.target)
+            .map(|(&state, &target)| Coordinate {
+                state,
+                target: Some(target),
+                scale: s.scale,
+                unit: s.unit.clone(),
+            })
+            .collect();
+    }
+    let terms = exp.cost.weights.terms();
+    (0..exp.cost.target.len())
+        .filter(|&i| terms.iter().any(|w| w.get(i).is_some_and(|&v| v > 0.0)))
+        .map(|i| Coordinate {
+            state: i,
+            target: exp.cost.target.get(i).copied(),
+            scale: 1.0,
+            unit: String::new(),
+        })
+        .collect()
+}
+
+/// One column of the trajectory figure: a real rollout and the prediction
+/// of the policy it ran.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrajectoryColumn {
+    /// The column's title (e.g. `linear, seed 3, episode 4`).
+    pub title: String,
+    /// The real states `x_0 .. x_H`.
+    pub real: Vec<Vec<f64>>,
+    /// The learner's prediction for the policy.
+    pub prediction: bus::PredictionMsg,
+}
+
+/// The trajectory figure: one row per coordinate, one column per run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrajectoryFigure {
+    /// The figure's title.
+    pub title: String,
+    /// The coordinates drawn.
+    pub coordinates: Vec<Coordinate>,
+    /// The columns.
+    pub columns: Vec<TrajectoryColumn>,
+}
+
+/// What one panel draws, in drawn units: the real values, the predicted
+/// means and the ±2σ band, by time step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Panel {
+    /// `scale · x_t[i]`.
+    pub real: Vec<(f64, f64)>,
+    /// `scale · m_t[i]`.
+    pub mean: Vec<(f64, f64)>,
+    /// `scale · (m_t[i] − 2σ_t)`, `scale · (m_t[i] + 2σ_t)` with
+    /// `σ_t = √S_t[i][i]`.
+    pub band: Vec<(f64, f64, f64)>,
+}
+
+/// The numbers of the panel of `column` at `coordinate` (empty parts where
+/// the state index is out of range).
+pub fn panel(column: &TrajectoryColumn, c: &Coordinate) -> Panel {
+    let real = column
+        .real
+        .iter()
+        .enumerate()
+        .filter_map(|(t, x)| x.get(c.state).map(|v| (t as f64, c.scale * v)))
+        .collect();
+    let p = &column.prediction;
+    let vars = p.variances(c.state).unwrap_or_default();
+    let mean: Vec<(f64, f64)> = p
+        .means
+        .iter()
+        .enumerate()
+        .filter_map(|(t, m)| m.get(c.state).map(|v| (t as f64, c.scale * v)))
+        .collect();
+    let band = mean
+        .iter()
+        .zip(&vars)
+        .map(|(&(t, m), &v)| {
+            let two_sigma = 2.0 * c.scale.abs() * v.max(0.0).sqrt();
+            (t, m - two_sigma, m + two_sigma)
+        })
+        .collect();
+    Panel { real, mean, band }
+}
+
+/// Writes the trajectory figure as `<dir>/<stem>.svg` and `.png`.
+pub fn write_trajectories(
+    figure: &TrajectoryFigure,
+    dir: &Path,
+    stem: &str,
+) -> Result<Vec<PathBuf>, FigureError> {
+    std::fs::create_dir_all(dir).map_err(|source| FigureError::CreateDir {
+        path: dir.display().to_string(),
+        source,
+    })?;
+    let cols = figure.columns.len().max(1) as u32;
+    let rows = figure.coordinates.len().max(1) as u32;
+    let size = ((560 * cols).max(900), 340 * rows + 70);
+    let mut files = Vec::new();
+    let svg = dir.join(format!("{stem}.svg"));
+    trajectories(SVGBackend::new(&svg, size).into_drawing_area(), figure)
+        .map_err(|e| draw_err(&svg, e))?;
+    let png = dir.join(format!("{stem}.png"));
+    trajectories(BitMapBackend::new(&png, size).into_drawing_area(), figure)
+        .map_err(|e| draw_err(&png, e))?;
+    files.push(svg);
+    files.push(png);
+    Ok(files)
+}
+
+fn trajectories<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    figure: &TrajectoryFigure,
+) -> Result<(), String>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(e2s)?;
+    let root = root
+        .titled(&figure.title, ("sans-serif", 24))
+        .map_err(e2s)?;
+    if figure.columns.is_empty() || figure.coordinates.is_empty() {
+        root.draw(&Text::new(
+            "no learned episode with a prediction to draw",
+            (40, 40),
+            ("sans-serif", 20),
+        ))
+        .map_err(e2s)?;
+        root.present().map_err(e2s)?;
+        return Ok(());
+    }
+    let areas = root.split_evenly((figure.coordinates.len(), figure.columns.len()));
+    let band_colour = RGBColor(0, 114, 178);
+    let grey = RGBColor(110, 110, 110);
+    for (r, c) in figure.coordinates.iter().enumerate() {
+        for (k, column) in figure.columns.iter().enumerate() {
+            let area = &areas[r * figure.columns.len() + k];
+            let p = panel(column, c);
+            let horizon = p.real.len().max(p.mean.len()).saturating_sub(1).max(1) as f64;
+            let mut lo = f64::INFINITY;
+            let mut hi = f64::NEG_INFINITY;
+            let values = p
+                .real
+                .iter()
+                .map(|v| v.1)
+                .chain(p.band.iter().flat_map(|b| [b.1, b.2]))
+                .chain(c.target);
+            for v in values.filter(|v| v.is_finite()) {
+                lo = lo.min(v);
+                hi = hi.max(v);
+            }
+            if !lo.is_finite() {
+                (lo, hi) = (0.0, 1.0);
+            }
+            let pad = ((hi - lo) * 0.06).max(1e-9);
+            let unit = if c.unit.is_empty() {
+                "state units".to_string()
+            } else {
+                c.unit.clone()
+            };
+            let scaled = if (c.scale - 1.0).abs() > 0.0 {
+                format!(" × {}", c.scale)
+            } else {
+                String::new()
+            };
+            let mut chart = ChartBuilder::on(area)
+                .caption(
+                    format!("{}: state {}", column.title, c.state),
+                    ("sans-serif", 18),
+                )
+                .margin(10)
+                .x_label_area_size(42)
+                .y_label_area_size(70)
+                .build_cartesian_2d(0.0f64..horizon, (lo - pad)..(hi + pad))
+                .map_err(e2s)?;
+            chart
+                .configure_mesh()
+                .x_desc("time step t (control steps)")
+                .x_labels((horizon as usize + 1).min(16))
+                .x_label_formatter(&|x| format!("{x:.0}"))
+                .y_desc(format!("state {}{scaled} ({unit})", c.state))
+                .axis_desc_style(("sans-serif", 16))
+                .label_style(("sans-serif", 14))
+                .draw()
+                .map_err(e2s)?;
+            // The ±2σ band: a filled polygon and dotted edges (for grey prints).
+            let mut polygon: Vec<(f64, f64)> = p.band.iter().map(|b| (b.0, b.2)).collect();
+            polygon.extend(p.band.iter().rev().map(|b| (b.0, b.1)));
+            chart
+                .draw_series(std::iter::once(Polygon::new(
+                    polygon,
+                    band_colour.mix(0.18).filled(),
+                )))
+                .map_err(e2s)?
+                .label("predicted mean ± 2σ")
+                .legend(move |(x, y)| {
+                    Rectangle::new(
+                        [(x - 2, y - 6), (x + 22, y + 6)],
+                        band_colour.mix(0.18).filled(),
+                    )
+                });
+            for edge in [1usize, 2] {
+                chart
+                    .draw_series(DashedLineSeries::new(
+                        p.band
+                            .iter()
+                            .map(|b| (b.0, if edge == 1 { b.1 } else { b.2 }))
+                            .collect::<Vec<_>>(),
+                        2,
+                        4,
+                        band_colour.stroke_width(1),
+                    ))
+                    .map_err(e2s)?;
+            }
+            chart
+                .draw_series(DashedLineSeries::new(
+                    p.mean.clone(),
+                    10,
+                    6,
+                    band_colour.stroke_width(3),
+                ))
+                .map_err(e2s)?
+                .label("predicted mean")
+                .legend(move |(x, y)| {
+                    EmptyElement::at((x, y))
+                        + PathElement::new(vec![(-2, 0), (8, 0)], band_colour.stroke_width(3))
+                        + PathElement::new(vec![(13, 0), (22, 0)], band_colour.stroke_width(3))
+                });
+            if let Some(target) = c.target {
+                let t = c.scale * target;
+                chart
+                    .draw_series(DashedLineSeries::new(
+                        vec![(0.0, t), (horizon, t)],
+                        3,
+                        5,
+                        grey.stroke_width(2),
+                    ))
+                    .map_err(e2s)?
+                    .label("target")
+                    .legend(move |(x, y)| {
+                        EmptyElement::at((x, y))
+                            + PathElement::new(vec![(-2, 0), (2, 0)], grey.stroke_width(2))
+                            + PathElement::new(vec![(8, 0), (12, 0)], grey.stroke_width(2))
+                            + PathElement::new(vec![(18, 0), (22, 0)], grey.stroke_width(2))
+                    });
+            }
+            chart
+                .draw_series(LineSeries::new(p.real.clone(), BLACK.stroke_width(2)))
+                .map_err(e2s)?;
+            chart
+                .draw_series(p.real.iter().map(|&pt| Circle::new(pt, 4, BLACK.filled())))
+                .map_err(e2s)?
+                .label("real rollout")
+                .legend(|(x, y)| {
+                    EmptyElement::at((x, y))
+                        + PathElement::new(vec![(-2, 0), (22, 0)], BLACK.stroke_width(2))
+                        + Circle::new((10, 0), 4, BLACK.filled())
+                });
+            if r == 0 && k == 0 {
+                legend(&mut chart, SeriesLabelPosition::LowerRight)?;
+            }
+        }
+    }
+    root.present().map_err(e2s)?;
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::super::fixture;
@@ -563,6 +875,138 @@ mod tests {
             runs: Vec::new(),
         };
         assert_eq!(write_all(&study, tmp.path()).unwrap().len(), 6);
+    }
+
+    fn experiment(name: &str) -> learner::Experiment {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../experiments")
+            .join(format!("{name}.toml"));
+        learner::Experiment::load(&path).unwrap()
+    }
+
+    fn column() -> TrajectoryColumn {
+        TrajectoryColumn {
+            title: "episode 1 (policy v1)".into(),
+            real: vec![vec![10.0, 0.0], vec![40.0, 5.0], vec![85.0, 1.0]],
+            prediction: bus::PredictionMsg {
+                policy_version: 1,
+                episode: 1,
+                model: bus::ModelKind::Full,
+                inducing: None,
+                transitions: 15,
+                predicted_j: 1.5,
+                nlml: -3.0,
+                means: vec![vec![10.0, 0.0], vec![35.0, 4.0], vec![88.0, 0.5]],
+                covariances: vec![
+                    vec![0.04, 0.0, 0.0, 1.0],
+                    vec![4.0, 0.1, 0.1, 2.0],
+                    vec![9.0, 0.0, 0.0, 1.0],
+                ],
+            },
+        }
+    }
+
+    #[test]
+    fn the_controlled_quantity_is_what_success_compares() {
+        // Valve: the angle (state 0) in degrees, target 90°.
+        let valve = controlled_coordinates(&experiment("valve"));
+        assert_eq!(
+            valve,
+            [Coordinate {
+                state: 0,
+                target: Some(90.0),
+                scale: 1.0,
+                unit: "°".into()
+            }]
+        );
+        // Robotino: the TCP's x, y, z (states 3, 4, 5), drawn in cm.
+        let robotino = controlled_coordinates(&experiment("robotino-mug"));
+        let states: Vec<usize> = robotino.iter().map(|c| c.state).collect();
+        assert_eq!(states, [3, 4, 5]);
+        assert!(robotino.iter().all(|c| c.scale == 100.0 && c.unit == "cm"));
+        assert_eq!(robotino[0].target, Some(0.640));
+        // Without [task.success]: the costed states, in their own units.
+        let mut exp = experiment("valve");
+        exp.task.success = None;
+        let costed = controlled_coordinates(&exp);
+        assert_eq!(costed.len(), 1);
+        assert_eq!((costed[0].state, costed[0].target), (0, Some(90.0)));
+        assert!(costed[0].unit.is_empty());
+    }
+
+    #[test]
+    fn a_panel_is_the_mean_plus_minus_two_sigma() {
+        let c = Coordinate {
+            state: 0,
+            target: Some(90.0),
+            scale: 1.0,
+            unit: "°".into(),
+        };
+        let p = panel(&column(), &c);
+        assert_eq!(p.real, [(0.0, 10.0), (1.0, 40.0), (2.0, 85.0)]);
+        assert_eq!(p.mean, [(0.0, 10.0), (1.0, 35.0), (2.0, 88.0)]);
+        // σ = √S[0][0]: 0.2, 2, 3.
+        assert_eq!(p.band[1], (1.0, 31.0, 39.0));
+        assert_eq!(p.band[2], (2.0, 82.0, 94.0));
+        assert!((p.band[0].1 - 9.6).abs() < 1e-12 && (p.band[0].2 - 10.4).abs() < 1e-12);
+        // Scaled (metres drawn in cm): the band scales with the values.
+        let cm = Coordinate {
+            state: 1,
+            target: None,
+            scale: 100.0,
+            unit: "cm".into(),
+        };
+        let p = panel(&column(), &cm);
+        assert_eq!(p.mean[1], (1.0, 400.0));
+        let half = 2.0 * 100.0 * 2f64.sqrt();
+        assert!((p.band[1].2 - (400.0 + half)).abs() < 1e-9);
+        // A state the column does not have: nothing.
+        let none = panel(&column(), &Coordinate { state: 7, ..cm });
+        assert!(none.real.is_empty() && none.mean.is_empty() && none.band.is_empty());
+    }
+
+    #[test]
+    fn the_trajectory_figure_renders() {
+        // LAB_STUDY_FIGURES=<dir> keeps it for looking at it.
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = std::env::var_os("LAB_STUDY_FIGURES")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| tmp.path().join("figures"));
+        let mut other = column();
+        other.title = "zero: seed 2, episode 1 (policy v1)".into();
+        let figure = TrajectoryFigure {
+            title: "valve: real rollout against the predicted state distribution".into(),
+            coordinates: controlled_coordinates(&experiment("valve")),
+            columns: vec![column(), other],
+        };
+        let files = write_trajectories(&figure, &dir, PREDICTED_TRAJECTORY).unwrap();
+        assert_eq!(files.len(), 2);
+        for f in &files {
+            assert!(
+                std::fs::metadata(f).unwrap().len() > 1000,
+                "{}",
+                f.display()
+            );
+        }
+        let svg = std::fs::read_to_string(dir.join(format!("{PREDICTED_TRAJECTORY}.svg"))).unwrap();
+        for text in [
+            "predicted mean ± 2σ",
+            "real rollout",
+            "target",
+            "time step t",
+            "state 0 (°)",
+            "zero: seed 2",
+        ] {
+            assert!(svg.contains(text), "no {text:?} in the SVG");
+        }
+        // Nothing to draw still draws (and says so).
+        let empty = TrajectoryFigure {
+            columns: Vec::new(),
+            ..figure
+        };
+        write_trajectories(&empty, tmp.path(), "empty").unwrap();
+        let svg = std::fs::read_to_string(tmp.path().join("empty.svg")).unwrap();
+        assert!(svg.contains("no learned episode"));
     }
 
     #[test]

@@ -27,6 +27,7 @@
 //!   the seeds both finished.
 
 pub mod figures;
+pub mod rebuild;
 pub mod report;
 pub mod runner;
 pub mod stats;
@@ -78,6 +79,32 @@ pub struct StudyRuns {
     pub means: Vec<String>,
     /// The runs, in any order.
     pub runs: Vec<RunRecord>,
+}
+
+impl RunRecord {
+    /// The study's record of a run from its `summary.json` (its mean, seed
+    /// and episodes; an episode's wall time is its learning wall time plus
+    /// its rollout's).
+    pub fn from_summary(s: &crate::results::Summary, error: Option<String>) -> Self {
+        RunRecord {
+            mean: s.mean.clone(),
+            seed: s.seed,
+            episodes: s
+                .episodes
+                .iter()
+                .map(|e| EpisodeRecord {
+                    index: e.index,
+                    cost: e.cost,
+                    success: e.success,
+                    predicted_j: e.learn.as_ref().and_then(|l| l.predicted_j),
+                    wall_secs: Some(
+                        e.rollout_secs + e.learn.as_ref().and_then(|l| l.wall_secs).unwrap_or(0.0),
+                    ),
+                })
+                .collect(),
+            error,
+        }
+    }
 }
 
 impl StudyRuns {

@@ -11,7 +11,7 @@
 //! runs reached that episode in. It is stated in words with `n`, `W⁺`,
 //! `W⁻`, `p`, how `p` was computed, and the median paired difference.
 
-use super::figures::{COST_BOXPLOT, PREDICTED_VS_REAL, SUCCESS_RATE};
+use super::figures::{COST_BOXPLOT, PREDICTED_TRAJECTORY, PREDICTED_VS_REAL, SUCCESS_RATE};
 use super::stats::{self, PValueMethod, StatsError, Wilcoxon};
 use super::StudyRuns;
 use serde::Serialize;
@@ -109,6 +109,54 @@ fn finite_costs_by_seed(study: &StudyRuns, mean: &str, episode: u32) -> Vec<(u64
         .into_iter()
         .filter(|(_, e)| e.cost.is_finite())
         .map(|(s, e)| (s, e.cost))
+        .collect()
+}
+
+/// The run a mean is represented by in the trajectory figure (Fig. 4).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Representative {
+    /// The mean.
+    pub mean: String,
+    /// The run's seed.
+    pub seed: u64,
+    /// The episode drawn: the study's final one.
+    pub episode: u32,
+    /// Its real cost.
+    pub cost: f64,
+    /// Runs of the mean that reached the final episode.
+    pub of: usize,
+}
+
+/// One representative run per mean, chosen by a rule fixed before looking
+/// at the data: among the mean's runs that reached the study's final
+/// episode with a finite cost, the one whose final cost is the median
+/// (the lower of the two middle ones for an even count; ties by seed). Its
+/// final episode is the one drawn. A mean with no such run, or a study
+/// whose final episode is its random one (nothing predicted), has none.
+pub fn representatives(study: &StudyRuns) -> Vec<Representative> {
+    let Some(&episode) = study.episode_indices().last() else {
+        return Vec::new();
+    };
+    study
+        .means
+        .iter()
+        .filter_map(|mean| {
+            let mut runs: Vec<(f64, u64)> = study
+                .episodes_of(mean, episode)
+                .into_iter()
+                .filter(|(_, e)| e.cost.is_finite() && e.predicted_j.is_some())
+                .map(|(seed, e)| (e.cost, seed))
+                .collect();
+            runs.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            let &(cost, seed) = runs.get(runs.len().checked_sub(1)? / 2)?;
+            Some(Representative {
+                mean: mean.clone(),
+                seed,
+                episode,
+                cost,
+                of: runs.len(),
+            })
+        })
         .collect()
 }
 
@@ -290,12 +338,55 @@ pub fn render(study: &StudyRuns, figures_dir: &str) -> String {
         (COST_BOXPLOT, "Real cost per episode"),
         (SUCCESS_RATE, "Success rate per episode"),
         (PREDICTED_VS_REAL, "Predicted J against real cost"),
+        (
+            PREDICTED_TRAJECTORY,
+            "Predicted state distribution against the real rollout",
+        ),
     ] {
         let _ = writeln!(
             out,
             "### {title}\n\n![{title}]({figures_dir}/{stem}.png)\n\n[SVG]({figures_dir}/{stem}.svg)\n"
         );
     }
+    out.push_str(&trajectory_caption(study));
+    out
+}
+
+/// What the trajectory figure shows, and which runs.
+fn trajectory_caption(study: &StudyRuns) -> String {
+    let reps = representatives(study);
+    let mut out = String::from(
+        "The predicted state distribution is the learner's own (its `PredictionMsg` for the \
+         policy the episode ran): the mean `m_t` (dashed) and `m_t ± 2σ_t` (band, dotted \
+         edges) of each controlled state coordinate, the states `[task.success]` compares, \
+         in its unit; the real rollout is solid with dots, the target dash-dotted. Each \
+         coordinate is drawn on its own because its predicted marginal is exactly \
+         Gaussian, `N(m_t[i], S_t[i][i])`, under the moment-matched prediction, whereas a \
+         nonlinear function of several coordinates (the Robotino's TCP distance to the goal) \
+         would need a further approximation. ",
+    );
+    if reps.is_empty() {
+        out.push_str("No run reached a learned final episode, so there is nothing to draw.\n");
+        return out;
+    }
+    out.push_str(
+        "One run per mean, chosen before looking at the data: the run whose final-episode \
+         real cost is the median of its mean's (the lower middle one for an even count), \
+         its final episode:",
+    );
+    for r in &reps {
+        let _ = write!(
+            out,
+            " `{}` seed {} (episode {}, cost {}, of {} runs);",
+            r.mean,
+            r.seed,
+            r.episode,
+            num(r.cost),
+            r.of
+        );
+    }
+    out.pop();
+    out.push_str(".\n");
     out
 }
 
@@ -418,6 +509,40 @@ mod tests {
         assert!(std::fs::read_to_string(&path)
             .unwrap()
             .contains("(./success-rate.png)"));
+    }
+
+    #[test]
+    fn the_representative_run_is_the_median_one() {
+        let reps = representatives(&fixture::study());
+        // linear, episode 2: costs by seed 4, 5, 3, 6 → sorted 3 (s3), 4
+        // (s1), 5 (s2), 6 (s4): the lower middle one is seed 1.
+        assert_eq!(
+            reps[0],
+            Representative {
+                mean: "linear".into(),
+                seed: 1,
+                episode: 2,
+                cost: 4.0,
+                of: 4
+            }
+        );
+        // identity: 9, 10, 8, 30 → 8 (s3), 9 (s1), 10 (s2), 30: seed 1.
+        assert_eq!((reps[1].seed, reps[1].cost), (1, 9.0));
+        // zero: seed 4 failed before episode 2 → 20 (s1), 21 (s2), 19 (s3):
+        // the median of three is 20, seed 1; n = 3.
+        assert_eq!((reps[2].seed, reps[2].cost, reps[2].of), (1, 20.0, 3));
+        let md = render(&fixture::study(), "figures");
+        assert!(md.contains("![Predicted state distribution against the real rollout](figures/predicted-trajectory.png)"));
+        assert!(
+            md.contains("`linear` seed 1 (episode 2, cost 4.000, of 4 runs)"),
+            "{md}"
+        );
+        // Only the random episode: nothing predicted, no representative.
+        let mut s = fixture::study();
+        for r in &mut s.runs {
+            r.episodes.truncate(1);
+        }
+        assert!(representatives(&s).is_empty());
     }
 
     #[test]

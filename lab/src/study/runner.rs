@@ -9,7 +9,8 @@
 //!   all `lab study --resume <dir>` needs;
 //! * `runs/<mean>-seed<k>/`: each a run folder as `lab run` writes it
 //!   (`then-<mean>-seed<k>/` for `--then`), and `runs/<name>.log`, that
-//!   `lab run`'s own output;
+//!   `lab run`'s own output (and `runs/<name>.error`, a failed run's error
+//!   as `study.json` gives it, which `lab report` reads back);
 //! * `study.json`, rewritten after every run: every run's summary, or its
 //!   error, and the study's resolved configuration and project version.
 //!
@@ -22,7 +23,7 @@
 //! experiment, mean and seed (the seed contract of `bus::seed`), never on
 //! the job slot or the order it ran in.
 
-use super::{EpisodeRecord, RunRecord, StudyRuns};
+use super::{RunRecord, StudyRuns};
 use crate::children::{describe, ChildSpec, Children};
 use crate::results::Summary;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -75,7 +76,7 @@ pub enum StudyError {
     Interrupted(String),
 }
 
-fn file_err(path: &Path, reason: impl std::fmt::Display) -> StudyError {
+pub(crate) fn file_err(path: &Path, reason: impl std::fmt::Display) -> StudyError {
     StudyError::File {
         path: path.display().to_string(),
         reason: reason.to_string(),
@@ -254,21 +255,7 @@ impl StudyFile {
                 episodes: r
                     .summary
                     .as_ref()
-                    .map(|s| {
-                        s.episodes
-                            .iter()
-                            .map(|e| EpisodeRecord {
-                                index: e.index,
-                                cost: e.cost,
-                                success: e.success,
-                                predicted_j: e.learn.as_ref().and_then(|l| l.predicted_j),
-                                wall_secs: Some(
-                                    e.rollout_secs
-                                        + e.learn.as_ref().and_then(|l| l.wall_secs).unwrap_or(0.0),
-                                ),
-                            })
-                            .collect()
-                    })
+                    .map(|s| RunRecord::from_summary(s, None).episodes)
                     .unwrap_or_default(),
                 error: r.error.clone(),
             })
@@ -279,6 +266,15 @@ impl StudyFile {
             runs,
         }
     }
+}
+
+/// Why a `--then` run was not run (its `study.json` error).
+pub const SKIPPED_REASON: &str = "the run it starts from failed";
+
+/// Where a failed run's error is kept for `lab report`:
+/// `runs/<name>.error`, beside its `runs/<name>.log`.
+pub fn error_file(runs_dir: &Path, key: &RunKey) -> PathBuf {
+    runs_dir.join(format!("{}.error", key.dir_name()))
 }
 
 /// Writes the study's figures (`figures/`, and `then-figures/` for
@@ -301,6 +297,9 @@ pub fn write_report(dir: &Path, file: &StudyFile) -> Result<Vec<PathBuf>, StudyE
         std::fs::create_dir_all(&fig_dir).map_err(|e| file_err(&fig_dir, e))?;
         written
             .extend(super::figures::write_all(&runs, &fig_dir).map_err(|e| file_err(&fig_dir, e))?);
+        written.extend(super::rebuild::write_study_trajectories(
+            dir, file, then, &fig_dir,
+        )?);
         let path = dir.join(report);
         super::report::write(&runs, &path, figs).map_err(|e| file_err(&path, e))?;
         written.push(path);
@@ -323,7 +322,7 @@ fn write_atomic(path: &Path, text: &str) -> Result<(), StudyError> {
 /// The summary of a finished run folder, if it has a complete one: every
 /// episode of `exp` (a `--then` run, started `--from` another, has only
 /// the learned ones).
-fn finished(dir: &Path, exp: &Experiment, then: bool) -> Option<Summary> {
+pub(crate) fn finished(dir: &Path, exp: &Experiment, then: bool) -> Option<Summary> {
     let s = crate::results::read_summary(dir).ok()??;
     let want = if then {
         exp.protocol.learn_episodes
@@ -407,7 +406,7 @@ impl Study {
         keys
     }
 
-    fn experiment_of(&self, key: &RunKey) -> &Experiment {
+    pub(crate) fn experiment_of(&self, key: &RunKey) -> &Experiment {
         match (&self.then, key.then) {
             (Some(t), true) => t,
             _ => &self.experiment,
@@ -420,7 +419,7 @@ impl Study {
     }
 
     /// `study.json` for the runs so far.
-    fn file(&self, runs: &[StudyRun]) -> Result<StudyFile, StudyError> {
+    pub(crate) fn file(&self, runs: &[StudyRun]) -> Result<StudyFile, StudyError> {
         let mut runs = runs.to_vec();
         let order = |k: &RunKey| {
             let mean = self.request.means.iter().position(|m| *m == k.mean);
@@ -440,11 +439,13 @@ impl Study {
         })
     }
 
-    fn write(&self, runs: &[StudyRun]) -> Result<(), StudyError> {
+    /// Writes `study.json` for the runs so far; returns what it holds.
+    pub(crate) fn write(&self, runs: &[StudyRun]) -> Result<StudyFile, StudyError> {
         let path = self.dir.join(STUDY_JSON);
-        let text =
-            serde_json::to_string_pretty(&self.file(runs)?).map_err(|e| file_err(&path, e))?;
-        write_atomic(&path, &(text + "\n"))
+        let file = self.file(runs)?;
+        let text = serde_json::to_string_pretty(&file).map_err(|e| file_err(&path, e))?;
+        write_atomic(&path, &(text + "\n"))?;
+        Ok(file)
     }
 }
 
@@ -553,6 +554,8 @@ pub async fn run_study(study: &Study, launcher: &Launcher) -> Result<StudyFile, 
                         .unwrap_or_else(|| runs_dir.join(format!("{}.old", key.dir_name())));
                     std::fs::rename(&dir, &aside).map_err(|e| file_err(&dir, e))?;
                 }
+                // A failure of an earlier attempt no longer holds.
+                let _ = std::fs::remove_file(error_file(&runs_dir, key));
                 todo.push(key.clone());
             }
         }
@@ -596,7 +599,7 @@ pub async fn run_study(study: &Study, launcher: &Launcher) -> Result<StudyFile, 
                     dir: format!("{RUNS_DIR}/{}", key.dir_name()),
                     key,
                     status: RunStatus::Skipped,
-                    error: Some("the run it starts from failed".into()),
+                    error: Some(SKIPPED_REASON.into()),
                     summary: None,
                 });
                 bar.inc(1);
@@ -654,6 +657,10 @@ pub async fn run_study(study: &Study, launcher: &Launcher) -> Result<StudyFile, 
                     key.dir_name(),
                     describe(exit.status)
                 ));
+                let kept = error_file(&runs_dir, &key);
+                if let Err(e) = std::fs::write(&kept, &error) {
+                    tracing::warn!(file = %kept.display(), reason = %e, "run error not kept");
+                }
                 StudyRun {
                     dir: format!("{RUNS_DIR}/{}", key.dir_name()),
                     key,

@@ -22,7 +22,14 @@ pub const TAP: &str = "tap";
 
 /// The protocol channels every process publishes deterministically (status
 /// messages carry wall-clock timings).
-pub const PROTOCOL: [&str; 5] = ["episode", "state", "action", "rollout", "policy"];
+pub const PROTOCOL: [&str; 6] = [
+    "episode",
+    "state",
+    "action",
+    "rollout",
+    "policy",
+    "prediction",
+];
 
 /// A small valve experiment: 1 random + `learn` learned episodes, a short
 /// optimisation (8 line searches, 1 restart), so a run takes seconds.
