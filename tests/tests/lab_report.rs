@@ -31,6 +31,31 @@ async fn lab_report(folder: &Path) -> e2e_tests::Finished {
     finish(child, "lab report", RUN_WAIT).await
 }
 
+/// 1 random + 2 learned valve episodes with a short optimisation (8 line
+/// searches, 1 restart), so that a run takes seconds.
+const SHORT: &[(&str, &str)] = &[
+    ("learn_episodes", "2"),
+    ("max_line_searches", "8"),
+    ("restarts", "1"),
+];
+
+/// `LAB_REPORT_KEEP=<dir>`: the rebuilt figures are copied there, for
+/// looking at them.
+fn keep(dir: &Path, name: &str) {
+    if let Some(to) = std::env::var_os("LAB_REPORT_KEEP") {
+        let to = PathBuf::from(to).join(name);
+        std::fs::create_dir_all(&to).unwrap();
+        for e in std::fs::read_dir(dir).unwrap().flatten() {
+            let p = e.path();
+            if p.extension()
+                .is_some_and(|x| x == "png" || x == "svg" || x == "md")
+            {
+                std::fs::copy(&p, to.join(e.file_name())).unwrap();
+            }
+        }
+    }
+}
+
 /// What a run folder's results are (everything `lab report` rewrites).
 const RUN_RESULTS: [&str; 10] = [
     "summary.json",
@@ -92,7 +117,7 @@ fn assert_run_figures(dir: &Path) {
 #[tokio::test(flavor = "multi_thread")]
 async fn a_study_is_rebuilt_from_its_logs_byte_for_byte() {
     let tmp = temp_dir();
-    let experiment = valve_experiment(tmp.path(), "report", &[("learn_episodes", "2")]);
+    let experiment = valve_experiment(tmp.path(), "report", SHORT);
     let out = temp_dir();
     let child = lab(&[
         "study".as_ref(),
@@ -181,12 +206,14 @@ async fn a_study_is_rebuilt_from_its_logs_byte_for_byte() {
     for run in ["linear-seed1", "linear-seed2", "zero-seed1", "zero-seed2"] {
         assert_run_figures(&dir.join("runs").join(run));
     }
+    keep(&dir.join("figures"), "study");
+    keep(&dir, "study");
 }
 
 #[tokio::test(flavor = "multi_thread")]
 async fn a_run_is_rebuilt_from_its_log_and_other_folders_are_named() {
     let tmp = temp_dir();
-    let experiment = valve_experiment(tmp.path(), "report-run", &[("learn_episodes", "2")]);
+    let experiment = valve_experiment(tmp.path(), "report-run", SHORT);
     let out = temp_dir();
     let child = lab_run(
         &experiment,
@@ -233,6 +260,7 @@ async fn a_run_is_rebuilt_from_its_log_and_other_folders_are_named() {
     assert!(done.stdout.contains("3 episodes"), "{}", done.stdout);
     assert_same_again(&kept);
     assert_run_figures(&dir);
+    keep(&dir, "run");
 
     // Neither a run nor a study.
     let empty = temp_dir();

@@ -724,6 +724,9 @@ where
                 (lo, hi) = (0.0, 1.0);
             }
             let pad = ((hi - lo) * 0.06).max(1e-9);
+            // Headroom above the data for the legend (drawn in the first
+            // panel, kept in every panel for one look).
+            let headroom = (hi - lo).max(1e-9) * 0.5;
             let unit = if c.unit.is_empty() {
                 "state units".to_string()
             } else {
@@ -742,7 +745,7 @@ where
                 .margin(10)
                 .x_label_area_size(42)
                 .y_label_area_size(70)
-                .build_cartesian_2d(0.0f64..horizon, (lo - pad)..(hi + pad))
+                .build_cartesian_2d(0.0f64..horizon, (lo - pad)..(hi + headroom))
                 .map_err(e2s)?;
             chart
                 .configure_mesh()
@@ -828,7 +831,7 @@ where
                         + Circle::new((10, 0), 4, BLACK.filled())
                 });
             if r == 0 && k == 0 {
-                legend(&mut chart, SeriesLabelPosition::LowerRight)?;
+                legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
             }
         }
     }
