@@ -141,6 +141,13 @@ fn swatch_hatch(h: Hatch) -> Vec<(i32, i32)> {
     }
 }
 
+fn create_dir(dir: &Path) -> Result<(), FigureError> {
+    std::fs::create_dir_all(dir).map_err(|source| FigureError::CreateDir {
+        path: dir.display().to_string(),
+        source,
+    })
+}
+
 fn draw_err(path: &Path, reason: impl ToString) -> FigureError {
     FigureError::Draw {
         path: path.display().to_string(),
@@ -170,10 +177,7 @@ macro_rules! save {
 /// Writes the three figures, SVG and PNG, into `dir` (created if missing);
 /// returns the files written.
 pub fn write_all(study: &StudyRuns, dir: &Path) -> Result<Vec<PathBuf>, FigureError> {
-    std::fs::create_dir_all(dir).map_err(|source| FigureError::CreateDir {
-        path: dir.display().to_string(),
-        source,
-    })?;
+    create_dir(dir)?;
     let mut files = Vec::new();
     save!(files, dir, COST_BOXPLOT, study, cost_boxplot);
     save!(files, dir, SUCCESS_RATE, study, success_rate);
@@ -184,10 +188,7 @@ pub fn write_all(study: &StudyRuns, dir: &Path) -> Result<Vec<PathBuf>, FigureEr
 /// Writes only predicted `J` against real cost (`predicted-vs-real`, SVG
 /// and PNG) into `dir`: a single run's Fig. 3.
 pub fn write_predicted_vs_real(study: &StudyRuns, dir: &Path) -> Result<Vec<PathBuf>, FigureError> {
-    std::fs::create_dir_all(dir).map_err(|source| FigureError::CreateDir {
-        path: dir.display().to_string(),
-        source,
-    })?;
+    create_dir(dir)?;
     let mut files = Vec::new();
     save!(files, dir, PREDICTED_VS_REAL, study, predicted_vs_real);
     Ok(files)
@@ -660,10 +661,7 @@ pub fn write_trajectories(
     dir: &Path,
     stem: &str,
 ) -> Result<Vec<PathBuf>, FigureError> {
-    std::fs::create_dir_all(dir).map_err(|source| FigureError::CreateDir {
-        path: dir.display().to_string(),
-        source,
-    })?;
+    create_dir(dir)?;
     let cols = figure.columns.len().max(1) as u32;
     let rows = figure.coordinates.len().max(1) as u32;
     let size = ((560 * cols).max(900), 340 * rows + 70);
