@@ -19,7 +19,8 @@ async fn lab_run_valve_learns_and_writes_its_results() {
     let done = finish(child, "lab run valve", RUN_WAIT).await;
     assert_success(&done, "lab run valve");
     assert!(
-        done.stdout.contains("episode 4 (policy, policy v4, full GP)"),
+        done.stdout
+            .contains("episode 4 (policy, policy v4, full GP)"),
         "{}",
         done.stdout
     );
