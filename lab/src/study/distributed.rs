@@ -21,7 +21,7 @@
 //!   worker's `lab run` is told `--no-spawn recorder` and waits for that
 //!   recorder before it starts anything. On the report the coordinator
 //!   stops the recorder (its file finished) and writes the run's results
-//!   from that log alone ([`crate::run::write_results_from_log`], the same
+//!   from that log alone ([`crate::run::rebuild_from_log`], the same
 //!   pairing of requests and rollouts as live), so every log and result
 //!   lands on the coordinator's disk whichever host computed it, and
 //!   `lab report` works there. A run's numbers depend only on its
@@ -53,14 +53,14 @@
 
 use super::runner::{
     file_err, finished, plan, progress, set_aside, shutdown_signal, RunKey, Study, StudyError,
-    StudyFile, StudyRun,
+    StudyFile, StudyRun, RUNS_DIR,
 };
 use crate::children::{describe, ChildSpec, Children};
 use crate::plant::PlantBinaries;
 use crate::resolve::{resolve, Overrides, Resolved};
+use crate::results;
 use crate::run::{
-    start_recorder, write_results_from_log, RecorderStart, RunAbout, LAB, LOG_FILE, PLANT_FILE,
-    RECORDER,
+    rebuild_from_log, start_recorder, RecorderStart, LAB, LOG_FILE, PLANT_FILE, RECORDER,
 };
 use bus::zenoh::key_expr::KeyExpr;
 use bus::zenoh::query::{Query, QueryTarget};
@@ -353,8 +353,6 @@ struct Assignment {
     attempt: u32,
     resolved: Resolved,
     recorder: Children,
-    started: chrono::DateTime<chrono::Utc>,
-    t0: Instant,
 }
 
 struct Coordinator<'a> {
@@ -674,7 +672,11 @@ impl Coordinator<'_> {
                 self.failed += 1;
                 self.bar
                     .println(format!("run {} failed: {e}", key.dir_name()));
-                self.results.push(StudyRun::failed(key, e.to_string()));
+                self.results.push(StudyRun::failed_kept(
+                    &self.study.dir.join(RUNS_DIR),
+                    key,
+                    e.to_string(),
+                ));
                 self.bar.inc(1);
                 self.study.write(&self.results)?;
                 Ok(FromCoordinator::Wait)
@@ -740,6 +742,10 @@ impl Coordinator<'_> {
                 resume: None,
                 timeout: self.opts.alive_timeout,
                 spawn: true,
+                // A study's runs step in lockstep, none `--from` another
+                // (`--then` is refused with `--workers`).
+                realtime: false,
+                from_run: None,
             },
         )
         .await
@@ -753,8 +759,6 @@ impl Coordinator<'_> {
             attempt,
             resolved,
             recorder,
-            started: chrono::Utc::now(),
-            t0: Instant::now(),
         })
     }
 
@@ -777,14 +781,10 @@ impl Coordinator<'_> {
             tracing::debug!(run, status = %describe(exit.status), "recorder stopped");
         }
         let dir = self.study.run_dir(&a.key);
-        let about = RunAbout {
-            run: run.to_owned(),
-            realtime: false,
-            started: a.started,
-            wall: a.t0.elapsed(),
-            from: None,
-        };
-        let written = write_results_from_log(&dir, &a.resolved, &about);
+        let written = rebuild_from_log(&dir).and_then(|rebuilt| {
+            results::write_all(&dir, &rebuilt.results())?;
+            Ok(rebuilt.summary)
+        });
         let exp = self.study.experiment_of(&a.key);
         let entry = match (ok, written, finished(&dir, exp, false)) {
             (true, Ok(_), Some(summary)) => StudyRun::done(a.key, summary),
@@ -805,7 +805,8 @@ impl Coordinator<'_> {
                     a.worker,
                     why.lines().next().unwrap_or_default()
                 ));
-                StudyRun::failed(
+                StudyRun::failed_kept(
+                    &self.study.dir.join(RUNS_DIR),
                     a.key,
                     format!("on worker {} (attempt {}): {why}", a.worker, a.attempt),
                 )
@@ -813,7 +814,7 @@ impl Coordinator<'_> {
         };
         self.results.push(entry);
         self.bar.inc(1);
-        self.study.write(&self.results)
+        self.study.write(&self.results).map(|_| ())
     }
 
     /// A worker's token went away: its runs go back to the front of the
