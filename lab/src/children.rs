@@ -137,6 +137,8 @@ impl Tail {
 
 #[derive(Debug)]
 struct Running {
+    /// How it was started (what a restart starts again).
+    spec: ChildSpec,
     pid: i32,
     tail: Arc<Mutex<Tail>>,
     exited: Option<Option<ExitStatus>>,
@@ -185,7 +187,8 @@ impl Children {
         }
     }
 
-    /// Starts `spec` in its own process group.
+    /// Starts `spec` in its own process group (replacing the record of an
+    /// ended child of the same name: a restart).
     pub async fn spawn(&mut self, spec: ChildSpec) -> Result<(), SpawnError> {
         if !spec.program.is_file() {
             return Err(SpawnError::Missing {
@@ -231,8 +234,9 @@ impl Children {
         });
         tracing::info!(name = %spec.name, pid, "started");
         self.running.insert(
-            spec.name,
+            spec.name.clone(),
             Running {
+                spec,
                 pid,
                 tail,
                 exited: None,
@@ -265,6 +269,12 @@ impl Children {
                     .report()
             })
             .unwrap_or_default()
+    }
+
+    /// How the child `name` was last started (a restart starts it again,
+    /// [`Children::spawn`] with the same name replacing the ended one).
+    pub fn spec(&self, name: &str) -> Option<&ChildSpec> {
+        self.running.get(name).map(|r| &r.spec)
     }
 
     /// Whether a child is still running (as far as `lab` has heard).

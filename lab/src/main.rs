@@ -35,8 +35,10 @@ enum Command {
     /// A recorder that dies mid-run stops the run with an error (its
     /// results then hold what the log holds, and --resume goes on from
     /// there); --resume never runs again an episode that the run's
-    /// summary.json holds. Whatever kills lab (SIGKILL included), its
-    /// processes stop within moments, the recorder finishing its file.
+    /// summary.json holds. A plant, runner or learner that dies mid-run is
+    /// restarted (--restarts, default 3 each) and the run goes on by
+    /// itself. Whatever kills lab (SIGKILL included), its processes stop
+    /// within moments, the recorder finishing its file.
     ///
     /// Example: lab run valve --seed 3 --mean zero
     ///
@@ -135,12 +137,23 @@ struct RunArgs {
     /// rewritten there and cover every episode).
     #[arg(long, value_name = "RUN_DIR", conflicts_with = "experiment")]
     resume: Option<PathBuf>,
-    /// With --resume: the learner re-learns the last policy from the log
-    /// (the resumed run is then bit-identical to an uninterrupted one, at
-    /// the cost of the learning time so far) instead of starting from the
-    /// logged parameters.
-    #[arg(long, requires = "resume")]
+    /// Whenever the learner resumes from the log (--resume, and a learner
+    /// restarted mid-run, see --restarts) it re-learns the last policy from
+    /// the log (the run is then bit-identical to an uninterrupted one in
+    /// lockstep, at the cost of the learning time so far) instead of
+    /// starting from the logged parameters.
+    #[arg(long)]
     resume_exact: bool,
+    /// How often a plant, policy-runner or learner that dies mid-run is
+    /// started again, per node; 0 stops the run at the first death. Each
+    /// death is said on the progress output, logged with the node's last
+    /// lines and listed in summary.json (restarts). The plant and the
+    /// runner restart with the same arguments (the learner re-issues an
+    /// interrupted episode); the learner resumes from the run's log.mcap as
+    /// --resume would, once the episode in flight has ended and the log
+    /// holds every episode. Not the recorder: its death stops the run.
+    #[arg(long, value_name = "N", default_value_t = lab::run::DEFAULT_RESTARTS)]
+    restarts: u32,
     /// Start from this finished run (its log.mcap): its transitions are the
     /// starting dataset (the GP is retrained on them) and its last policy the
     /// first warm start; this experiment's random episodes are skipped and
@@ -291,6 +304,7 @@ async fn run(args: RunArgs) -> Result<(), LabError> {
         record: !args.no_record,
         resume: args.resume,
         resume_exact: args.resume_exact,
+        restarts: args.restarts,
         from: args.from,
         sender_checks: args.sender_checks,
     };

@@ -114,6 +114,29 @@ pub struct Summary {
     /// transitions and last policy it reused.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub from_run: Option<String>,
+    /// The nodes `lab` restarted after they died (`lab run --restarts`), in
+    /// order.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub restarts: Vec<Restart>,
+}
+
+/// A node that died mid-run and was started again (`summary.json`'s
+/// `restarts`).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Restart {
+    /// Its node name.
+    pub node: String,
+    /// Which restart of this node it was (1 for the first).
+    pub attempt: u32,
+    /// How it ended (`signal: 9 (SIGKILL)`, `exit status: 1`).
+    pub ended: String,
+    /// Episodes complete when it died.
+    pub after_episodes: usize,
+    /// Its last stderr lines (its panic message first if a backtrace
+    /// pushed that out of them); its whole log is `logs/<node>.log` for
+    /// the first start, `logs/<node>.<attempt - 1>.log` for later ones.
+    #[serde(default)]
+    pub last_lines: Vec<String>,
 }
 
 /// The summary's file name in the run directory.

@@ -15,9 +15,12 @@
 //!    it starts from another run's log (its data and last policy, no random
 //!    phase).
 //! 4. Wait for their liveliness tokens; then follow the run, showing
-//!    progress, until the learner exits 0. A child that exits early fails
-//!    the run with its exit status and last log lines (the recorder too: a
-//!    run never goes on unrecorded); so does Ctrl-C. A node that owes the
+//!    progress, until the learner exits 0. A plant, runner or learner that
+//!    dies is restarted, at most `--restarts` times each, and the run goes
+//!    on (`run/supervise.rs`; a learner resumes from the run's log); past
+//!    that, it fails the run with its exit status and last log lines. The
+//!    recorder's death fails the run (a run never goes on unrecorded); so
+//!    does Ctrl-C. A node that owes the
 //!    run its next message (a state, an action, a rollout, a request) for
 //!    longer than `--silent-notice-ms` is named on the progress output, and
 //!    its return too; one silent for `--silent-limit-secs` fails the run,
@@ -47,9 +50,11 @@ mod launch;
 mod monitor;
 mod recording;
 mod stall;
+mod supervise;
 use monitor::{episode_line, Monitor};
 pub use recording::{resume_config, LOG_FILE, RECORDER};
 pub use stall::StallLimits;
+pub use supervise::DEFAULT_RESTARTS;
 
 /// Node names of the processes `lab` starts.
 pub const RUNNER: &str = "policy-runner";
@@ -110,6 +115,21 @@ pub enum LabError {
         seen: usize,
         /// The run directory.
         dir: String,
+        /// Last stderr lines.
+        tail: String,
+    },
+    /// A child ended mid-run and was not started again: its restarts
+    /// (`--restarts`) are used up, or it cannot be restarted.
+    #[error(
+        "{name} exited early ({status}) and was not restarted: {why}; its last log lines:\n{tail}"
+    )]
+    NotRestarted {
+        /// Node name.
+        name: String,
+        /// Exit status.
+        status: String,
+        /// Why it was not restarted.
+        why: String,
         /// Last stderr lines.
         tail: String,
     },
@@ -228,9 +248,14 @@ pub struct RunOptions {
     /// Continue the interrupted run in this directory from its log (the
     /// experiment is then its `config.toml`).
     pub resume: Option<PathBuf>,
-    /// With `resume`: the learner re-learns its warm start from the log, so
-    /// the resumed run is bit-identical to an uninterrupted one.
+    /// The learner re-learns its warm start from the log whenever it
+    /// resumes (`resume`, and a learner restarted mid-run), so the run is
+    /// bit-identical to an uninterrupted one.
     pub resume_exact: bool,
+    /// How often `lab` restarts a plant, runner or learner that dies
+    /// mid-run, per node (0: the first death stops the run); see
+    /// `run/supervise.rs`.
+    pub restarts: u32,
     /// Start from this finished run directory: its log's transitions are the
     /// starting dataset and its last policy the first warm start; this
     /// experiment's random phase is skipped.
@@ -499,7 +524,16 @@ async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
         recording::seed_monitor(&mut monitor, &r.logged, run.resolved);
         bar.set_position(monitor.done() as u64);
     }
-    let outcome = watch(&run, &mut children, &mut monitor, &bar, learner_spawned).await;
+    let mut supervisor = supervise::Supervisor::new(run.opts.restarts);
+    let outcome = watch(
+        &run,
+        &mut children,
+        &mut monitor,
+        &mut supervisor,
+        &bar,
+        learner_spawned,
+    )
+    .await;
     // The learner has what it needs once it exits; the last rollout may
     // still be on its way to us.
     if outcome.is_ok() {
@@ -527,7 +561,7 @@ async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
     if matches!(outcome, Err(LabError::RecorderDied { .. })) {
         monitor = recording::monitor_from_log(run.dir, run.resolved);
     }
-    let summary = summarise(&run, &monitor, t0.elapsed());
+    let summary = summarise(&run, &monitor, &supervisor.restarts, t0.elapsed());
     results::write_all(run.dir, &summary, &monitor.rollouts, &monitor.policies)?;
     outcome?;
     if (monitor.rollouts.len() as u64) < total {
@@ -621,6 +655,7 @@ async fn watch(
     run: &Run<'_>,
     children: &mut Children,
     monitor: &mut Monitor,
+    supervisor: &mut supervise::Supervisor,
     bar: &ProgressBar,
     learner_spawned: bool,
 ) -> Result<(), LabError> {
@@ -648,7 +683,12 @@ async fn watch(
             exit = children.next_exit() => match exit {
                 Some(exit) if exit.name == LEARNER && exit.status.is_some_and(|s| s.success()) => return Ok(()),
                 Some(exit) if exit.name == RECORDER => return Err(recording::recorder_died(children, exit.status, run.dir, monitor.done())),
-                Some(exit) => return Err(launch::failed(children, &exit.name, exit.status)),
+                Some(exit) => {
+                    let verdict = supervisor.on_exit(run, children, monitor, bar, exit).await?;
+                    if verdict == supervise::Verdict::Finished {
+                        return Ok(());
+                    }
+                }
                 None => {
                     // Nothing of ours is running; only an external learner can finish.
                     tokio::time::sleep(Duration::from_millis(50)).await;
@@ -685,6 +725,9 @@ async fn watch(
                 stalls.on_alive(&event, Instant::now());
             },
             _ = tick.tick() => {
+                if supervisor.poll(run, children, monitor, bar).await? == supervise::Verdict::Finished {
+                    return Ok(());
+                }
                 if !monitor.learner_done {
                     report_stall(run, bar, reporter.judge(stalls.silence(), Instant::now()))?;
                 }
@@ -695,7 +738,12 @@ async fn watch(
 }
 
 /// The run's `summary.json`.
-fn summarise(run: &Run<'_>, monitor: &Monitor, wall: Duration) -> Summary {
+fn summarise(
+    run: &Run<'_>,
+    monitor: &Monitor,
+    restarts: &[results::Restart],
+    wall: Duration,
+) -> Summary {
     let exp = &run.resolved.experiment;
     let last = monitor.episodes.last();
     Summary {
@@ -712,5 +760,6 @@ fn summarise(run: &Run<'_>, monitor: &Monitor, wall: Duration) -> Summary {
         total_transitions: last.map_or(0, |e| e.total_transitions),
         from_run: run.opts.from.as_ref().map(|d| d.display().to_string()),
         episodes: monitor.episodes.clone(),
+        restarts: restarts.to_vec(),
     }
 }

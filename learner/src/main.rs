@@ -57,6 +57,14 @@ struct Cli {
     /// rebuilding it from the logged policy parameters.
     #[arg(long, requires = "resume")]
     resume_exact: bool,
+    /// The first wire episode number to request under (default: the episode
+    /// offset, 0 for a fresh run). `lab` gives a learner it restarts in the
+    /// middle of a run (--resume on the run's live log) one past every
+    /// number already requested, so that no request of the new learner
+    /// reuses the number of an earlier one (a plant ignores a repeated
+    /// number, and a log would pair the old number's rollout with it).
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    first_wire: u64,
     /// Learn offline from this MCAP log (no bus): rebuild the dataset from
     /// the recorded rollouts, re-learn every policy, compare with the logged ones.
     #[arg(long, value_name = "LOG")]
@@ -238,6 +246,7 @@ async fn run(cli: Cli) -> Result<()> {
     config.alive_timeout = Duration::from_secs(cli.alive_timeout_secs);
     config.episode_timeout = Duration::from_secs(cli.episode_timeout_secs);
     config.format = cli.format.format;
+    config.first_wire = cli.first_wire;
     let session = bus::open_node_session(&cli.zenoh, &config.node).await?;
     let mut node = LearnerNode::start(session.clone(), keys, config, exp).await?;
     let end = tokio::select! {

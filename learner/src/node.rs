@@ -15,7 +15,9 @@
 //! plant or the runner (re)starts (its liveliness token appears) while an
 //! episode is in flight, the request is re-issued under the next number,
 //! with the same seed and policy, which preempts whatever is left of the
-//! old one. Without restarts the wire numbers are the episode indices.
+//! old one. Without restarts the wire numbers are the episode indices. A
+//! learner restarted mid-run starts past every number used before it
+//! ([`NodeConfig::first_wire`]).
 //!
 //! Progress goes to `pilco/<run>/status/<node>` ([`StatusMsg`]: phase,
 //! episode index, optimiser evaluations, predicted `J`, nlml, timings).
@@ -99,6 +101,10 @@ pub struct NodeConfig {
     pub format: WireFormat,
     /// Sender checks and signing; `None`: off.
     pub auth: Option<bus::Auth>,
+    /// The first wire episode number (at least the episode offset): past
+    /// every number an earlier learner of the run requested, when one is
+    /// restarted mid-run.
+    pub first_wire: u64,
 }
 
 impl NodeConfig {
@@ -114,6 +120,7 @@ impl NodeConfig {
             episode_timeout: Duration::from_secs(600),
             format: WireFormat::Bincode,
             auth: None,
+            first_wire: 0,
         }
     }
 }
@@ -273,7 +280,10 @@ impl LearnerNode {
             .await;
         self.wait_alive(&waiting).await?;
 
-        self.next_wire = self.next_wire.max(u64::from(start.episode_offset));
+        self.next_wire = self
+            .next_wire
+            .max(u64::from(start.episode_offset))
+            .max(self.config.first_wire);
         let mut protocol = Protocol::new(&self.exp, start).map_err(engine_err)?;
         for policy in protocol.policies().to_vec() {
             self.publish_policy(&policy).await?;

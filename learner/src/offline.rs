@@ -201,8 +201,9 @@ pub struct LoggedRun {
     pub experiment_toml: Option<String>,
     /// The accepted episodes, in order (indices 0, 1, …).
     pub episodes: Vec<LoggedEpisode>,
-    /// Every published policy, one per version (the first publication),
-    /// by ascending version.
+    /// Every published policy, one per version (its latest publication:
+    /// a learner restarted mid-run publishes the version it was learning
+    /// again), by ascending version.
     pub policies: Vec<PolicyMsg>,
     /// The protocol messages in file order with their receive times (ns),
     /// for whoever rebuilds progress or summaries.
@@ -456,7 +457,11 @@ impl RunReader {
                     }
                 }
                 AnyMessage::PolicyMsg(p) => {
-                    self.policies.entry(p.version).or_insert_with(|| p.clone());
+                    // The latest publication of a version is the one in
+                    // force (a learner restarted mid-run publishes the
+                    // version it re-learned again; the runner replaces its
+                    // copy likewise).
+                    self.policies.insert(p.version, p.clone());
                     self.events.push((at, LoggedEvent::Policy(p)));
                 }
                 AnyMessage::StatusMsg(s) => self.events.push((at, LoggedEvent::Status(s))),

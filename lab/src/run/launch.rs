@@ -104,6 +104,35 @@ fn launches(run: &Run<'_>, bins: &Path) -> Vec<Launch> {
         exp.action_dim().to_string().into(),
     ]);
     format_args(run, &mut runner);
+    let learner = learner_args(run, learner_start(run));
+    let plant_program = resolved
+        .plant
+        .program()
+        .map_or_else(|| bins.join(resolved.plant.binary()), Path::to_path_buf);
+    vec![
+        Launch {
+            node: plant_node.to_owned(),
+            program: plant_program,
+            args: plant,
+        },
+        Launch {
+            node: RUNNER.to_owned(),
+            program: bins.join("policy-runner"),
+            args: runner,
+        },
+        Launch {
+            node: LEARNER.to_owned(),
+            program: bins.join("learner"),
+            args: learner,
+        },
+    ]
+}
+
+/// The learner's arguments, then `start`'s (how it starts: fresh, a resume,
+/// `--from`).
+fn learner_args(run: &Run<'_>, start: Vec<OsString>) -> Vec<OsString> {
+    let opts = run.opts;
+    let plant_node = plant_node(run);
     let mut learner = common_args(run, LEARNER);
     learner.extend([
         "--experiment".into(),
@@ -129,34 +158,33 @@ fn launches(run: &Run<'_>, bins: &Path) -> Vec<Launch> {
     for node in &opts.wait_for {
         learner.extend(["--wait-for".into(), node.into()]);
     }
-    learner.extend(recording::learner_args(run.resume, opts.resume_exact));
-    if let Some(from) = &opts.from {
-        learner.extend([
+    learner.extend(start);
+    learner
+}
+
+/// How the run's first learner starts: resuming the log `lab run --resume`
+/// set aside, from another run (`--from`), or fresh.
+fn learner_start(run: &Run<'_>) -> Vec<OsString> {
+    let previous = run.resume.map(|r| r.previous_log.as_path());
+    let mut start = recording::learner_args(previous, run.opts.resume_exact);
+    if let Some(from) = &run.opts.from {
+        start.extend([
             "--from".into(),
             from.join(recording::LOG_FILE).into_os_string(),
         ]);
     }
-    let plant_program = resolved
-        .plant
-        .program()
-        .map_or_else(|| bins.join(resolved.plant.binary()), Path::to_path_buf);
-    vec![
-        Launch {
-            node: plant_node.to_owned(),
-            program: plant_program,
-            args: plant,
-        },
-        Launch {
-            node: RUNNER.to_owned(),
-            program: bins.join("policy-runner"),
-            args: runner,
-        },
-        Launch {
-            node: LEARNER.to_owned(),
-            program: bins.join("learner"),
-            args: learner,
-        },
-    ]
+    start
+}
+
+/// The arguments of a learner restarted mid-run (`run/supervise.rs`): it
+/// resumes from the run's own log as the recorder is writing it (read up
+/// to its cut, as `--resume` reads a log), requesting under wire numbers
+/// from `first_wire` on.
+pub fn restarted_learner_args(run: &Run<'_>, first_wire: u64) -> Vec<OsString> {
+    let log = run.dir.join(recording::LOG_FILE);
+    let mut start = recording::learner_args(Some(&log), run.opts.resume_exact);
+    start.extend(["--first-wire".into(), first_wire.to_string().into()]);
+    learner_args(run, start)
 }
 
 /// The children's environment: `lab`'s pid ([`bus::cli::PARENT_PID_ENV`]),

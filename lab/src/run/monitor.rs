@@ -33,6 +33,8 @@ pub struct Monitor {
     /// Whether the learner said it is done.
     pub learner_done: bool,
     last_status: Option<StatusMsg>,
+    /// One past the highest wire episode number seen.
+    next_wire: u64,
 }
 
 impl Monitor {
@@ -50,6 +52,7 @@ impl Monitor {
             learn_wall: BTreeMap::new(),
             learner_done: false,
             last_status: None,
+            next_wire: 0,
         }
     }
 
@@ -81,6 +84,7 @@ impl Monitor {
                 .or_insert(at.elapsed().as_secs_f64());
         }
         self.requested_at.insert(request.episode, Instant::now());
+        self.next_wire = self.next_wire.max(request.episode.saturating_add(1));
         let (request, rollout) = self.pairing.on_request(request)?;
         self.accept(request, rollout, resolved)
     }
@@ -146,6 +150,7 @@ impl Monitor {
         if let Some(wall) = learn_wall_secs {
             self.learn_wall.insert(self.index_of(request), wall);
         }
+        self.next_wire = self.next_wire.max(request.episode.saturating_add(1));
         let summary = self.summary(request, rollout, rollout_secs, resolved);
         self.insert(summary, rollout.clone());
     }
@@ -201,15 +206,27 @@ impl Monitor {
         &self.episodes[at]
     }
 
-    /// A policy was seen.
+    /// A policy was seen. A version seen again replaces the copy held (a
+    /// learner restarted mid-run publishes the version it re-learned; the
+    /// runner and the log's readers take the latest publication too).
     pub fn on_policy(&mut self, policy: PolicyMsg) {
-        if self
-            .policies
-            .last()
-            .is_none_or(|l| policy.version > l.version)
-        {
-            self.policies.push(policy);
+        match self.policies.last_mut() {
+            Some(last) if policy.version < last.version => {}
+            Some(last) if policy.version == last.version => *last = policy,
+            _ => self.policies.push(policy),
         }
+    }
+
+    /// When the newest request still waiting for its rollout was seen, if
+    /// one is (an episode in flight).
+    pub fn in_flight_since(&self) -> Option<Instant> {
+        self.requested_at.values().max().copied()
+    }
+
+    /// One past the highest wire episode number requested so far (0 if
+    /// none): where a learner restarted mid-run starts numbering.
+    pub fn next_wire(&self) -> u64 {
+        self.next_wire
     }
 
     /// A status was seen.
@@ -357,5 +374,35 @@ mod tests {
         let totals: Vec<usize> = m.episodes.iter().map(|e| e.total_transitions).collect();
         assert_eq!(totals, [15, 30, 45, 60, 75]);
         assert_eq!(m.pairing.pending().count(), 0);
+        assert_eq!(m.next_wire(), 6);
+        assert!(m.in_flight_since().is_none());
+    }
+
+    #[test]
+    fn a_republished_policy_version_replaces_the_copy_held() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../experiments/valve.toml");
+        let resolved = resolve(&path, &Overrides::default(), &crate::resolve::PassThrough).unwrap();
+        let mut m = Monitor::new(&resolved);
+        let policy = |version: u64, u: f64| PolicyMsg {
+            version,
+            controller: bus::ControllerParams::Random {
+                bounds: bus::ActionBounds::symmetric(&[u]),
+            },
+            u_max: vec![u],
+        };
+        m.on_policy(policy(0, 1.0));
+        m.on_policy(policy(1, 1.0));
+        // A restarted learner: version 0 again, then the re-learned 1.
+        m.on_policy(policy(0, 1.0));
+        m.on_policy(policy(1, 2.0));
+        m.on_policy(policy(2, 3.0));
+        let held: Vec<(u64, f64)> = m.policies.iter().map(|p| (p.version, p.u_max[0])).collect();
+        assert_eq!(held, [(0, 1.0), (1, 2.0), (2, 3.0)]);
+        // A request in flight until its rollout is in.
+        let r = request(0, 0, &resolved);
+        m.on_request(r.clone(), &resolved);
+        assert!(m.in_flight_since().is_some());
+        assert!(m.on_rollout(rollout(0, &r, 1.0), &resolved).is_some());
+        assert!(m.in_flight_since().is_none());
     }
 }

@@ -151,12 +151,14 @@ fn refuse_held_episodes(dir: &Path, logged: usize) -> Result<(), LabError> {
     }
 }
 
-/// The learner's extra arguments for a resumed run.
-pub fn learner_args(resume: Option<&Resume>, exact: bool) -> Vec<OsString> {
-    match resume {
-        Some(r) => {
-            let mut args: Vec<OsString> =
-                vec!["--resume".into(), r.previous_log.as_os_str().to_owned()];
+/// The learner's extra arguments to resume from `log`: the log `lab run
+/// --resume` set aside ([`Resume::previous_log`]), or the run's live log
+/// for a learner restarted mid-run (`run/supervise.rs`). `exact`: re-learn
+/// the warm start (`--resume-exact`).
+pub fn learner_args(log: Option<&Path>, exact: bool) -> Vec<OsString> {
+    match log {
+        Some(log) => {
+            let mut args: Vec<OsString> = vec!["--resume".into(), log.as_os_str().to_owned()];
             if exact {
                 args.push("--resume-exact".into());
             }

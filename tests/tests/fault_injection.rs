@@ -1,0 +1,557 @@
+//! Randomized fault injection (issue 18): SIGKILL of every child of a valve
+//! run (plant, runner, learner, recorder) and of `lab` itself, at seeded
+//! random points, in lockstep and in real time.
+//!
+//! * The kill points are drawn from one seed, printed first (`fault
+//!   injection seed: S`); `FAULT_SEED=S` replays them. A kill lands after a
+//!   drawn number of protocol messages (episode requests, states, actions,
+//!   rollouts) seen by the test's own subscriber since the previous kill's
+//!   node was restarted, or, for the learner, a drawn delay after a rollout
+//!   (while it trains and optimises): never a bare sleep.
+//! * Plant, runner, learner: `lab` restarts the node (`--restarts`) and the
+//!   run completes by itself. Recorder: the run stops with its error, and
+//!   `lab run --resume` completes it. `lab`: `lab run --resume` completes
+//!   it.
+//! * After each: every transition is in `rollouts.json` exactly once (every
+//!   episode once, in order, 15 transitions each) and the results equal the
+//!   log's rollouts; in lockstep with `--resume-exact`, the results equal an
+//!   undisturbed run's (the rollouts but for their wire episode numbers,
+//!   which count re-issued requests, and `policies.json` byte for byte).
+
+#![allow(clippy::expect_used, clippy::unwrap_used)] // test code: panics are the assertions
+
+mod recorder_support;
+
+use bus::zenoh::sample::Sample;
+use bus::{declare_alive, NodeName, RolloutMsg, RunKeys};
+use e2e_tests::{
+    assert_success, bin, client, finish, free_port, lab_run, read_json, run_dir, temp_dir,
+    unique_run, wait_listening, Finished, EVENT_WAIT, RUN_WAIT,
+};
+use nix::sys::signal::{kill, Signal};
+use nix::unistd::Pid;
+use recorder_support::{children_of, small_valve};
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::time::Duration;
+use tokio::io::{AsyncBufReadExt, BufReader};
+use tokio::process::{Child, Command};
+use tokio::sync::watch;
+
+/// Episodes of the test's runs: 1 random + `LEARN` learned, 15 steps each.
+const LEARN: u32 = 3;
+const TOTAL: usize = 1 + LEARN as usize;
+const STEPS: usize = 15;
+/// The master seed of every run.
+const SEED: &str = "4";
+
+/// SplitMix64: the kill points' generator (no dependency, replayable).
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in `lo..=hi`.
+    fn range(&mut self, lo: u64, hi: u64) -> u64 {
+        lo + self.next() % (hi - lo + 1)
+    }
+}
+
+/// The test's seed (`FAULT_SEED`, else the clock), printed so a failure can
+/// be replayed; `salt` gives each test its own stream.
+fn rng(test: &str, salt: u64) -> Rng {
+    let seed = match std::env::var("FAULT_SEED") {
+        Ok(s) => s.parse().expect("FAULT_SEED is a u64"),
+        Err(_) => std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(1, |d| d.as_nanos() as u64),
+    };
+    eprintln!("{test}: fault injection seed: {seed} (replay with FAULT_SEED={seed})");
+    Rng(seed ^ salt)
+}
+
+/// What the test's own subscriber counted.
+#[derive(Debug, Clone, Copy, Default)]
+struct Counts {
+    /// Episode requests, states, actions and rollouts.
+    protocol: u64,
+    /// Rollouts.
+    rollouts: u64,
+}
+
+/// A node of the run to kill.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Victim {
+    Plant,
+    Runner,
+    Learner,
+}
+
+impl Victim {
+    fn node(self) -> &'static str {
+        match self {
+            Victim::Plant => "sim-valve",
+            Victim::Runner => "policy-runner",
+            Victim::Learner => "learner",
+        }
+    }
+}
+
+/// When a kill lands, counted from the start of the `lab` process (at
+/// once if that point has passed when the kill is armed).
+#[derive(Debug, Clone, Copy)]
+enum Trigger {
+    /// Once this many protocol messages were seen.
+    Messages(u64),
+    /// This long after the rollout of this number was seen (1: the first).
+    AfterRollout(u64, Duration),
+}
+
+/// One `lab` process of a run, its output drained, and the test's
+/// subscriber (and `tap` token, which `lab --wait-for tap` waits for) on
+/// its router.
+struct Lab {
+    child: Child,
+    pid: u32,
+    counts: watch::Receiver<Counts>,
+    stdout: tokio::task::JoinHandle<String>,
+    stderr: tokio::task::JoinHandle<String>,
+    _subscriber: bus::zenoh::pubsub::Subscriber<()>,
+    _token: bus::zenoh::liveliness::LivelinessToken,
+    _session: bus::zenoh::Session,
+}
+
+fn drain<R: tokio::io::AsyncRead + Unpin + Send + 'static>(
+    reader: R,
+) -> tokio::task::JoinHandle<String> {
+    tokio::spawn(async move {
+        let mut text = String::new();
+        let mut lines = BufReader::new(reader).lines();
+        while let Ok(Some(line)) = lines.next_line().await {
+            text.push_str(&line);
+            text.push('\n');
+        }
+        text
+    })
+}
+
+impl Lab {
+    /// Spawns `cmd` (a `lab run` on `port`, namespace `run`, with
+    /// `--wait-for tap`) and puts the test's subscriber on its router.
+    async fn start(mut cmd: Command, port: u16, run: &str) -> Lab {
+        let mut child = cmd.spawn().expect("spawn lab");
+        let pid = child.id().expect("lab's pid");
+        let stdout = drain(child.stdout.take().expect("lab's stdout"));
+        let stderr = drain(child.stderr.take().expect("lab's stderr"));
+        wait_listening(port).await;
+        let session = client(port, run).await;
+        let keys = RunKeys::for_run(run).unwrap();
+        let (tx, counts) = watch::channel(Counts::default());
+        let prefix = format!("pilco/{run}/");
+        let subscriber = session
+            .declare_subscriber(keys.all())
+            .callback(move |sample: Sample| {
+                let key = sample.key_expr().as_str();
+                let channel = key.strip_prefix(&prefix).unwrap_or(key);
+                let rollout = channel == "rollout";
+                if matches!(channel, "episode" | "state" | "action") || rollout {
+                    tx.send_modify(|c| {
+                        c.protocol += 1;
+                        c.rollouts += u64::from(rollout);
+                    });
+                }
+            })
+            .await
+            .unwrap();
+        let token = declare_alive(&session, &keys, &NodeName::new("tap").unwrap())
+            .await
+            .unwrap();
+        Lab {
+            child,
+            pid,
+            counts,
+            stdout,
+            stderr,
+            _subscriber: subscriber,
+            _token: token,
+            _session: session,
+        }
+    }
+
+    /// Waits for `trigger` (bounded); panics naming `what` if lab ends
+    /// first.
+    async fn wait(&mut self, trigger: Trigger, what: &str) {
+        let reached = tokio::time::timeout(EVENT_WAIT, async {
+            match trigger {
+                Trigger::Messages(n) => self.counts.wait_for(|c| c.protocol >= n).await.is_ok(),
+                Trigger::AfterRollout(k, delay) => {
+                    let seen = self.counts.wait_for(|c| c.rollouts >= k).await.is_ok();
+                    tokio::time::sleep(delay).await;
+                    seen
+                }
+            }
+        })
+        .await;
+        let ended = self.child.try_wait().expect("lab's status");
+        assert!(
+            reached == Ok(true) && ended.is_none(),
+            "{what}: the kill point was not reached ({reached:?}, lab {ended:?}); \
+             the run went differently than planned"
+        );
+    }
+
+    /// The pid of lab's child `node`, waiting (bounded) until there is one
+    /// other than `not`.
+    async fn child_pid(&self, node: &str, not: Option<i32>) -> i32 {
+        let find = async {
+            loop {
+                let found = children_of(self.pid)
+                    .into_iter()
+                    .find(|(pid, name)| name == node && Some(*pid) != not);
+                if let Some((pid, _)) = found {
+                    return pid;
+                }
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        };
+        tokio::time::timeout(EVENT_WAIT, find)
+            .await
+            .unwrap_or_else(|_| panic!("no (new) {node} child of lab within {EVENT_WAIT:?}"))
+    }
+
+    /// Waits for lab to end: its status and output.
+    async fn finish(self, what: &str) -> Finished {
+        let mut done = finish(self.child, what, RUN_WAIT).await;
+        done.stdout = self.stdout.await.expect("lab's stdout");
+        done.stderr = self.stderr.await.expect("lab's stderr");
+        done
+    }
+
+    /// SIGKILLs lab; returns once it and every child of it are gone.
+    async fn kill(mut self) -> Finished {
+        let children = children_of(self.pid);
+        assert_eq!(children.len(), 4, "lab's children: {children:?}");
+        kill(Pid::from_raw(self.pid as i32), Signal::SIGKILL).expect("kill lab");
+        let _ = self.child.wait().await;
+        let gone = async {
+            while children.iter().any(|(pid, _)| alive(*pid)) {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        };
+        tokio::time::timeout(EVENT_WAIT, gone)
+            .await
+            .expect("lab's children to stop after it was killed");
+        self.finish("killed lab").await
+    }
+}
+
+/// Whether `pid` runs (a zombie counts as gone).
+fn alive(pid: i32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|stat| {
+        stat.rsplit_once(')')
+            .is_some_and(|(_, rest)| !rest.trim_start().starts_with(['Z', 'X']))
+    })
+}
+
+/// `lab run` of `experiment` under `out` with the test's flags.
+fn lab_cmd(experiment: &Path, out: &Path, run: &str, port: u16, extra: &[&str]) -> Command {
+    let mut cmd = lab_run(experiment, out, run, port);
+    cmd.args(["--seed", SEED, "--wait-for", "tap"]).args(extra);
+    cmd
+}
+
+/// `lab run --resume <dir> --resume-exact` on `port`, namespace `run`.
+fn resume_cmd(dir: &Path, run: &str, port: u16) -> Command {
+    let mut cmd = Command::new(bin("lab"));
+    cmd.arg("run")
+        .arg("--resume")
+        .arg(dir)
+        .args(["--resume-exact", "--run", run, "--wait-for", "tap"])
+        .arg("--listen")
+        .arg(format!("tcp/127.0.0.1:{port}"))
+        .env("RUST_LOG", "info,zenoh=warn")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .kill_on_drop(true);
+    cmd
+}
+
+/// A kill plan: each child once, in a drawn order, at drawn points within
+/// the run's first two episodes (64 protocol messages without re-issues),
+/// so that episodes are left for every restarted node. The learner is
+/// killed either mid-episode or a drawn delay after the first or second
+/// rollout (while it trains and optimises).
+fn plan(rng: &mut Rng) -> Vec<(Victim, Trigger)> {
+    let mut victims = vec![Victim::Plant, Victim::Runner, Victim::Learner];
+    for i in (1..victims.len()).rev() {
+        victims.swap(i, rng.range(0, i as u64) as usize);
+    }
+    let mut at: Vec<u64> = victims.iter().map(|_| rng.range(3, 64)).collect();
+    at.sort_unstable();
+    victims
+        .into_iter()
+        .zip(at)
+        .map(|(v, n)| {
+            let trigger = if v == Victim::Learner && rng.range(0, 1) == 0 {
+                let delay = Duration::from_millis(rng.range(0, 300));
+                Trigger::AfterRollout(rng.range(1, 2), delay)
+            } else {
+                Trigger::Messages(n)
+            };
+            (v, trigger)
+        })
+        .collect()
+}
+
+/// Runs a valve run (`extra` flags) killing its children by `plan`, each
+/// after the previous one was restarted; the run must complete by itself.
+/// Returns its run directory.
+async fn run_with_kills(
+    name: &str,
+    experiment: &Path,
+    out: &Path,
+    extra: &[&str],
+    plan: &[(Victim, Trigger)],
+) -> PathBuf {
+    let port = free_port();
+    let run = unique_run(name);
+    let mut lab = Lab::start(lab_cmd(experiment, out, &run, port, extra), port, &run).await;
+    for (i, &(victim, trigger)) in plan.iter().enumerate() {
+        let what = format!("{name}: kill {i} ({victim:?}, {trigger:?})");
+        lab.wait(trigger, &what).await;
+        let pid = lab.child_pid(victim.node(), None).await;
+        kill(Pid::from_raw(pid), Signal::SIGKILL).expect("kill the child");
+        eprintln!("{what}: killed pid {pid}");
+        // Restarted by lab (the learner once the log holds the run so far).
+        let new = lab.child_pid(victim.node(), Some(pid)).await;
+        eprintln!("{what}: restarted as pid {new}");
+    }
+    let done = lab.finish(name).await;
+    assert_success(&done, name);
+    for (victim, _) in plan {
+        let said = format!(
+            "{} died (signal: 9 (SIGKILL)); restarting it",
+            victim.node()
+        );
+        assert!(
+            done.stdout.contains(&said),
+            "{said:?} not in:\n{}",
+            done.stdout
+        );
+    }
+    let dir = run_dir(out);
+    // summary.json lists the restarts, in order.
+    let summary = read_json(&dir.join("summary.json"));
+    let restarted: Vec<&str> = summary["restarts"]
+        .as_array()
+        .unwrap_or_else(|| panic!("no restarts in {summary}"))
+        .iter()
+        .map(|r| r["node"].as_str().unwrap())
+        .collect();
+    let planned: Vec<&str> = plan.iter().map(|(v, _)| v.node()).collect();
+    assert_eq!(restarted, planned, "{summary}");
+    dir
+}
+
+/// Every transition of the run in `dir` is in its results exactly once:
+/// `TOTAL` episodes, in order, `STEPS` transitions each, no wire episode
+/// twice, and `rollouts.json` is the log's (chain's) rollouts. Returns them.
+fn assert_each_transition_once(dir: &Path) -> Vec<RolloutMsg> {
+    let summary = read_json(&dir.join("summary.json"));
+    let episodes = summary["episodes"].as_array().expect("episodes");
+    assert_eq!(episodes.len(), TOTAL, "{summary}");
+    for (i, e) in episodes.iter().enumerate() {
+        assert_eq!(e["index"], i, "{summary}");
+        assert_eq!(e["transitions"], STEPS, "{summary}");
+        assert_eq!(e["total_transitions"], STEPS * (i + 1), "{summary}");
+    }
+    let rollouts: Vec<RolloutMsg> =
+        serde_json::from_value(read_json(&dir.join("rollouts.json"))).unwrap();
+    assert_eq!(rollouts.len(), TOTAL);
+    let mut wires: Vec<u64> = rollouts.iter().map(|r| r.episode).collect();
+    wires.dedup();
+    assert_eq!(wires.len(), TOTAL, "a wire episode twice: {wires:?}");
+    for r in &rollouts {
+        assert_eq!(r.actions_applied.len(), STEPS);
+        assert_eq!(r.states.len(), STEPS + 1);
+    }
+    let logged = learner::offline::read_run(&dir.join("log.mcap"), false)
+        .unwrap_or_else(|e| panic!("reading {}: {e}", dir.display()));
+    assert!(
+        logged.rollouts() == rollouts,
+        "rollouts.json differs from the log's rollouts"
+    );
+    rollouts
+}
+
+/// `rollouts` equal `reference`'s but for their wire episode numbers, and
+/// `policies.json` of `dir` is `reference_dir`'s byte for byte.
+fn assert_same_results(what: &str, dir: &Path, rollouts: &[RolloutMsg], reference_dir: &Path) {
+    let reference: Vec<RolloutMsg> =
+        serde_json::from_value(read_json(&reference_dir.join("rollouts.json"))).unwrap();
+    let unnumbered = |r: &RolloutMsg| RolloutMsg {
+        episode: 0,
+        ..r.clone()
+    };
+    for (i, (a, b)) in rollouts.iter().zip(&reference).enumerate() {
+        assert!(
+            unnumbered(a) == unnumbered(b),
+            "{what}: episode {i} differs from the undisturbed run's"
+        );
+    }
+    let a = std::fs::read(dir.join("policies.json")).unwrap();
+    let b = std::fs::read(reference_dir.join("policies.json")).unwrap();
+    assert!(
+        a == b,
+        "{what}: policies.json differs from the undisturbed run's"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn lockstep_kills_of_every_process_end_in_the_undisturbed_result() {
+    let mut rng = rng("lockstep", 1);
+    let tmp = temp_dir();
+    let experiment = small_valve(tmp.path(), "faults", LEARN);
+
+    // The undisturbed run.
+    let reference_out = temp_dir();
+    let port = free_port();
+    let run = unique_run("faults-ref");
+    let lab = Lab::start(
+        lab_cmd(&experiment, reference_out.path(), &run, port, &[]),
+        port,
+        &run,
+    )
+    .await;
+    assert_success(&lab.finish("reference run").await, "reference run");
+    let reference = run_dir(reference_out.path());
+    assert_each_transition_once(&reference);
+
+    // Plant, runner and learner killed; lab restarts each, the learner
+    // re-learning its warm start from the log (--resume-exact).
+    let kills = plan(&mut rng);
+    eprintln!("lockstep child kills: {kills:?}");
+    let out = temp_dir();
+    let dir = run_with_kills(
+        "faults-children",
+        &experiment,
+        out.path(),
+        &["--resume-exact"],
+        &kills,
+    )
+    .await;
+    let rollouts = assert_each_transition_once(&dir);
+    assert_same_results("child kills", &dir, &rollouts, &reference);
+
+    // The recorder killed: the run stops with its error; resumed, lab is
+    // killed; resumed again, the run completes.
+    let out = temp_dir();
+    let port = free_port();
+    let run = unique_run("faults-recorder");
+    let mut lab = Lab::start(
+        lab_cmd(&experiment, out.path(), &run, port, &[]),
+        port,
+        &run,
+    )
+    .await;
+    // Within the first two episodes, so the resumed run has two left.
+    let at = Trigger::Messages(rng.range(10, 60));
+    lab.wait(at, &format!("recorder kill ({at:?})")).await;
+    let pid = lab.child_pid("recorder", None).await;
+    kill(Pid::from_raw(pid), Signal::SIGKILL).unwrap();
+    eprintln!("recorder killed at {at:?}");
+    let done = lab.finish("recorder-killed run").await;
+    assert!(!done.status.success(), "{}", done.stdout);
+    assert!(
+        done.stderr.contains("the recorder ended mid-run"),
+        "{}",
+        done.stderr
+    );
+    let dir = run_dir(out.path());
+    // The results hold what the log holds.
+    let held = learner::offline::read_run(&dir.join("log.mcap"), true)
+        .unwrap()
+        .episodes
+        .len();
+    let summary = read_json(&dir.join("summary.json"));
+    assert_eq!(summary["episodes"].as_array().unwrap().len(), held);
+
+    let port = free_port();
+    let run = unique_run("faults-lab");
+    let mut lab = Lab::start(resume_cmd(&dir, &run, port), port, &run).await;
+    let at = Trigger::Messages(rng.range(5, 30));
+    lab.wait(at, &format!("lab kill ({at:?})")).await;
+    eprintln!("lab killed at {at:?} (the run resumed after {held} episodes)");
+    let killed = lab.kill().await;
+    assert!(!killed.status.success());
+
+    let port = free_port();
+    let run = unique_run("faults-resumed");
+    let lab = Lab::start(resume_cmd(&dir, &run, port), port, &run).await;
+    assert_success(&lab.finish("the last resume").await, "the last resume");
+    let rollouts = assert_each_transition_once(&dir);
+    assert_same_results("recorder and lab kills", &dir, &rollouts, &reference);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn realtime_kills_of_every_child_leave_each_transition_once() {
+    let mut rng = rng("realtime", 2);
+    let tmp = temp_dir();
+    let experiment = small_valve(tmp.path(), "faults-rt", LEARN);
+    let kills = plan(&mut rng);
+    eprintln!("real-time child kills: {kills:?}");
+    let out = temp_dir();
+    let dir = run_with_kills(
+        "faults-realtime",
+        &experiment,
+        out.path(),
+        &["--realtime"],
+        &kills,
+    )
+    .await;
+    assert_each_transition_once(&dir);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_node_that_keeps_dying_stops_the_run_naming_its_restarts() {
+    let tmp = temp_dir();
+    let experiment = small_valve(tmp.path(), "faults-limit", LEARN);
+    let out = temp_dir();
+    let port = free_port();
+    let run = unique_run("faults-limit");
+    let mut lab = Lab::start(
+        lab_cmd(&experiment, out.path(), &run, port, &["--restarts", "1"]),
+        port,
+        &run,
+    )
+    .await;
+    lab.wait(Trigger::Messages(4), "first runner kill").await;
+    // Killed, restarted, killed again: the limit (1) was reached.
+    let pid = lab.child_pid("policy-runner", None).await;
+    kill(Pid::from_raw(pid), Signal::SIGKILL).unwrap();
+    let pid = lab.child_pid("policy-runner", Some(pid)).await;
+    kill(Pid::from_raw(pid), Signal::SIGKILL).unwrap();
+    let done = lab.finish("run with a runner killed twice").await;
+    assert!(!done.status.success(), "{}", done.stdout);
+    assert!(
+        done.stderr.contains(
+            "policy-runner exited early (signal: 9 (SIGKILL)) and was not restarted: it was \
+             restarted 1 times already (the limit, --restarts 1)"
+        ),
+        "{}",
+        done.stderr
+    );
+    let summary = read_json(&run_dir(out.path()).join("summary.json"));
+    assert_eq!(
+        summary["restarts"].as_array().unwrap().len(),
+        1,
+        "{summary}"
+    );
+}
