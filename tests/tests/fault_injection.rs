@@ -376,6 +376,7 @@ fn assert_each_transition_once(dir: &Path) -> Vec<RolloutMsg> {
         serde_json::from_value(read_json(&dir.join("rollouts.json"))).unwrap();
     assert_eq!(rollouts.len(), TOTAL);
     let mut wires: Vec<u64> = rollouts.iter().map(|r| r.episode).collect();
+    eprintln!("{}: wire episodes {wires:?}", dir.display());
     wires.dedup();
     assert_eq!(wires.len(), TOTAL, "a wire episode twice: {wires:?}");
     for r in &rollouts {
