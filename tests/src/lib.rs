@@ -206,21 +206,46 @@ pub fn lab_run(experiment: &Path, out: &Path, run: &str, port: u16) -> Command {
 /// [`lab_run`] with the embedded router listening on `listen` (e.g. a
 /// `tls/` endpoint for secure mode).
 pub fn lab_run_on(experiment: &Path, out: &Path, run: &str, listen: &str) -> Command {
-    let mut cmd = Command::new(bin("lab"));
+    let mut cmd = lab_command();
     cmd.arg("run")
         .arg(experiment)
         .arg("--out")
         .arg(out)
         .args(["--run", run])
         .arg("--listen")
-        .arg(listen)
-        // Info-level logs of lab and (through it) of every child.
-        .env("RUST_LOG", "info,zenoh=warn")
+        .arg(listen);
+    cmd
+}
+
+/// `lab` with info-level logs (its own and, through it, every child's),
+/// stdin closed, stdout and stderr piped, killed on drop; the subcommand
+/// and its arguments are the caller's.
+pub fn lab_command() -> Command {
+    let mut cmd = Command::new(bin("lab"));
+    cmd.env("RUST_LOG", "info,zenoh=warn")
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .kill_on_drop(true);
     cmd
+}
+
+/// Reads `reader` to its end in a task (so the process writing it never
+/// blocks on a full pipe); the task returns the text, line by line.
+pub fn drain<R>(reader: R) -> tokio::task::JoinHandle<String>
+where
+    R: tokio::io::AsyncRead + Unpin + Send + 'static,
+{
+    use tokio::io::AsyncBufReadExt;
+    tokio::spawn(async move {
+        let mut text = String::new();
+        let mut lines = tokio::io::BufReader::new(reader).lines();
+        while let Ok(Some(line)) = lines.next_line().await {
+            text.push_str(&line);
+            text.push('\n');
+        }
+        text
+    })
 }
 
 /// A finished process's output.

@@ -25,16 +25,14 @@ mod recorder_support;
 use bus::zenoh::sample::Sample;
 use bus::{declare_alive, NodeName, RolloutMsg, RunKeys};
 use e2e_tests::{
-    assert_success, bin, client, finish, free_port, lab_run, read_json, run_dir, temp_dir,
-    unique_run, wait_listening, Finished, EVENT_WAIT, RUN_WAIT,
+    assert_success, client, drain, finish, free_port, lab_command, lab_run, read_json, run_dir,
+    temp_dir, unique_run, wait_listening, Finished, EVENT_WAIT, RUN_WAIT,
 };
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
 use recorder_support::{children_of, small_valve};
 use std::path::{Path, PathBuf};
-use std::process::Stdio;
 use std::time::Duration;
-use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::process::{Child, Command};
 use tokio::sync::watch;
 
@@ -127,24 +125,15 @@ struct Lab {
     _session: bus::zenoh::Session,
 }
 
-fn drain<R: tokio::io::AsyncRead + Unpin + Send + 'static>(
-    reader: R,
-) -> tokio::task::JoinHandle<String> {
-    tokio::spawn(async move {
-        let mut text = String::new();
-        let mut lines = BufReader::new(reader).lines();
-        while let Ok(Some(line)) = lines.next_line().await {
-            text.push_str(&line);
-            text.push('\n');
-        }
-        text
-    })
-}
-
 impl Lab {
-    /// Spawns `cmd` (a `lab run` on `port`, namespace `run`, with
-    /// `--wait-for tap`) and puts the test's subscriber on its router.
-    async fn start(mut cmd: Command, port: u16, run: &str) -> Lab {
+    /// Spawns the `lab run` that `command` makes for a fresh namespace
+    /// (from `name`) and loopback port (it must listen there and `--wait-for
+    /// tap`), and puts the test's subscriber on its router.
+    async fn start(name: &str, command: impl FnOnce(&str, u16) -> Command) -> Lab {
+        let port = free_port();
+        let run = unique_run(name);
+        let mut cmd = command(&run, port);
+        let run = run.as_str();
         let mut child = cmd.spawn().expect("spawn lab");
         let pid = child.id().expect("lab's pid");
         let stdout = drain(child.stdout.take().expect("lab's stdout"));
@@ -268,18 +257,13 @@ fn lab_cmd(experiment: &Path, out: &Path, run: &str, port: u16, extra: &[&str]) 
 
 /// `lab run --resume <dir> --resume-exact` on `port`, namespace `run`.
 fn resume_cmd(dir: &Path, run: &str, port: u16) -> Command {
-    let mut cmd = Command::new(bin("lab"));
+    let mut cmd = lab_command();
     cmd.arg("run")
         .arg("--resume")
         .arg(dir)
         .args(["--resume-exact", "--run", run, "--wait-for", "tap"])
         .arg("--listen")
-        .arg(format!("tcp/127.0.0.1:{port}"))
-        .env("RUST_LOG", "info,zenoh=warn")
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .kill_on_drop(true);
+        .arg(format!("tcp/127.0.0.1:{port}"));
     cmd
 }
 
@@ -320,9 +304,7 @@ async fn run_with_kills(
     extra: &[&str],
     plan: &[(Victim, Trigger)],
 ) -> PathBuf {
-    let port = free_port();
-    let run = unique_run(name);
-    let mut lab = Lab::start(lab_cmd(experiment, out, &run, port, extra), port, &run).await;
+    let mut lab = Lab::start(name, |run, port| lab_cmd(experiment, out, run, port, extra)).await;
     for (i, &(victim, trigger)) in plan.iter().enumerate() {
         let what = format!("{name}: kill {i} ({victim:?}, {trigger:?})");
         lab.wait(trigger, &what).await;
@@ -423,13 +405,9 @@ async fn lockstep_kills_of_every_process_end_in_the_undisturbed_result() {
 
     // The undisturbed run.
     let reference_out = temp_dir();
-    let port = free_port();
-    let run = unique_run("faults-ref");
-    let lab = Lab::start(
-        lab_cmd(&experiment, reference_out.path(), &run, port, &[]),
-        port,
-        &run,
-    )
+    let lab = Lab::start("faults-ref", |run, port| {
+        lab_cmd(&experiment, reference_out.path(), run, port, &[])
+    })
     .await;
     assert_success(&lab.finish("reference run").await, "reference run");
     let reference = run_dir(reference_out.path());
@@ -454,13 +432,9 @@ async fn lockstep_kills_of_every_process_end_in_the_undisturbed_result() {
     // The recorder killed: the run stops with its error; resumed, lab is
     // killed; resumed again, the run completes.
     let out = temp_dir();
-    let port = free_port();
-    let run = unique_run("faults-recorder");
-    let mut lab = Lab::start(
-        lab_cmd(&experiment, out.path(), &run, port, &[]),
-        port,
-        &run,
-    )
+    let mut lab = Lab::start("faults-recorder", |run, port| {
+        lab_cmd(&experiment, out.path(), run, port, &[])
+    })
     .await;
     // Within the first two episodes, so the resumed run has two left.
     let at = Trigger::Messages(rng.range(10, 60));
@@ -484,18 +458,14 @@ async fn lockstep_kills_of_every_process_end_in_the_undisturbed_result() {
     let summary = read_json(&dir.join("summary.json"));
     assert_eq!(summary["episodes"].as_array().unwrap().len(), held);
 
-    let port = free_port();
-    let run = unique_run("faults-lab");
-    let mut lab = Lab::start(resume_cmd(&dir, &run, port), port, &run).await;
+    let mut lab = Lab::start("faults-lab", |run, port| resume_cmd(&dir, run, port)).await;
     let at = Trigger::Messages(rng.range(5, 30));
     lab.wait(at, &format!("lab kill ({at:?})")).await;
     eprintln!("lab killed at {at:?} (the run resumed after {held} episodes)");
     let killed = lab.kill().await;
     assert!(!killed.status.success());
 
-    let port = free_port();
-    let run = unique_run("faults-resumed");
-    let lab = Lab::start(resume_cmd(&dir, &run, port), port, &run).await;
+    let lab = Lab::start("faults-resumed", |run, port| resume_cmd(&dir, run, port)).await;
     assert_success(&lab.finish("the last resume").await, "the last resume");
     let rollouts = assert_each_transition_once(&dir);
     assert_same_results("recorder and lab kills", &dir, &rollouts, &reference);
@@ -525,13 +495,9 @@ async fn a_node_that_keeps_dying_stops_the_run_naming_its_restarts() {
     let tmp = temp_dir();
     let experiment = small_valve(tmp.path(), "faults-limit", LEARN);
     let out = temp_dir();
-    let port = free_port();
-    let run = unique_run("faults-limit");
-    let mut lab = Lab::start(
-        lab_cmd(&experiment, out.path(), &run, port, &["--restarts", "1"]),
-        port,
-        &run,
-    )
+    let mut lab = Lab::start("faults-limit", |run, port| {
+        lab_cmd(&experiment, out.path(), run, port, &["--restarts", "1"])
+    })
     .await;
     lab.wait(Trigger::Messages(4), "first runner kill").await;
     // Killed, restarted, killed again: the limit (1) was reached.

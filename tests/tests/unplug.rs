@@ -82,16 +82,7 @@ impl Unplug {
         let mut lab = cmd.spawn().expect("spawn lab");
         let stdout = lab.stdout.take().expect("lab's stdout");
         // Drained all along, so lab never blocks on a full pipe.
-        let stderr = lab.stderr.take().expect("lab's stderr");
-        let stderr = tokio::spawn(async move {
-            let mut text = String::new();
-            let mut reader = BufReader::new(stderr).lines();
-            while let Ok(Some(line)) = reader.next_line().await {
-                text.push_str(&line);
-                text.push('\n');
-            }
-            text
-        });
+        let stderr = e2e_tests::drain(lab.stderr.take().expect("lab's stderr"));
         let (tx, lines) = mpsc::unbounded_channel();
         tokio::spawn(async move {
             let mut reader = BufReader::new(stdout).lines();

@@ -41,17 +41,12 @@ pub fn small_valve(dir: &Path, name: &str, learn: u32) -> PathBuf {
 /// `lab run --resume <dir>` (`--resume-exact` if `exact`) on a free port,
 /// output piped.
 pub fn resume(dir: &Path, exact: bool) -> Command {
-    let mut cmd = Command::new(bin("lab"));
+    let mut cmd = e2e_tests::lab_command();
     cmd.arg("run")
         .arg("--resume")
         .arg(dir)
         .arg("--listen")
-        .arg(format!("tcp/127.0.0.1:{}", free_port()))
-        .env("RUST_LOG", "info,zenoh=warn")
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .kill_on_drop(true);
+        .arg(format!("tcp/127.0.0.1:{}", free_port()));
     if exact {
         cmd.arg("--resume-exact");
     }
