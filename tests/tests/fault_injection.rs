@@ -294,16 +294,18 @@ fn plan(rng: &mut Rng) -> Vec<(Victim, Trigger)> {
         .collect()
 }
 
-/// Runs a valve run (`extra` flags) killing its children by `plan`, each
-/// after the previous one was restarted; the run must complete by itself.
-/// Returns its run directory.
+/// Runs a valve run (`extra` flags) killing its children by a [`plan`]
+/// drawn from `rng`, each after the previous one was restarted; the run
+/// must complete by itself. Returns its run directory.
 async fn run_with_kills(
     name: &str,
     experiment: &Path,
     out: &Path,
     extra: &[&str],
-    plan: &[(Victim, Trigger)],
+    rng: &mut Rng,
 ) -> PathBuf {
+    let plan = &plan(rng);
+    eprintln!("{name}: kills {plan:?}");
     let mut lab = Lab::start(name, |run, port| lab_cmd(experiment, out, run, port, extra)).await;
     for (i, &(victim, trigger)) in plan.iter().enumerate() {
         let what = format!("{name}: kill {i} ({victim:?}, {trigger:?})");
@@ -415,15 +417,13 @@ async fn lockstep_kills_of_every_process_end_in_the_undisturbed_result() {
 
     // Plant, runner and learner killed; lab restarts each, the learner
     // re-learning its warm start from the log (--resume-exact).
-    let kills = plan(&mut rng);
-    eprintln!("lockstep child kills: {kills:?}");
     let out = temp_dir();
     let dir = run_with_kills(
         "faults-children",
         &experiment,
         out.path(),
         &["--resume-exact"],
-        &kills,
+        &mut rng,
     )
     .await;
     let rollouts = assert_each_transition_once(&dir);
@@ -476,15 +476,13 @@ async fn realtime_kills_of_every_child_leave_each_transition_once() {
     let mut rng = rng("realtime", 2);
     let tmp = temp_dir();
     let experiment = small_valve(tmp.path(), "faults-rt", LEARN);
-    let kills = plan(&mut rng);
-    eprintln!("real-time child kills: {kills:?}");
     let out = temp_dir();
     let dir = run_with_kills(
         "faults-realtime",
         &experiment,
         out.path(),
         &["--realtime"],
-        &kills,
+        &mut rng,
     )
     .await;
     assert_each_transition_once(&dir);
