@@ -15,9 +15,12 @@
 //!    it starts from another run's log (its data and last policy, no random
 //!    phase).
 //! 4. Wait for their liveliness tokens; then follow the run, showing
-//!    progress, until the learner exits 0. A child that exits early fails
-//!    the run with its exit status and last log lines (the recorder too: a
-//!    run never goes on unrecorded); so does Ctrl-C. A node that owes the
+//!    progress, until the learner exits 0. A plant, runner or learner that
+//!    dies is restarted, at most `--restarts` times each, and the run goes
+//!    on (`run/supervise.rs`; a learner resumes from the run's log); past
+//!    that, it fails the run with its exit status and last log lines. The
+//!    recorder's death fails the run (a run never goes on unrecorded); so
+//!    does Ctrl-C. A node that owes the
 //!    run its next message (a state, an action, a rollout, a request) for
 //!    longer than `--silent-notice-ms` is named on the progress output, and
 //!    its return too; one silent for `--silent-limit-secs` fails the run,
@@ -47,6 +50,7 @@ mod launch;
 mod monitor;
 mod recording;
 mod stall;
+mod supervise;
 use monitor::episode_line;
 pub use monitor::{Monitor, RunFacts};
 pub use recording::{
@@ -54,6 +58,7 @@ pub use recording::{
     RECORDER,
 };
 pub use stall::StallLimits;
+pub use supervise::DEFAULT_RESTARTS;
 
 /// Node names of the processes `lab` starts.
 pub const RUNNER: &str = "policy-runner";
@@ -114,6 +119,21 @@ pub enum LabError {
         seen: usize,
         /// The run directory.
         dir: String,
+        /// Last stderr lines.
+        tail: String,
+    },
+    /// A child ended mid-run and was not started again: its restarts
+    /// (`--restarts`) are used up, or it cannot be restarted.
+    #[error(
+        "{name} exited early ({status}) and was not restarted: {why}; its last log lines:\n{tail}"
+    )]
+    NotRestarted {
+        /// Node name.
+        name: String,
+        /// Exit status.
+        status: String,
+        /// Why it was not restarted.
+        why: String,
         /// Last stderr lines.
         tail: String,
     },
@@ -240,9 +260,14 @@ pub struct RunOptions {
     /// Continue the interrupted run in this directory from its log (the
     /// experiment is then its `config.toml`).
     pub resume: Option<PathBuf>,
-    /// With `resume`: the learner re-learns its warm start from the log, so
-    /// the resumed run is bit-identical to an uninterrupted one.
+    /// The learner re-learns its warm start from the log whenever it
+    /// resumes (`resume`, and a learner restarted mid-run), so the run is
+    /// bit-identical to an uninterrupted one.
     pub resume_exact: bool,
+    /// How often `lab` restarts a plant, runner or learner that dies
+    /// mid-run, per node (0: the first death stops the run); see
+    /// `run/supervise.rs`.
+    pub restarts: u32,
     /// Start from this finished run directory: its log's transitions are the
     /// starting dataset and its last policy the first warm start; this
     /// experiment's random phase is skipped.
@@ -510,7 +535,16 @@ async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
         recording::seed_monitor(&mut monitor, &r.logged, run.resolved);
         bar.set_position(monitor.done() as u64);
     }
-    let outcome = watch(&run, &mut children, &mut monitor, &bar, learner_spawned).await;
+    let mut supervisor = supervise::Supervisor::new(run.opts.restarts);
+    let outcome = watch(
+        &run,
+        &mut children,
+        &mut monitor,
+        &mut supervisor,
+        &bar,
+        learner_spawned,
+    )
+    .await;
     // The learner has what it needs once it exits; the last rollout may
     // still be on its way to us.
     if outcome.is_ok() {
@@ -551,7 +585,8 @@ async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
         None
     };
     let (summary, monitor) = match rebuilt {
-        Some(r) => {
+        Some(mut r) => {
+            r.summary.restarts = supervisor.restarts.clone();
             if r.monitor.done() < monitor.done() {
                 tracing::warn!(
                     logged = r.monitor.done(),
@@ -567,7 +602,7 @@ async fn follow(run: Run<'_>) -> Result<RunReport, LabError> {
                 // The log is unreadable: it holds nothing to resume from.
                 monitor = Monitor::new(run.resolved);
             }
-            let summary = summarise(&run, &monitor, t0.elapsed());
+            let summary = summarise(&run, &monitor, &supervisor.restarts, t0.elapsed());
             results::write_all(
                 run.dir,
                 &results::RunResults {
@@ -673,6 +708,7 @@ async fn watch(
     run: &Run<'_>,
     children: &mut Children,
     monitor: &mut Monitor,
+    supervisor: &mut supervise::Supervisor,
     bar: &ProgressBar,
     learner_spawned: bool,
 ) -> Result<(), LabError> {
@@ -700,7 +736,12 @@ async fn watch(
             exit = children.next_exit() => match exit {
                 Some(exit) if exit.name == LEARNER && exit.status.is_some_and(|s| s.success()) => return Ok(()),
                 Some(exit) if exit.name == RECORDER => return Err(recording::recorder_died(children, exit.status, run.dir, monitor.done())),
-                Some(exit) => return Err(launch::failed(children, &exit.name, exit.status)),
+                Some(exit) => {
+                    let verdict = supervisor.on_exit(run, children, monitor, bar, exit).await?;
+                    if verdict == supervise::Verdict::Finished {
+                        return Ok(());
+                    }
+                }
                 None => {
                     // Nothing of ours is running; only an external learner can finish.
                     tokio::time::sleep(Duration::from_millis(50)).await;
@@ -740,6 +781,9 @@ async fn watch(
                 stalls.on_alive(&event, Instant::now());
             },
             _ = tick.tick() => {
+                if supervisor.poll(run, children, monitor, bar).await? == supervise::Verdict::Finished {
+                    return Ok(());
+                }
                 if !monitor.learner_done {
                     report_stall(run, bar, reporter.judge(stalls.silence(), Instant::now()))?;
                 }
@@ -752,8 +796,13 @@ async fn watch(
 /// The run's `summary.json` as `lab` saw it (a run without its own
 /// recording; a recorded run's comes from its log,
 /// [`recording::rebuild_from_log`]).
-fn summarise(run: &Run<'_>, monitor: &Monitor, wall: Duration) -> Summary {
-    monitor.run_summary(
+fn summarise(
+    run: &Run<'_>,
+    monitor: &Monitor,
+    restarts: &[results::Restart],
+    wall: Duration,
+) -> Summary {
+    let mut summary = monitor.run_summary(
         run.resolved,
         monitor::RunFacts {
             run: run.keys.run().to_string(),
@@ -762,7 +811,9 @@ fn summarise(run: &Run<'_>, monitor: &Monitor, wall: Duration) -> Summary {
             wall_secs: wall.as_secs_f64(),
             from_run: from_run(run.opts),
         },
-    )
+    );
+    summary.restarts = restarts.to_vec();
+    summary
 }
 
 /// The `from_run` of the summary (and the log's metadata).

@@ -219,14 +219,15 @@ pub struct LoggedRun {
     pub experiment_toml: Option<String>,
     /// The accepted episodes, in order (indices 0, 1, …).
     pub episodes: Vec<LoggedEpisode>,
-    /// Every published policy, one per version (the first publication),
-    /// by ascending version.
+    /// Every published policy, one per version (its latest publication:
+    /// a learner restarted mid-run publishes the version it was learning
+    /// again), by ascending version.
     pub policies: Vec<PolicyMsg>,
     /// The protocol messages in file order with their receive times (ns),
     /// for whoever rebuilds progress or summaries.
     pub events: Vec<(u64, LoggedEvent)>,
-    /// The learner's predictions, one per policy version (the first
-    /// publication), by ascending version.
+    /// The learner's predictions, one per policy version (its latest
+    /// publication, as for the policies), by ascending version.
     pub predictions: Vec<PredictionMsg>,
     /// The files of the chain, oldest first, with their metadata and times.
     pub segments: Vec<LoggedSegment>,
@@ -493,14 +494,17 @@ impl RunReader {
                     }
                 }
                 AnyMessage::PolicyMsg(p) => {
-                    self.policies.entry(p.version).or_insert_with(|| p.clone());
+                    // The latest publication of a version is the one in
+                    // force (a learner restarted mid-run publishes the
+                    // version it re-learned again; the runner replaces its
+                    // copy likewise).
+                    self.policies.insert(p.version, p.clone());
                     self.events.push((at, LoggedEvent::Policy(p)));
                 }
                 AnyMessage::StatusMsg(s) => self.events.push((at, LoggedEvent::Status(s))),
                 AnyMessage::PredictionMsg(p) => {
-                    self.predictions
-                        .entry(p.policy_version)
-                        .or_insert_with(|| p.clone());
+                    // As for policies: the latest publication counts.
+                    self.predictions.insert(p.policy_version, p.clone());
                     self.events.push((at, LoggedEvent::Prediction(p)));
                 }
                 _ => {}

@@ -18,7 +18,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test code: panics are the assertions
 
 use e2e_tests::{
-    assert_success, client, finish, free_port, lab_command as lab, read_json, run_dir as study_dir,
+    assert_success, client, finish, free_port, lab_command, read_json, run_dir as study_dir,
     temp_dir, valve_experiment, wait_listening, EVENT_WAIT, RUN_WAIT,
 };
 use serde_json::Value;
@@ -73,6 +73,13 @@ async fn line_with(
     tokio::time::timeout(EVENT_WAIT, wait)
         .await
         .unwrap_or_else(|_| panic!("no {what:?} within {EVENT_WAIT:?}"))
+}
+
+/// `lab` with `args` ([`lab_command`]).
+fn lab(args: &[&OsStr]) -> tokio::process::Command {
+    let mut cmd = lab_command();
+    cmd.args(args);
+    cmd
 }
 
 fn worker(port: u16, name: &str, jobs: &str, work: &Path) -> Child {
