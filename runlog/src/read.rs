@@ -259,15 +259,21 @@ impl LogFile {
     /// Streams the data section in file order.
     pub fn events(&self) -> Result<Events> {
         let file = File::open(&self.path).map_err(LogError::io("opening", &self.path))?;
+        let limit = crate::record::record_length_limit(self.len);
         Ok(Events {
             file,
             path: self.path.clone(),
+            // Chunks come whole and are read by `record::chunk_records`
+            // after `record::check_chunk_records` (the linear reader's own
+            // descent into a chunk underflows on a record running past it).
             reader: LinearReader::new_with_options(
                 LinearReaderOptions::default()
                     .with_skip_end_magic(true)
-                    .with_validate_chunk_crcs(true)
-                    .with_record_length_limit(crate::record::record_length_limit(self.len)),
+                    .with_emit_chunks(true)
+                    .with_record_length_limit(limit),
             ),
+            limit,
+            chunk: None,
             channels: ChannelAccumulator::default(),
             offset: 0,
             done: false,
@@ -394,6 +400,10 @@ pub struct Events {
     file: File,
     path: PathBuf,
     reader: LinearReader,
+    /// The record length limit (see [`crate::record::record_length_limit`]).
+    limit: usize,
+    /// The records of the chunk being read.
+    chunk: Option<crate::record::ChunkRecords>,
     channels: ChannelAccumulator<'static>,
     offset: u64,
     done: bool,
@@ -419,6 +429,39 @@ impl Events {
     }
 }
 
+/// What one record of the data section (or of a chunk) gives the stream:
+/// an event, nothing (a schema, a channel, an index...) or the damage.
+fn on_record(
+    channels: &mut ChannelAccumulator<'static>,
+    record: Record<'_>,
+) -> std::result::Result<Option<LogEvent>, McapError> {
+    match record {
+        Record::Schema { header, data } => {
+            let data = std::borrow::Cow::Owned(data.into_owned());
+            channels.add_schema(header, data)?;
+        }
+        Record::Channel(channel) => channels.add_channel(channel)?,
+        Record::Message { header, data } => {
+            let Some(channel) = channels.get(header.channel_id) else {
+                return Err(McapError::UnknownChannel(
+                    header.sequence,
+                    header.channel_id,
+                ));
+            };
+            return Ok(Some(LogEvent::Message(LoggedMessage {
+                channel,
+                sequence: header.sequence,
+                log_time: header.log_time,
+                publish_time: header.publish_time,
+                data: data.into_owned(),
+            })));
+        }
+        Record::Metadata(m) => return Ok(Some(LogEvent::Metadata(m))),
+        _ => {}
+    }
+    Ok(None)
+}
+
 impl Iterator for Events {
     type Item = Result<LogEvent>;
 
@@ -427,6 +470,18 @@ impl Iterator for Events {
             return None;
         }
         loop {
+            if let Some(chunk) = &mut self.chunk {
+                match chunk.next() {
+                    None => self.chunk = None,
+                    Some(Err(e)) => return self.damaged(e),
+                    Some(Ok(record)) => match on_record(&mut self.channels, record) {
+                        Ok(Some(event)) => return Some(Ok(event)),
+                        Ok(None) => {}
+                        Err(e) => return self.damaged(e),
+                    },
+                }
+                continue;
+            }
             let event = match self.reader.next_event() {
                 None => {
                     self.done = true;
@@ -462,35 +517,24 @@ impl Iterator for Events {
                         Ok(r) => r,
                         Err(e) => return self.damaged(e),
                     };
-                    match record {
-                        Record::Schema { header, data } => {
-                            let data = std::borrow::Cow::Owned(data.into_owned());
-                            if let Err(e) = self.channels.add_schema(header, data) {
-                                return self.damaged(e);
+                    let outcome = match record {
+                        Record::Chunk { header, data } => {
+                            match crate::record::check_chunk_records(&header, &data) {
+                                Ok(()) => {
+                                    self.chunk = Some(crate::record::chunk_records(
+                                        &header, &data, self.limit,
+                                    ));
+                                    Ok(None)
+                                }
+                                Err(e) => Err(e),
                             }
                         }
-                        Record::Channel(channel) => {
-                            if let Err(e) = self.channels.add_channel(channel) {
-                                return self.damaged(e);
-                            }
-                        }
-                        Record::Message { header, data } => {
-                            let Some(channel) = self.channels.get(header.channel_id) else {
-                                return self.damaged(McapError::UnknownChannel(
-                                    header.sequence,
-                                    header.channel_id,
-                                ));
-                            };
-                            return Some(Ok(LogEvent::Message(LoggedMessage {
-                                channel,
-                                sequence: header.sequence,
-                                log_time: header.log_time,
-                                publish_time: header.publish_time,
-                                data: data.into_owned(),
-                            })));
-                        }
-                        Record::Metadata(m) => return Some(Ok(LogEvent::Metadata(m))),
-                        _ => {}
+                        other => on_record(&mut self.channels, other),
+                    };
+                    match outcome {
+                        Ok(Some(event)) => return Some(Ok(event)),
+                        Ok(None) => {}
+                        Err(e) => return self.damaged(e),
                     }
                 }
             }

@@ -118,6 +118,34 @@ pub fn check_lengths(opcode: u8, body: &[u8]) -> Result<(), McapError> {
     Ok(())
 }
 
+/// Checks the records of an uncompressed chunk (`header` and its records
+/// section `data`): every record's opcode and `u64` length, and then the
+/// body that length declares, must fit in the records section. The `mcap`
+/// crate's linear reader, descending into a chunk, reads a record running
+/// past the chunk's end from the bytes after the chunk and then subtracts
+/// its length from the records left (`compressed_remaining`), an integer
+/// underflow (found by `runlog/tests/fuzz.rs`). A compressed chunk passes:
+/// its decompressor is bounded by the chunk's sizes.
+pub fn check_chunk_records(header: &ChunkHeader, data: &[u8]) -> Result<(), McapError> {
+    if !header.compression.is_empty() {
+        return Ok(());
+    }
+    let mut at = 0usize;
+    while at < data.len() {
+        let left = data.len() - at;
+        let (Some(&opcode), Some(len)) = (data.get(at), u64_at(data, at + 1)) else {
+            return Err(McapError::UnexpectedEoc);
+        };
+        // 9 <= left here (u64_at read 8 bytes after the opcode).
+        if len > (left - 9) as u64 {
+            return Err(McapError::RecordTooLarge { opcode, len });
+        }
+        // len <= left - 9 < usize::MAX.
+        at += 9 + len as usize;
+    }
+    Ok(())
+}
+
 /// The largest record, and the largest decompressed chunk, the readers
 /// accept in a file of `file_len` bytes: the file's length (what
 /// [`crate::read::LogFile::events`], the summary reader and `recorder
@@ -289,6 +317,60 @@ mod tests {
             }
             other => panic!("{other:?}"),
         }
+    }
+
+    fn uncompressed(data: &[u8]) -> ChunkHeader {
+        ChunkHeader {
+            message_start_time: 0,
+            message_end_time: 0,
+            uncompressed_size: data.len() as u64,
+            uncompressed_crc: 0,
+            compression: String::new(),
+            compressed_size: data.len() as u64,
+        }
+    }
+
+    /// A chunk-internal record: opcode, declared length, body.
+    fn inner(opcode: u8, len: u64, body: &[u8]) -> Vec<u8> {
+        let mut r = vec![opcode];
+        r.extend_from_slice(&len.to_le_bytes());
+        r.extend_from_slice(body);
+        r
+    }
+
+    #[test]
+    fn chunk_records_must_end_within_the_chunk() {
+        let mut ok = inner(op::MESSAGE, 3, b"abc");
+        ok.extend(inner(op::MESSAGE, 0, b""));
+        assert!(check_chunk_records(&uncompressed(&ok), &ok).is_ok());
+        assert!(check_chunk_records(&uncompressed(&[]), &[]).is_ok());
+        // The second record declares 4 bytes where 3 are left.
+        let mut long = inner(op::MESSAGE, 3, b"abc");
+        long.extend(inner(op::CHANNEL, 4, b"xyz"));
+        match check_chunk_records(&uncompressed(&long), &long) {
+            Err(McapError::RecordTooLarge { opcode, len }) => {
+                assert_eq!((opcode, len), (op::CHANNEL, 4));
+            }
+            other => panic!("{other:?}"),
+        }
+        let huge = inner(op::MESSAGE, u64::MAX, b"");
+        assert!(matches!(
+            check_chunk_records(&uncompressed(&huge), &huge),
+            Err(McapError::RecordTooLarge { .. })
+        ));
+        // A record header cut by the chunk's end.
+        let mut cut = inner(op::MESSAGE, 1, b"a");
+        cut.extend_from_slice(&[op::MESSAGE, 0, 0]);
+        assert!(matches!(
+            check_chunk_records(&uncompressed(&cut), &cut),
+            Err(McapError::UnexpectedEoc)
+        ));
+        // Compressed chunks are the decompressor's to bound.
+        let zstd = ChunkHeader {
+            compression: "zstd".into(),
+            ..uncompressed(&long)
+        };
+        assert!(check_chunk_records(&zstd, &long).is_ok());
     }
 
     #[test]
