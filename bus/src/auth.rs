@@ -1,10 +1,12 @@
 //! Sender checks: who may write which key of a run, and the tag that proves
 //! a sample came from a node holding the run's secret.
 //!
-//! `lab run` draws a [`RunSecret`] (32 random bytes) per run and hands it to
-//! every process it starts in the environment variable [`SECRET_ENV`] (hex),
-//! never on the bus; it also writes `<run dir>/run-secret` (mode 0600) for
-//! processes started by hand (`--run-secret-file`). A node that holds the
+//! `lab run` draws a [`RunSecret`] (32 random bytes) per run (by default;
+//! `--no-sender-checks` opts out) and hands it to every process it starts in
+//! the environment variable [`SECRET_ENV`] (hex), never on the bus; it also
+//! writes `<run dir>/run-secret` (mode 0600) for processes started by hand
+//! (`--run-secret-file`), and `--resume` reuses that file
+//! ([`RunSecret::of_run_dir`]). A node that holds the
 //! secret signs everything it publishes: the Zenoh sample's attachment is the
 //! UTF-8 text
 //!
@@ -17,14 +19,14 @@
 //! node name the sender claims and the payload bytes exactly as sent. A
 //! receiver holding the secret accepts a sample only if the tag verifies
 //! (constant time) **and** the claimed node owns the key
-//! ([`Owners::node_of`]): the learner writes `episode` and `policy`, the plant `state`
+//! ([`RunNodes::owner`]): the learner writes `episode` and `policy`, the plant `state`
 //! and `rollout`, the runner `action`, and a node its own `status/<node>`.
 //!
 //! Plain data, no transport: the offline readers and the tests use it as the
 //! live nodes do.
 
-use crate::keys::{Channel, NameError, NodeName};
-use crate::ownership::{Role, RunNodes, Write, Writer};
+use crate::keys::{Channel, NodeName};
+use crate::ownership::RunNodes;
 use hmac::{Hmac, Mac};
 use sha2::Sha256;
 use std::fmt;
@@ -137,6 +139,20 @@ impl RunSecret {
             .open(path)
             .map_err(io)?;
         writeln!(file, "{}", self.to_hex()).map_err(io)
+    }
+
+    /// The secret of the run in directory `dir`: with `reuse` (a resumed
+    /// run) the one in `<dir>/run-secret` if that file exists, so that
+    /// nodes started by hand with `--run-secret-file` keep their secret;
+    /// else a new one ([`RunSecret::generate`]), written there (mode 0600).
+    pub fn of_run_dir(dir: &Path, reuse: bool) -> Result<Self, SecretError> {
+        let path = dir.join(SECRET_FILE);
+        if reuse && path.exists() {
+            return Self::read_file(&path);
+        }
+        let secret = Self::generate()?;
+        secret.write_file(&path)?;
+        Ok(secret)
     }
 
     /// The secret of the environment variable [`SECRET_ENV`], if set.
@@ -260,11 +276,11 @@ fn parse(bytes: &[u8]) -> Result<(&str, [u8; 32]), AuthError> {
 }
 
 /// Checks a sample: its attachment's tag against `secret`, `key` and
-/// `payload`, and that the node it proves owns `key`'s channel. Returns the
-/// sender.
+/// `payload`, and that the node it proves owns `key`'s channel among the
+/// run's `nodes`. Returns the sender.
 pub fn verify(
     secret: &RunSecret,
-    owners: &Owners,
+    nodes: &RunNodes,
     key: &str,
     channel: &Channel,
     payload: &[u8],
@@ -276,7 +292,7 @@ pub fn verify(
         .verify_slice(&tag)
         .map_err(|_| AuthError::BadTag)?;
     let node = NodeName::new(node).map_err(|e| AuthError::Malformed(e.to_string()))?;
-    let owner = owners.node_of(channel).ok_or(AuthError::NoOwner)?;
+    let owner = nodes.owner(channel).ok_or(AuthError::NoOwner)?;
     if node != *owner {
         return Err(AuthError::NotOwner {
             node: node.to_string(),
@@ -284,65 +300,6 @@ pub fn verify(
         });
     }
     Ok(node)
-}
-
-/// The node names of a run's roles: who a receiver expects on each key.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Owners {
-    /// The learner's node name.
-    pub learner: NodeName,
-    /// The runner's node name.
-    pub runner: NodeName,
-    /// The plant's node name (varies per plant).
-    pub plant: NodeName,
-}
-
-/// The learner's default node name.
-pub const DEFAULT_LEARNER: &str = "learner";
-/// The runner's default node name.
-pub const DEFAULT_RUNNER: &str = "policy-runner";
-/// The plant's default node name.
-pub const DEFAULT_PLANT: &str = "sim-valve";
-
-impl From<&RunNodes> for Owners {
-    /// The writers among a run's nodes.
-    fn from(nodes: &RunNodes) -> Self {
-        Owners {
-            learner: nodes.learner.clone(),
-            runner: nodes.runner.clone(),
-            plant: nodes.plant.clone(),
-        }
-    }
-}
-
-impl Owners {
-    /// `learner`, `policy-runner`, `sim-valve`.
-    pub fn defaults() -> Result<Self, NameError> {
-        Ok(Owners {
-            learner: NodeName::new(DEFAULT_LEARNER)?,
-            runner: NodeName::new(DEFAULT_RUNNER)?,
-            plant: NodeName::new(DEFAULT_PLANT)?,
-        })
-    }
-
-    /// The node that owns (alone may put on) `channel`, read off the one
-    /// table of key ownership, [`Channel::writers`] (`bus::ownership`, from
-    /// which secure mode's access control is generated too); `None` for
-    /// liveliness tokens (no payload, no tag: Zenoh's own).
-    pub fn node_of<'a>(&'a self, channel: &'a Channel) -> Option<&'a NodeName> {
-        let (writer, _) = channel
-            .writers()
-            .into_iter()
-            .find(|(_, how)| *how == Write::Put)?;
-        match (writer, channel) {
-            (Writer::Role(Role::Learner), _) => Some(&self.learner),
-            (Writer::Role(Role::Plant), _) => Some(&self.plant),
-            (Writer::Role(Role::Runner), _) => Some(&self.runner),
-            (Writer::Role(Role::Recorder | Role::Lab), _) => None,
-            (Writer::Node(_), Channel::Status(node) | Channel::Alive(node)) => Some(node),
-            (Writer::Node(_), _) => None,
-        }
-    }
 }
 
 #[cfg(test)]
@@ -361,13 +318,13 @@ mod tests {
 
     #[test]
     fn a_tag_round_trips() {
-        let owners = Owners::defaults().unwrap();
+        let nodes = RunNodes::defaults().unwrap();
         let att = attachment(&secret(7), KEY, &node("learner"), b"payload");
         assert!(att.starts_with("pilco-auth/1 node=learner tag="), "{att}");
         assert_eq!(att.len(), "pilco-auth/1 node=learner tag=".len() + 64);
         let sender = verify(
             &secret(7),
-            &owners,
+            &nodes,
             KEY,
             &Channel::Policy,
             b"payload",
@@ -381,12 +338,12 @@ mod tests {
 
     #[test]
     fn wrong_secret_node_key_or_payload_is_rejected() {
-        let owners = Owners::defaults().unwrap();
+        let nodes = RunNodes::defaults().unwrap();
         let att = attachment(&secret(7), KEY, &node("learner"), b"payload");
         let check = |s: &RunSecret, key: &str, payload: &[u8], att: &str| {
             verify(
                 s,
-                &owners,
+                &nodes,
                 key,
                 &Channel::Policy,
                 payload,
@@ -420,7 +377,7 @@ mod tests {
             })
         );
         assert_eq!(
-            verify(&secret(7), &owners, KEY, &Channel::Policy, b"payload", None),
+            verify(&secret(7), &nodes, KEY, &Channel::Policy, b"payload", None),
             Err(AuthError::Unsigned)
         );
         for bad in [
@@ -437,31 +394,6 @@ mod tests {
                 "{bad}"
             );
             assert_eq!(claimed_sender(Some(bad.as_bytes())), "malformed");
-        }
-    }
-
-    #[test]
-    fn the_ownership_table() {
-        let owners = Owners {
-            learner: node("l"),
-            runner: node("r"),
-            plant: node("p"),
-        };
-        let status = node("some-node");
-        for (channel, expected) in [
-            (Channel::Episode, Some("l")),
-            (Channel::Policy, Some("l")),
-            (Channel::State, Some("p")),
-            (Channel::Rollout, Some("p")),
-            (Channel::Action, Some("r")),
-            (Channel::Status(status.clone()), Some("some-node")),
-            (Channel::Alive(status), None),
-        ] {
-            assert_eq!(
-                owners.node_of(&channel).map(NodeName::as_str),
-                expected,
-                "{channel:?}"
-            );
         }
     }
 
@@ -484,6 +416,17 @@ mod tests {
         let mode = std::fs::metadata(&path).unwrap().permissions().mode();
         assert_eq!(mode & 0o777, 0o600);
         assert_eq!(RunSecret::read_file(&path).unwrap(), s);
+        // A resumed run keeps its secret; a new one gets a new secret.
+        assert_eq!(RunSecret::of_run_dir(&dir, true).unwrap(), s);
+        let fresh = RunSecret::of_run_dir(&dir, false).unwrap();
+        assert_ne!(fresh, s);
+        assert_eq!(RunSecret::read_file(&path).unwrap(), fresh);
+        std::fs::remove_file(&path).unwrap();
+        let made = RunSecret::of_run_dir(&dir, true).unwrap();
+        assert_eq!(RunSecret::read_file(&path).unwrap(), made);
+        std::fs::write(&path, "not hex\n").unwrap();
+        let err = RunSecret::of_run_dir(&dir, true).unwrap_err().to_string();
+        assert!(err.contains("run-secret") && err.contains("hex"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
         assert_ne!(
             RunSecret::generate().unwrap(),

@@ -16,7 +16,19 @@
 //!
 //! Plain data, no transport.
 
-use crate::keys::{Channel, NodeName};
+use crate::keys::{Channel, NameError, NodeName};
+
+/// The learner's default node name.
+pub const DEFAULT_LEARNER: &str = "learner";
+/// The runner's default node name.
+pub const DEFAULT_RUNNER: &str = "policy-runner";
+/// The plant's default node name (varies per plant: lab gives each its
+/// own).
+pub const DEFAULT_PLANT: &str = "sim-valve";
+/// The recorder's default node name.
+pub const DEFAULT_RECORDER: &str = "recorder";
+/// `lab`'s default node name.
+pub const DEFAULT_LAB: &str = "lab";
 
 /// The part a node plays in a run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -91,7 +103,9 @@ impl Channel {
     }
 }
 
-/// The node names of one run, by role.
+/// The node names of one run, by role: which node is which, for the
+/// router's access control in secure mode (`bus::secure`) and for every
+/// node's sender checks (`bus::auth`: who a receiver expects on each key).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RunNodes {
     /// The learner.
@@ -107,6 +121,18 @@ pub struct RunNodes {
 }
 
 impl RunNodes {
+    /// `learner`, `sim-valve`, `policy-runner`, `recorder`, `lab`: the
+    /// names `lab` gives a valve run's nodes.
+    pub fn defaults() -> Result<Self, NameError> {
+        Ok(RunNodes {
+            learner: NodeName::new(DEFAULT_LEARNER)?,
+            plant: NodeName::new(DEFAULT_PLANT)?,
+            runner: NodeName::new(DEFAULT_RUNNER)?,
+            recorder: NodeName::new(DEFAULT_RECORDER)?,
+            lab: NodeName::new(DEFAULT_LAB)?,
+        })
+    }
+
     /// The node playing `role`.
     pub fn node(&self, role: Role) -> &NodeName {
         match role {
@@ -132,6 +158,21 @@ impl RunNodes {
         }
         writes
     }
+
+    /// The node that alone may put on `channel`: the owner a receiver
+    /// expects, read off the one table of writers ([`Channel::writers`]);
+    /// `None` for liveliness tokens (no payload: Zenoh's own).
+    pub fn owner<'a>(&'a self, channel: &'a Channel) -> Option<&'a NodeName> {
+        let (writer, _) = channel
+            .writers()
+            .into_iter()
+            .find(|(_, how)| *how == Write::Put)?;
+        match (writer, channel) {
+            (Writer::Role(role), _) => Some(self.node(role)),
+            (Writer::Node(_), Channel::Status(node)) => Some(node),
+            (Writer::Node(_), _) => None,
+        }
+    }
 }
 
 /// The nodes of a valve run under their usual names (for the tests of
@@ -139,13 +180,9 @@ impl RunNodes {
 #[cfg(test)]
 #[allow(clippy::expect_used)] // test support: a bad literal name is a test bug
 pub(crate) fn test_nodes() -> RunNodes {
-    let n = |s: &str| NodeName::new(s).expect("a valid node name");
     RunNodes {
-        learner: n("learner"),
-        plant: n("valve"),
-        runner: n("policy-runner"),
-        recorder: n("recorder"),
-        lab: n("lab"),
+        plant: NodeName::new("valve").expect("a valid node name"),
+        ..RunNodes::defaults().expect("the default names are valid")
     }
 }
 
@@ -212,5 +249,36 @@ mod tests {
             .iter()
             .any(|(c, _)| matches!(c, Channel::Policy | Channel::Episode | Channel::Action)));
         assert!(plant.contains(&(Channel::Alive(nodes.plant.clone()), Write::LivelinessToken)));
+    }
+
+    #[test]
+    fn each_put_key_has_one_owner_node() {
+        let n = |s: &str| NodeName::new(s).unwrap();
+        let nodes = RunNodes {
+            learner: n("l"),
+            plant: n("p"),
+            runner: n("r"),
+            recorder: n("rec"),
+            lab: n("lab"),
+        };
+        let status = n("some-node");
+        for (channel, expected) in [
+            (Channel::Episode, Some("l")),
+            (Channel::Policy, Some("l")),
+            (Channel::State, Some("p")),
+            (Channel::Rollout, Some("p")),
+            (Channel::Action, Some("r")),
+            (Channel::Status(status.clone()), Some("some-node")),
+            (Channel::Alive(status), None),
+        ] {
+            assert_eq!(
+                nodes.owner(&channel).map(NodeName::as_str),
+                expected,
+                "{channel:?}"
+            );
+        }
+        let defaults = RunNodes::defaults().unwrap();
+        assert_eq!(defaults.plant.as_str(), DEFAULT_PLANT);
+        assert_eq!(defaults.lab.as_str(), DEFAULT_LAB);
     }
 }

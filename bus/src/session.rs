@@ -1,13 +1,13 @@
 //! Zenoh session setup, quality of service, typed publishers and
 //! subscribers, liveliness.
 
-use crate::auth::{self, Owners, RunSecret};
+use crate::auth::{self, RunSecret};
 use crate::codec::{decode, encode_payload, encoding_for, log_rejected, DecodeError, WireFormat};
 use crate::error::BusError;
 use crate::keys::{NodeName, RunKeys, RunName};
 use crate::liveliness::LivelinessWatch;
 use crate::messages::{Delivery, Dims, Message};
-use crate::ownership::RunNodes;
+use crate::ownership::{self, RunNodes};
 use crate::registry::KnownType;
 use crate::secure::{access_control, check_tls_endpoint, KeyDir};
 use std::fmt;
@@ -150,33 +150,38 @@ pub struct ZenohArgs {
 
 /// The sender-check flags every binary shares (flattened into
 /// [`ZenohArgs`]): where the run secret is, and which node owns which key
-/// (see [`auth`](crate::auth)).
+/// (see [`auth`](crate::auth)): the nodes of the run's writing roles (the
+/// recorder and `lab` own no key but their own `status/<node>`).
 #[derive(Debug, Clone, PartialEq, clap::Args)]
 pub struct SenderArgs {
     /// File holding the run secret (64 hex digits; `lab run` writes
     /// `<run dir>/run-secret`). Default: the environment variable
     /// PILCO_RUN_SECRET. With neither, nothing is signed and sender checks
-    /// are off (a warning says so).
+    /// are off (a warning says so): `lab run` gives every node it starts
+    /// the secret unless run with --no-sender-checks.
     #[arg(long, value_name = "FILE")]
     pub run_secret_file: Option<PathBuf>,
     /// The learner's node name: the only sender accepted on `episode` and `policy`.
-    #[arg(long, value_name = "NODE", default_value = auth::DEFAULT_LEARNER)]
+    #[arg(long, value_name = "NODE", default_value = ownership::DEFAULT_LEARNER)]
     pub learner_node: NodeName,
     /// The runner's node name: the only sender accepted on `action`.
-    #[arg(long, value_name = "NODE", default_value = auth::DEFAULT_RUNNER)]
+    #[arg(long, value_name = "NODE", default_value = ownership::DEFAULT_RUNNER)]
     pub runner_node: NodeName,
     /// The plant's node name: the only sender accepted on `state` and `rollout`.
-    #[arg(long, value_name = "NODE", default_value = auth::DEFAULT_PLANT)]
+    #[arg(long, value_name = "NODE", default_value = ownership::DEFAULT_PLANT)]
     pub plant_node: NodeName,
 }
 
 impl SenderArgs {
-    /// The owners these flags name.
-    pub fn owners(&self) -> Owners {
-        Owners {
+    /// The run's nodes these flags name; the recorder and `lab`, which own
+    /// no key a sender check looks up, under their default names.
+    pub fn nodes(&self) -> RunNodes {
+        let defaults = default_nodes();
+        RunNodes {
             learner: self.learner_node.clone(),
-            runner: self.runner_node.clone(),
             plant: self.plant_node.clone(),
+            runner: self.runner_node.clone(),
+            ..defaults
         }
     }
 
@@ -200,12 +205,12 @@ impl ZenohArgs {
             zenoh_config: None,
             run,
             senders: {
-                let owners = default_owners();
+                let nodes = default_nodes();
                 SenderArgs {
                     run_secret_file: None,
-                    learner_node: owners.learner,
-                    runner_node: owners.runner,
-                    plant_node: owners.plant,
+                    learner_node: nodes.learner,
+                    runner_node: nodes.runner,
+                    plant_node: nodes.plant,
                 }
             },
             secure: None,
@@ -214,12 +219,12 @@ impl ZenohArgs {
     }
 
     /// The sender checks of node `me` in this run: the secret (if any) and
-    /// the owners the flags name. Warns once when there is no secret.
+    /// the run's nodes the flags name. Warns once when there is no secret.
     pub fn auth(&self, me: &NodeName) -> Result<Auth, BusError> {
         let auth = Auth::new(
             self.keys()?,
             me.clone(),
-            self.senders.owners(),
+            self.senders.nodes(),
             self.senders.secret()?,
         );
         auth.warn_if_off();
@@ -296,10 +301,11 @@ impl ZenohArgs {
     }
 }
 
-/// The default owners (literal names, valid: unit tested in `auth`).
-fn default_owners() -> Owners {
-    match Owners::defaults() {
-        Ok(owners) => owners,
+/// The default node names (literal names, valid: unit tested in
+/// `ownership`).
+fn default_nodes() -> RunNodes {
+    match RunNodes::defaults() {
+        Ok(nodes) => nodes,
         Err(_) => unreachable!("the default node names are valid (unit tested)"),
     }
 }
@@ -313,23 +319,24 @@ pub struct Auth {
     secret: Option<Arc<RunSecret>>,
     keys: RunKeys,
     me: NodeName,
-    owners: Owners,
+    nodes: RunNodes,
 }
 
 impl Auth {
-    /// The checks of node `me` in the run of `keys`.
-    pub fn new(keys: RunKeys, me: NodeName, owners: Owners, secret: Option<RunSecret>) -> Self {
+    /// The checks of node `me` in the run of `keys`, whose nodes are
+    /// `nodes`.
+    pub fn new(keys: RunKeys, me: NodeName, nodes: RunNodes, secret: Option<RunSecret>) -> Self {
         Auth {
             secret: secret.map(Arc::new),
             keys,
             me,
-            owners,
+            nodes,
         }
     }
 
     /// No secret: nothing signed, nothing checked.
     pub fn off(keys: RunKeys, me: NodeName) -> Self {
-        Auth::new(keys, me, default_owners(), None)
+        Auth::new(keys, me, default_nodes(), None)
     }
 
     /// Whether a secret is held (signing and checking on).
@@ -342,9 +349,9 @@ impl Auth {
         &self.me
     }
 
-    /// The owners of the run's keys.
-    pub fn owners(&self) -> &Owners {
-        &self.owners
+    /// The run's nodes: who owns which key.
+    pub fn nodes(&self) -> &RunNodes {
+        &self.nodes
     }
 
     /// Logs, at warning level, that sender checks are off (no secret).
@@ -377,7 +384,7 @@ impl Auth {
             return Ok(());
         };
         let channel = self.keys.classify(key).ok_or(auth::AuthError::NoOwner)?;
-        auth::verify(secret, &self.owners, key, &channel, payload, attachment).map(|_| ())
+        auth::verify(secret, &self.nodes, key, &channel, payload, attachment).map(|_| ())
     }
 
     /// [`Auth::verify`] of a Zenoh sample; a rejected one is logged at
@@ -778,13 +785,7 @@ mod tests {
         assert_eq!(config.get_json("access_control/enabled").unwrap(), "false");
         let mut router = cli.zenoh.clone();
         let n = |s: &str| NodeName::new(s).unwrap();
-        router.enforce = Some(RunNodes {
-            learner: n("learner"),
-            plant: n("valve"),
-            runner: n("policy-runner"),
-            recorder: n("recorder"),
-            lab: n("lab"),
-        });
+        router.enforce = Some(crate::ownership::test_nodes());
         let config = router.to_node_config(&lab).unwrap();
         assert_eq!(config.get_json("access_control/enabled").unwrap(), "true");
         assert_eq!(

@@ -7,7 +7,7 @@
 
 mod common;
 
-use bus::auth::{Owners, RunSecret};
+use bus::auth::RunSecret;
 use bus::{declare_alive, wait_for_alive, Auth, ControllerParams, Dims, PolicyMsg, WireFormat};
 use bus::{TypedPublisher, TypedSubscriber};
 use common::{node, session_pair, unique_keys, within, WAIT};
@@ -29,12 +29,12 @@ async fn only_the_owner_signed_policies_get_through() {
     let (a, b) = session_pair(&keys).await;
     let dims = Dims::new(2, 1);
     let secret = RunSecret::from_bytes([7; 32]);
-    let owners = Owners::defaults().unwrap();
+    let nodes = bus::RunNodes::defaults().unwrap();
     let as_node = |name: &str, secret: &RunSecret| {
         Auth::new(
             keys.clone(),
             node(name),
-            owners.clone(),
+            nodes.clone(),
             Some(secret.clone()),
         )
     };

@@ -417,8 +417,7 @@ pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
     let lab_node = nodes.lab.clone();
     let session = open_node_session(&zargs, &lab_node).await?;
     let dims = Dims::new(exp.state_dim(), exp.action_dim());
-    let owners = bus::auth::Owners::from(&nodes);
-    let auth = bus::Auth::new(keys.clone(), lab_node.clone(), owners, secret.clone());
+    let auth = bus::Auth::new(keys.clone(), lab_node.clone(), nodes, secret.clone());
     let bus = Bus {
         episodes: TypedSubscriber::declare(&session, keys.episode(), dims)
             .await?
