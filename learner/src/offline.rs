@@ -540,13 +540,92 @@ pub fn relearnable_iterations(exp: &Experiment, episodes: usize) -> u32 {
     possible.min(exp.protocol.learn_episodes)
 }
 
-/// Names an episode missing from a log: a jump in the policy versions of
-/// consecutive learned episodes (each learning iteration publishes the
-/// next version; a re-issued episode keeps its version), e.g. after
-/// `recorder recover` dropped a damaged chunk. Re-learning on the rest
-/// would shift every later episode and fail for a reason that is not the
+/// Names an episode missing from a log (e.g. after `recorder recover`
+/// dropped a damaged chunk): a random one ([`missing_random_episode`],
+/// against the schedule of the log's own experiment, if it holds one) or a
+/// learned one ([`missing_learned_episode`]). Re-learning on the rest would
+/// shift every later episode and fail for a reason that is not the
 /// experiment's or the build's.
-pub fn missing_episode(episodes: &[LoggedEpisode]) -> Result<(), String> {
+pub fn missing_episode(run: &LoggedRun) -> Result<(), String> {
+    let logged = run
+        .experiment_toml
+        .as_deref()
+        .and_then(|text| Experiment::from_toml_str(text, "the log's experiment").ok());
+    if let Some(exp) = logged {
+        missing_random_episode(&run.episodes, &Schedule::new(&exp))?;
+    }
+    missing_learned_episode(&run.episodes)
+}
+
+/// The end of the message naming a lost episode.
+const LOST: &str = "it was lost (a damaged or cut part of the log: see `recorder recover`'s \
+                    report), and re-learning needs every episode";
+
+/// Names a random episode missing from a log of a run with `schedule`:
+/// each logged random episode is, by its request (seed, horizon), episode
+/// `k` of the schedule, and those must be 0, 1, 2, … in order; and a
+/// learned episode must come after all of the schedule's random episodes.
+/// (A random episode's request names no version to count by, unlike a
+/// learned one's.)
+pub fn missing_random_episode(
+    episodes: &[LoggedEpisode],
+    schedule: &Schedule,
+) -> Result<(), String> {
+    let lost = |from: u32, to: u32, why: String| {
+        let what = if from == to {
+            format!("random episode {from}")
+        } else {
+            format!("random episodes {from}..={to}")
+        };
+        Err(format!("the log lacks {what} of the run: {why}; {LOST}"))
+    };
+    let mut next = 0u32;
+    for e in episodes
+        .iter()
+        .filter(|e| e.request.mode == EpisodeMode::Random)
+    {
+        // A request that is none of the schedule's is the schedule check's
+        // to report (`--resume`), or another experiment's data (`--check`
+        // against another experiment).
+        let Some(plan) = schedule.find(&e.request) else {
+            continue;
+        };
+        if plan.index > next {
+            return lost(
+                next,
+                plan.index - 1,
+                format!(
+                    "logged episode {} is random episode {} of the run (by its seed {})",
+                    e.index, plan.index, e.request.seed
+                ),
+            );
+        }
+        next = next.max(plan.index + 1);
+    }
+    let random = schedule.random_episodes();
+    if let Some(first) = episodes
+        .iter()
+        .find(|e| e.request.mode == EpisodeMode::Policy)
+    {
+        if next < random {
+            return lost(
+                next,
+                random - 1,
+                format!(
+                    "the run has {random} random episodes, but only {next} precede its first \
+                     learned episode (logged episode {})",
+                    first.index
+                ),
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Names a learned episode missing from a log: a jump in the policy
+/// versions of consecutive learned episodes (each learning iteration
+/// publishes the next version; a re-issued episode keeps its version).
+pub fn missing_learned_episode(episodes: &[LoggedEpisode]) -> Result<(), String> {
     let learned = episodes
         .iter()
         .filter(|e| e.request.mode == EpisodeMode::Policy);
@@ -560,8 +639,7 @@ pub fn missing_episode(episodes: &[LoggedEpisode]) -> Result<(), String> {
             };
             return Err(format!(
                 "the log lacks {lost}: logged episode {} has policy v{va}, the next one ({}) \
-                 v{vb}; it was lost (a damaged or cut part of the log: see `recorder \
-                 recover`'s report), and re-learning needs every episode",
+                 v{vb}; {LOST}",
                 a.index, b.index
             ));
         }
@@ -589,7 +667,7 @@ pub fn relearn(
             exp.protocol.learn_episodes
         )));
     }
-    missing_episode(&run.episodes).map_err(OfflineError::Preload)?;
+    missing_episode(run).map_err(OfflineError::Preload)?;
     // The logged rollouts stand in for the plant, in order; their requests
     // are not checked against `exp`'s schedule: `exp` may be another
     // experiment, to compare its learning on the same data.
@@ -791,7 +869,7 @@ fn resume_point(run: &LoggedRun, exp: &Experiment) -> Result<(u32, Option<u64>),
             "the log already holds all {total} episodes: nothing to resume"
         )));
     }
-    missing_episode(&run.episodes).map_err(OfflineError::Preload)?;
+    missing_episode(run).map_err(OfflineError::Preload)?;
     let schedule = Schedule::new(exp);
     for e in &run.episodes {
         schedule
@@ -839,21 +917,74 @@ mod tests {
         let r = EpisodeMode::Random;
         let p = EpisodeMode::Policy;
         let whole = [episode(0, r, 0), episode(1, p, 1), episode(2, p, 2)];
-        assert_eq!(missing_episode(&whole), Ok(()));
+        assert_eq!(missing_learned_episode(&whole), Ok(()));
         let gap = [
             episode(0, r, 0),
             episode(1, p, 1),
             episode(2, p, 2),
             episode(3, p, 4),
         ];
-        let err = missing_episode(&gap).unwrap_err();
+        let err = missing_learned_episode(&gap).unwrap_err();
         assert!(
             err.contains("the log lacks the episode of policy version 3"),
             "{err}"
         );
         let gap = [episode(0, r, 0), episode(1, p, 1), episode(2, p, 4)];
-        let err = missing_episode(&gap).unwrap_err();
+        let err = missing_learned_episode(&gap).unwrap_err();
         assert!(err.contains("policy versions 2..=3"), "{err}");
+    }
+
+    #[test]
+    fn a_lost_random_episode_is_named() {
+        let text = include_str!("../../experiments/valve.toml")
+            .replace("random_episodes = 1", "random_episodes = 3");
+        let exp = Experiment::from_toml_str(&text, "valve.toml").unwrap();
+        let schedule = Schedule::new(&exp);
+        // Logged episode `at` is the schedule's episode `index`.
+        let logged = |at: u32, index: u32| {
+            let request = schedule.plan(index).unwrap().request(u64::from(index));
+            LoggedEpisode {
+                index: at,
+                rollout: RolloutMsg {
+                    episode: request.episode,
+                    policy_version: request.policy_version,
+                    states: vec![vec![0.0, 0.0]; request.horizon as usize + 1],
+                    actions_applied: vec![vec![0.0]; request.horizon as usize],
+                    late_steps: 0,
+                    step_costs: vec![0.0; request.horizon as usize + 1],
+                    cost: 0.0,
+                },
+                request,
+                requested_at_ns: 0,
+                rolled_out_at_ns: 0,
+            }
+        };
+        let whole: Vec<_> = (0..5).map(|i| logged(i, i)).collect();
+        assert_eq!(missing_random_episode(&whole, &schedule), Ok(()));
+        // Random episode 1 lost: the next one is read as episode 1.
+        let gap = [logged(0, 0), logged(1, 2), logged(2, 3)];
+        let err = missing_random_episode(&gap, &schedule).unwrap_err();
+        assert!(
+            err.contains("the log lacks random episode 1 of the run")
+                && err.contains("logged episode 1 is random episode 2"),
+            "{err}"
+        );
+        // The first two lost.
+        let err = missing_random_episode(&[logged(0, 2)], &schedule).unwrap_err();
+        assert!(err.contains("random episodes 0..=1"), "{err}");
+        // The last random episode lost, before the first learned one.
+        let gap = [logged(0, 0), logged(1, 1), logged(2, 3)];
+        let err = missing_random_episode(&gap, &schedule).unwrap_err();
+        assert!(
+            err.contains("the log lacks random episode 2 of the run")
+                && err.contains("only 2 precede its first learned episode (logged episode 2)"),
+            "{err}"
+        );
+        // A log cut in the random phase lacks nothing yet.
+        assert_eq!(
+            missing_random_episode(&[logged(0, 0), logged(1, 1)], &schedule),
+            Ok(())
+        );
     }
 
     #[test]
