@@ -117,6 +117,10 @@ struct StudyArgs {
     /// Secure mode for every run, with the keys in DIR (`lab run --secure`).
     #[arg(long, value_name = "DIR")]
     secure: Option<PathBuf>,
+    /// Every run without sender checks (`lab run --no-sender-checks`: only
+    /// for a plant whose program cannot sign).
+    #[arg(long)]
+    no_sender_checks: bool,
 }
 
 #[derive(Debug, Args)]
@@ -222,13 +226,16 @@ struct RunArgs {
     /// episode; repeatable.
     #[arg(long, value_name = "NODE")]
     wait_for: Vec<String>,
-    /// Sender checks: draw a run secret, give it to every child
-    /// (PILCO_RUN_SECRET) and write it to <run dir>/run-secret (mode 0600,
-    /// for nodes started by hand: --run-secret-file). Every node then signs
-    /// what it publishes and accepts a key's messages only from its owner
-    /// (docs/protocol.md, "Sender checks").
+    /// Turn the sender checks off. By default lab draws a run secret, gives
+    /// it to every child (PILCO_RUN_SECRET) and writes it to
+    /// <run dir>/run-secret (mode 0600; --resume reuses it; a node started
+    /// by hand takes --run-secret-file <run dir>/run-secret); every node then
+    /// signs what it publishes and accepts a key's messages only from its
+    /// owner (docs/protocol.md §6.1). Only for a plant whose program cannot
+    /// sign: any session that reaches the router can then write the run's
+    /// keys (a warning says so).
     #[arg(long)]
-    sender_checks: bool,
+    no_sender_checks: bool,
 }
 
 /// A run directory name: one path component, not `.` or `..`.
@@ -292,7 +299,7 @@ async fn run(args: RunArgs) -> Result<(), LabError> {
         resume: args.resume,
         resume_exact: args.resume_exact,
         from: args.from,
-        sender_checks: args.sender_checks,
+        sender_checks: !args.no_sender_checks,
     };
     let report = lab::run(opts).await?;
     let s = &report.summary;
@@ -346,6 +353,9 @@ async fn study(args: StudyArgs) -> Result<(), StudyError> {
     }
     if let Some(dir) = &args.secure {
         extra.extend(["--secure".into(), dir.clone().into_os_string()]);
+    }
+    if args.no_sender_checks {
+        extra.push("--no-sender-checks".into());
     }
     println!(
         "study {}: {} means x {} seeds{}, {} at a time",

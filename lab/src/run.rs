@@ -235,8 +235,10 @@ pub struct RunOptions {
     /// starting dataset and its last policy the first warm start; this
     /// experiment's random phase is skipped.
     pub from: Option<PathBuf>,
-    /// Sender checks: a run secret for every child (`PILCO_RUN_SECRET`) and
-    /// in `<run dir>/run-secret`; lab's own subscribers verify too.
+    /// Sender checks (`lab run`'s default; off with `--no-sender-checks`):
+    /// a run secret for every child (`PILCO_RUN_SECRET`) and in
+    /// `<run dir>/run-secret` (kept by `--resume`); lab's own subscribers
+    /// verify too.
     pub sender_checks: bool,
 }
 
@@ -383,14 +385,16 @@ pub async fn run(opts: RunOptions) -> Result<RunReport, LabError> {
         .unwrap_or_else(|| format!("{dir_name}-{}", std::process::id()));
     let keys = RunKeys::for_run(&run_name).map_err(BusError::from)?;
     // The run secret: every child gets it in its environment, processes
-    // started by hand read the file; sender checks are on for the whole run.
+    // started by hand read the file (a resumed run keeps its own); sender
+    // checks are on for the whole run unless opted out of.
     let secret = if opts.sender_checks {
-        let secret = bus::auth::RunSecret::generate().map_err(BusError::from)?;
-        secret
-            .write_file(&dir.join(bus::auth::SECRET_FILE))
-            .map_err(BusError::from)?;
-        Some(secret)
+        let secret = bus::auth::RunSecret::of_run_dir(&dir, opts.resume.is_some());
+        Some(secret.map_err(BusError::from)?)
     } else {
+        tracing::warn!(
+            "--no-sender-checks: no run secret, nothing is signed or checked; \
+             any session that reaches the router can write the run's keys"
+        );
         None
     };
 
@@ -478,8 +482,8 @@ struct Run<'a> {
     plant_path: &'a Path,
     started: chrono::DateTime<chrono::Utc>,
     resume: Option<&'a recording::Resume>,
-    /// The run secret (given to every child in its environment), with
-    /// `--sender-checks`.
+    /// The run secret (given to every child in its environment), unless
+    /// `--no-sender-checks`.
     secret: Option<&'a bus::auth::RunSecret>,
 }
 

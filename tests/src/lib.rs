@@ -320,12 +320,34 @@ pub async fn valve_states(session: &Session, run: &str) -> bus::TypedSubscriber<
         .expect("state subscriber")
 }
 
-/// Spawns `policy-runner` as a client of the router on `port`.
-pub fn spawn_runner(port: u16, run: &str, extra: &[&str]) -> Child {
+/// The run secret file (`<run dir>/run-secret`) of the one run `lab`
+/// created under `out`: what a node started by hand next to a `lab run`
+/// takes as `--run-secret-file`. `lab` writes it before its router
+/// listens, so it exists once [`wait_listening`] returned.
+pub fn run_secret(out: &Path) -> PathBuf {
+    let path = run_dir(out).join(bus::auth::SECRET_FILE);
+    assert!(
+        path.is_file(),
+        "lab wrote no run secret {} (sender checks are on by default)",
+        path.display()
+    );
+    path
+}
+
+/// The run secret of `path` (see [`run_secret`]).
+pub fn read_secret(path: &Path) -> bus::auth::RunSecret {
+    bus::auth::RunSecret::read_file(path).expect("read the run secret")
+}
+
+/// Spawns `policy-runner` as a client of the router on `port`, with the
+/// run secret file `secret` ([`run_secret`]).
+pub fn spawn_runner(port: u16, run: &str, secret: &Path, extra: &[&str]) -> Child {
     Command::new(bin("policy-runner"))
         .args(["--run", run, "--mode", "client", "--connect"])
         .arg(format!("tcp/127.0.0.1:{port}"))
         .args(["--state-dim", "2", "--action-dim", "1"])
+        .arg("--run-secret-file")
+        .arg(secret)
         .args(extra)
         .env("RUST_LOG", "info,zenoh=warn")
         .stdin(Stdio::null())

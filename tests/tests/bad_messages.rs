@@ -1,23 +1,40 @@
 //! Bad messages from a test publisher on every key are rejected with a
 //! logged error naming the key and the reason, and the run completes; a
 //! JSON-encoded action from a test publisher is accepted.
+//!
+//! Sender checks are on (lab's default), so the test signs what it sends
+//! with the run secret (`<run dir>/run-secret`) as the key's owner would:
+//! its malformed messages pass the sender check and reach validation, which
+//! rejects them. The same junk unsigned, or signed by a node that does not
+//! own the key, is rejected earlier, by the sender check (a warning naming
+//! the sender), and never reaches validation.
 
 #![allow(clippy::expect_used, clippy::unwrap_used)] // test code: panics are the assertions
 
+use bus::auth::{self, RunSecret};
 use bus::zenoh::bytes::Encoding;
 use bus::zenoh::Session;
 use bus::{
     declare_alive, encode_payload, encoding_for, wait_for_alive, ActionMsg, ControllerParams, Dims,
-    EpisodeRequest, Message, NodeName, PolicyMsg, RolloutMsg, RunKeys, StateMsg, StatusMsg,
-    TypedPublisher, TypedSubscriber, WireFormat,
+    EpisodeRequest, Message, NodeName, PolicyMsg, RolloutMsg, RunKeys, RunNodes, StateMsg,
+    StatusMsg, TypedPublisher, TypedSubscriber, WireFormat,
 };
 use e2e_tests::{
-    assert_success, client, finish, free_port, lab_run, read_json, run_dir, temp_dir, unique_run,
-    valve_experiment, wait_listening, EVENT_WAIT, RUN_WAIT,
+    assert_success, client, finish, free_port, lab_run, read_json, read_secret, run_dir,
+    run_secret, temp_dir, unique_run, valve_experiment, wait_listening, EVENT_WAIT, RUN_WAIT,
 };
 
 fn node(name: &str) -> NodeName {
     NodeName::new(name).expect("node name")
+}
+
+/// Who a test message claims to come from.
+#[derive(Clone, Copy)]
+enum Sign<'a> {
+    /// Signed with the run secret as this node (the key's owner, or not).
+    As(&'a RunSecret, &'a str),
+    /// No attachment, as an outsider's message.
+    Unsigned,
 }
 
 async fn put_raw(
@@ -25,10 +42,16 @@ async fn put_raw(
     key: bus::zenoh::key_expr::KeyExpr<'static>,
     payload: Vec<u8>,
     encoding: Encoding,
+    sign: Sign<'_>,
 ) {
+    let attachment = match sign {
+        Sign::As(secret, by) => Some(auth::attachment(secret, key.as_str(), &node(by), &payload)),
+        Sign::Unsigned => None,
+    };
     session
         .put(key, payload)
         .encoding(encoding)
+        .attachment(attachment)
         .congestion_control(bus::zenoh::qos::CongestionControl::Block)
         .await
         .expect("put");
@@ -38,6 +61,7 @@ async fn put_bincode<M: Message>(
     session: &Session,
     key: bus::zenoh::key_expr::KeyExpr<'static>,
     msg: &M,
+    sign: Sign<'_>,
 ) {
     let payload = encode_payload(msg, WireFormat::Bincode).expect("encode");
     put_raw(
@@ -45,8 +69,23 @@ async fn put_bincode<M: Message>(
         key,
         payload,
         encoding_for::<M>(WireFormat::Bincode),
+        sign,
     )
     .await;
+}
+
+/// Lines of `log` that report a sample on `key` dropped by the sender check
+/// with `sender` and `reason` in it.
+fn sender_rejections<'a>(log: &'a str, key: &str, sender: &str, reason: &str) -> Vec<&'a str> {
+    log.lines()
+        .filter(|l| {
+            l.contains("WARN")
+                && l.contains("sender check failed")
+                && l.contains(&format!("key=\"{key}\""))
+                && l.contains(&format!("sender={sender}"))
+                && l.contains(reason)
+        })
+        .collect()
 }
 
 /// Lines of `log` that report a rejected message on `key` containing `reason`.
@@ -82,8 +121,16 @@ async fn bad_messages_on_every_key_are_logged_and_ignored() {
     cmd.args(["--wait-for", "tester"]);
     let lab = cmd.spawn().expect("spawn lab");
     wait_listening(port).await;
+    let secret = read_secret(&run_secret(out.path()));
     let session = client(port, &run).await;
     let keys = RunKeys::for_run(&run).expect("keys");
+    // Signed as the owner of each key: the malformed messages reach
+    // validation.
+    let (as_learner, as_plant, as_runner) = (
+        Sign::As(&secret, "learner"),
+        Sign::As(&secret, "sim-valve"),
+        Sign::As(&secret, "policy-runner"),
+    );
     let nodes = [
         node("sim-valve"),
         node("policy-runner"),
@@ -126,11 +173,13 @@ async fn bad_messages_on_every_key_are_logged_and_ignored() {
     };
     // Malformed: bytes that are no bincode message, and JSON missing fields.
     let garbage = vec![0xff, 0x01, 0x02];
+    let bincode = encoding_for::<EpisodeRequest>(WireFormat::Bincode);
     put_raw(
         &session,
         keys.episode(),
         garbage.clone(),
-        encoding_for::<EpisodeRequest>(WireFormat::Bincode),
+        bincode.clone(),
+        as_learner,
     )
     .await;
     put_raw(
@@ -138,6 +187,7 @@ async fn bad_messages_on_every_key_are_logged_and_ignored() {
         keys.episode(),
         br#"{"episode": 1}"#.to_vec(),
         encoding_for::<EpisodeRequest>(WireFormat::Json),
+        as_learner,
     )
     .await;
     put_raw(
@@ -145,6 +195,7 @@ async fn bad_messages_on_every_key_are_logged_and_ignored() {
         keys.status(&node("tester")),
         garbage.clone(),
         encoding_for::<StatusMsg>(WireFormat::Bincode),
+        Sign::As(&secret, "tester"),
     )
     .await;
     put_raw(
@@ -152,6 +203,7 @@ async fn bad_messages_on_every_key_are_logged_and_ignored() {
         keys.action(),
         b"1.0".to_vec(),
         Encoding::TEXT_PLAIN,
+        as_runner,
     )
     .await;
     // Wrong dimension.
@@ -162,6 +214,7 @@ async fn bad_messages_on_every_key_are_logged_and_ignored() {
             x: vec![10.0, 0.0, 0.0],
             ..state.clone()
         },
+        as_plant,
     )
     .await;
     put_bincode(
@@ -171,17 +224,19 @@ async fn bad_messages_on_every_key_are_logged_and_ignored() {
             u: vec![1.0, 2.0],
             ..action.clone()
         },
+        as_runner,
     )
     .await;
-    put_bincode(&session, keys.rollout(), &rollout).await;
+    put_bincode(&session, keys.rollout(), &rollout, as_plant).await;
     // NaN.
     put_bincode(
         &session,
         keys.state(),
         &StateMsg {
             x: vec![f64::NAN, 0.0],
-            ..state
+            ..state.clone()
         },
+        as_plant,
     )
     .await;
     put_bincode(
@@ -191,9 +246,30 @@ async fn bad_messages_on_every_key_are_logged_and_ignored() {
             u: vec![f64::NAN],
             ..action
         },
+        as_runner,
     )
     .await;
-    put_bincode(&session, keys.policy(), &policy).await;
+    put_bincode(&session, keys.policy(), &policy, as_learner).await;
+    // The sender check, before validation: the garbage unsigned (an
+    // outsider's), and a well-formed state signed by the runner, which does
+    // not own `state`.
+    put_raw(
+        &session,
+        keys.episode(),
+        garbage.clone(),
+        bincode,
+        Sign::Unsigned,
+    )
+    .await;
+    put_raw(
+        &session,
+        keys.rollout(),
+        garbage.clone(),
+        encoding_for::<RolloutMsg>(WireFormat::Bincode),
+        Sign::Unsigned,
+    )
+    .await;
+    put_bincode(&session, keys.state(), &state, as_runner).await;
 
     let _token = declare_alive(&session, &keys, &node("tester"))
         .await
@@ -291,6 +367,42 @@ async fn bad_messages_on_every_key_are_logged_and_ignored() {
             "{who} did not log a rejection on {key} with `{reason}`:\n{text}"
         );
     }
+    let unsigned = "unsigned (no pilco-auth attachment)";
+    let not_owner = "node policy-runner does not own this key (its owner is sim-valve)";
+    let sender_checks: Vec<(&str, &str, String, &str, &str)> = vec![
+        ("sim-valve", &plant, k(keys.episode()), "unsigned", unsigned),
+        (
+            "policy-runner",
+            &runner,
+            k(keys.episode()),
+            "unsigned",
+            unsigned,
+        ),
+        ("learner", &learner, k(keys.rollout()), "unsigned", unsigned),
+        ("lab", &lab_log, k(keys.rollout()), "unsigned", unsigned),
+        (
+            "policy-runner",
+            &runner,
+            k(keys.state()),
+            "policy-runner",
+            not_owner,
+        ),
+        ("lab", &lab_log, k(keys.state()), "policy-runner", not_owner),
+    ];
+    for (who, text, key, sender, reason) in &sender_checks {
+        assert!(
+            !sender_rejections(text, key, sender, reason).is_empty(),
+            "{who} did not log a sender-check rejection on {key} from {sender} with \
+             `{reason}`:\n{text}"
+        );
+    }
+    // What the sender check dropped never reached validation: the unsigned
+    // garbage on `episode` was logged as malformed once (the signed copy)
+    // by each receiver, not twice.
+    for (who, text) in [("sim-valve", &plant), ("policy-runner", &runner)] {
+        let malformed = rejections(text, &k(keys.episode()), "malformed bincode payload");
+        assert_eq!(malformed.len(), 1, "{who}: {malformed:#?}");
+    }
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -314,10 +426,18 @@ async fn a_json_action_from_a_test_publisher_is_accepted() {
     let states = TypedSubscriber::<StateMsg>::declare(&session, keys.state(), dims)
         .await
         .expect("sub");
+    // Signed as the runner, with the run's secret.
+    let as_runner = bus::Auth::new(
+        keys.clone(),
+        node("policy-runner"),
+        RunNodes::defaults().expect("default nodes"),
+        Some(read_secret(&run_secret(out.path()))),
+    );
     let actions =
         TypedPublisher::<ActionMsg>::declare(&session, keys.action(), WireFormat::Json, dims)
             .await
-            .expect("pub");
+            .expect("pub")
+            .signed(&as_runner);
     let _token = declare_alive(&session, &keys, &node("policy-runner"))
         .await
         .expect("token");

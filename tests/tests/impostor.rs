@@ -1,11 +1,12 @@
-//! Sender checks without secure mode (`lab run --sender-checks`): an
+//! Sender checks without secure mode (on by default in `lab run`): an
 //! impostor Zenoh session on a running lockstep valve run publishes, on
 //! every episode request, a policy of the requested version, one of version
 //! 1 000 000, a forged rollout (cost 0) of the current episode, a bogus
 //! state and junk bytes. Every node rejects them (warnings naming the
-//! sender), the run's results equal an undisturbed run of the same seed bit
-//! for bit, and the log re-learns offline to the logged policies, naming
-//! what it skipped.
+//! sender), the run's results equal bit for bit those of an undisturbed
+//! run of the same seed without sender checks (`--no-sender-checks`, which
+//! warns and writes no run secret: signing changes no number), and the log
+//! re-learns offline to the logged policies, naming what it skipped.
 
 #![allow(clippy::expect_used, clippy::unwrap_used)] // test code: panics are the assertions
 
@@ -90,12 +91,12 @@ async fn impostor_messages_are_rejected_and_change_nothing() {
     let quiet_run = unique_run("quiet");
     let noisy_run = unique_run("noisy");
     let mut quiet = lab_run(&experiment, quiet_out.path(), &quiet_run, free_port());
-    quiet.args(["--sender-checks", "--seed", "3"]);
+    quiet.args(["--no-sender-checks", "--seed", "3"]);
     let quiet = quiet.spawn().expect("spawn lab");
     let port = free_port();
     let mut noisy = lab_run(&experiment, noisy_out.path(), &noisy_run, port);
     // The run waits for the impostor's token: it sees every request.
-    noisy.args(["--sender-checks", "--seed", "3", "--wait-for", "tester"]);
+    noisy.args(["--seed", "3", "--wait-for", "tester"]);
     let noisy = noisy.spawn().expect("spawn lab");
 
     wait_listening(port).await;
@@ -129,6 +130,21 @@ async fn impostor_messages_are_rejected_and_change_nothing() {
     assert!(seen >= 2, "the impostor saw {seen} requests");
 
     let (qd, nd) = (run_dir(quiet_out.path()), run_dir(noisy_out.path()));
+    // The checked run's secret is its owner's alone; the unchecked run has
+    // none, and said so.
+    use std::os::unix::fs::PermissionsExt;
+    let secret = nd.join(bus::auth::SECRET_FILE);
+    let mode = std::fs::metadata(&secret)
+        .expect("run-secret")
+        .permissions()
+        .mode();
+    assert_eq!(mode & 0o777, 0o600, "{}", secret.display());
+    assert!(!qd.join(bus::auth::SECRET_FILE).exists());
+    assert!(
+        quiet.stderr.contains("--no-sender-checks: no run secret"),
+        "{}",
+        quiet.stderr
+    );
     let bytes = |d: &std::path::Path, f: &str| std::fs::read(d.join(f)).expect("read results");
     for file in ["rollouts.json", "policies.json"] {
         assert!(bytes(&qd, file) == bytes(&nd, file), "{file} differs");

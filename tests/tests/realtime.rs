@@ -5,8 +5,8 @@
 #![allow(clippy::expect_used, clippy::unwrap_used)] // test code: panics are the assertions
 
 use e2e_tests::{
-    assert_success, finish, free_port, lab_run, read_json, run_dir, spawn_runner, temp_dir,
-    unique_run, valve_experiment, wait_listening, RUN_WAIT,
+    assert_success, finish, free_port, lab_run, read_json, run_dir, run_secret, spawn_runner,
+    temp_dir, unique_run, valve_experiment, wait_listening, RUN_WAIT,
 };
 
 #[tokio::test(flavor = "multi_thread")]
@@ -21,7 +21,7 @@ async fn late_actions_are_replaced_and_counted() {
     let lab = cmd.spawn().expect("spawn lab");
     wait_listening(port).await;
     // Answers take 400 ms; the deadline is one control period (200 ms).
-    let runner = spawn_runner(port, &run, &["--slow-ms", "400"]);
+    let runner = spawn_runner(port, &run, &run_secret(out.path()), &["--slow-ms", "400"]);
     let done = finish(lab, "lab run --realtime", RUN_WAIT).await;
     drop(runner);
     assert_success(&done, "lab run --realtime");

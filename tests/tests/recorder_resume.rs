@@ -117,8 +117,14 @@ async fn lab_run_resume_after_lab_is_killed_completes_the_run() {
     let copy = tmp.path().join("copy");
     copy_dir(&dir, &copy);
 
-    // Resumed from the logged policy.
+    // Resumed from the logged policy, with the run's own secret (a node
+    // started by hand with --run-secret-file keeps working).
+    let secret = std::fs::read(dir.join(bus::auth::SECRET_FILE)).expect("the run secret");
     let (summary, rollouts) = resumed(&dir, 5).await;
+    assert!(
+        std::fs::read(dir.join(bus::auth::SECRET_FILE)).unwrap() == secret,
+        "--resume replaced the run secret"
+    );
     for (i, e) in summary["episodes"].as_array().unwrap().iter().enumerate() {
         assert_eq!(e["policy_version"], i);
         assert_eq!(e["transitions"], 15);

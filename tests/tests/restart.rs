@@ -7,8 +7,9 @@
 use bus::zenoh::sample::SampleKind;
 use bus::RunKeys;
 use e2e_tests::{
-    assert_success, client, finish, free_port, lab_run, read_json, run_dir, spawn_runner, temp_dir,
-    unique_run, valve_experiment, valve_states, wait_listening, EVENT_WAIT, RUN_WAIT,
+    assert_success, client, finish, free_port, lab_run, read_json, run_dir, run_secret,
+    spawn_runner, temp_dir, unique_run, valve_experiment, valve_states, wait_listening, EVENT_WAIT,
+    RUN_WAIT,
 };
 
 #[tokio::test(flavor = "multi_thread")]
@@ -30,6 +31,7 @@ async fn a_restarted_runner_catches_up_and_the_run_completes() {
     cmd.args(["--no-spawn", "policy-runner"]);
     let lab = cmd.spawn().expect("spawn lab");
     wait_listening(port).await;
+    let secret = run_secret(out.path());
 
     let session = client(port, &run).await;
     let keys = RunKeys::for_run(&run).expect("run keys");
@@ -43,7 +45,7 @@ async fn a_restarted_runner_catches_up_and_the_run_completes() {
     // The first runner answers slowly (200 ms per step), so killing it as
     // soon as step 5 of the first policy episode (wire episode 1) is
     // published lands in the middle of that episode.
-    let mut first = spawn_runner(port, &run, &["--slow-ms", "200"]);
+    let mut first = spawn_runner(port, &run, &secret, &["--slow-ms", "200"]);
     let wait_step = async {
         loop {
             let state = states.recv_valid().await.expect("session open");
@@ -69,7 +71,7 @@ async fn a_restarted_runner_catches_up_and_the_run_completes() {
         .expect("the killed runner's token to go");
     let _ = first.wait().await;
 
-    let second = spawn_runner(port, &run, &[]);
+    let second = spawn_runner(port, &run, &secret, &[]);
     let done = finish(lab, "lab run", RUN_WAIT).await;
     assert_success(&done, "lab run with a restarted runner");
     let runner_log = finish(second_killed(second).await, "second runner", EVENT_WAIT).await;

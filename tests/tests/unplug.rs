@@ -20,9 +20,9 @@
 
 use bus::{RolloutMsg, StateMsg, TypedSubscriber};
 use e2e_tests::{
-    assert_success, bin, client, finish, free_port, lab_run, read_json, run_dir, spawn_runner,
-    temp_dir, unique_run, valve_experiment, valve_states, wait_listening, Finished, EVENT_WAIT,
-    RUN_WAIT,
+    assert_success, bin, client, finish, free_port, lab_run, read_json, run_dir, run_secret,
+    spawn_runner, temp_dir, unique_run, valve_experiment, valve_states, wait_listening, Finished,
+    EVENT_WAIT, RUN_WAIT,
 };
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
@@ -49,6 +49,8 @@ struct Unplug {
     run: String,
     /// The plant's `--config`: the run directory's `plant.toml`.
     config: PathBuf,
+    /// The plant's and the runner's `--run-secret-file`.
+    secret: PathBuf,
     plant: Child,
     runner: Child,
     out: tempfile::TempDir,
@@ -105,8 +107,9 @@ impl Unplug {
         let session = client(port, &run).await;
         let states = valve_states(&session, &run).await;
         let config = plant_config(out.path()).await;
-        let plant = spawn_plant(port, &run, &config);
-        let runner = spawn_runner(port, &run, &["--slow-ms", "100"]);
+        let secret = run_secret(out.path());
+        let plant = spawn_plant(port, &run, &config, &secret);
+        let runner = spawn_runner(port, &run, &secret, &["--slow-ms", "100"]);
         wait_state(&states, 1, 5).await;
         Unplug {
             lab,
@@ -116,6 +119,7 @@ impl Unplug {
             port,
             run,
             config,
+            secret,
             plant,
             runner,
             out,
@@ -126,7 +130,7 @@ impl Unplug {
 
     /// Starts the plant again, as [`Unplug::start`] did.
     fn restart_plant(&mut self) {
-        self.plant = spawn_plant(self.port, &self.run, &self.config);
+        self.plant = spawn_plant(self.port, &self.run, &self.config, &self.secret);
     }
 
     /// Waits (at most `within`) for a line of lab's stdout containing
@@ -195,13 +199,16 @@ async fn plant_config(out: &Path) -> PathBuf {
         .expect("lab to write plant.toml")
 }
 
-/// The plant, with the arguments lab gives the plant it starts.
-fn spawn_plant(port: u16, run: &str, config: &Path) -> Child {
+/// The plant, with the arguments lab gives the plant it starts (the run
+/// secret as a file: lab gives it in the environment).
+fn spawn_plant(port: u16, run: &str, config: &Path, secret: &Path) -> Child {
     Command::new(bin("sim-valve"))
         .args(["--run", run, "--mode", "client", "--connect"])
         .arg(format!("tcp/127.0.0.1:{port}"))
         .args(["--node", "sim-valve", "--config"])
         .arg(config)
+        .arg("--run-secret-file")
+        .arg(secret)
         .env("RUST_LOG", "info,zenoh=warn")
         .stdin(Stdio::null())
         .stdout(Stdio::null())

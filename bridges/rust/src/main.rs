@@ -7,8 +7,13 @@
 //!
 //! ```sh
 //! stub-robot resolve --experiment my-robot.toml    # what lab asks first
-//! stub-robot --config plant.toml --run R --mode client --connect tcp/127.0.0.1:7447 --node stub-robot
+//! stub-robot --config plant.toml --run R --mode client --connect tcp/127.0.0.1:7447 --node stub-robot \
+//!     --run-secret-file runs/<run dir>/run-secret   # by hand; lab gives its plants PILCO_RUN_SECRET
 //! ```
+//!
+//! `bus::serve_plant` signs the states and rollouts with the run secret and
+//! accepts only the learner's requests and the runner's actions
+//! (docs/protocol.md §6.1); nothing in the template has to do it.
 //!
 //! The stub: a cart on a rail, state (position m, velocity m/s), action a
 //! force in N, `dt` from the settings; it answers like a robot would
