@@ -11,8 +11,9 @@
 //! * `sparse/train/n2000_m300`: one [`train_sparse`] with the defaults
 //!   (hyperparameters on a 200-point subset, 5 L-BFGS line searches of the
 //!   joint refinement of θ and the 300 x 18 inducing inputs), on the
-//!   Robotino-like data (`examples/sparse_train_time.rs` times other
-//!   budgets).
+//!   Robotino-like data, on one thread and (`n2000_m300_2threads`) on two,
+//!   the learner's `[policy] threads` of the Robotino experiments
+//!   (`examples/sparse_train_time.rs` times other budgets).
 //!
 //! The sparse model's moment matching runs the full GP's code on its M
 //! support points, so at M = 300 it costs what the full GP costs at n = 300.
@@ -156,13 +157,21 @@ fn bench(c: &mut Criterion) {
         group.warm_up_time(Duration::from_millis(1));
         group.measurement_time(Duration::from_secs(30));
         let (x, y) = (sparse2000.inputs().clone(), sparse2000.targets().clone());
-        let opts = SparseTrainOptions {
-            inducing: 300,
-            ..SparseTrainOptions::default()
-        };
-        group.bench_function("n2000_m300", |b| {
-            b.iter(|| train_sparse(x.clone(), y.clone(), MeanKind::Linear, &opts).unwrap())
-        });
+        for threads in [1, 2] {
+            let opts = SparseTrainOptions {
+                inducing: 300,
+                threads,
+                ..SparseTrainOptions::default()
+            };
+            let name = if threads == 1 {
+                "n2000_m300".to_string()
+            } else {
+                format!("n2000_m300_{threads}threads")
+            };
+            group.bench_function(name, |b| {
+                b.iter(|| train_sparse(x.clone(), y.clone(), MeanKind::Linear, &opts).unwrap())
+            });
+        }
         group.finish();
     }
 }

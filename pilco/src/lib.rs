@@ -33,3 +33,4 @@ mod pool;
 pub mod propagate;
 pub mod simd;
 pub mod squash;
+mod threads;

@@ -235,12 +235,7 @@ impl GpModel {
                 k[(i, i)] += sn2;
             }
             let chol = Cholesky::new_jittered(k.as_ref(), &format!("kernel matrix of output {o}"))?;
-            let resid: Vec<f64> = (0..n)
-                .map(|i| {
-                    let xi: Vec<f64> = (0..d).map(|c| inputs[(i, c)]).collect();
-                    targets[(i, o)] - h.mean_at(&xi)
-                })
-                .collect();
+            let resid = residual(&inputs, &targets, h, o);
             let beta = chol.solve_vec(&resid);
             let inv_k = chol.inverse();
             posts.push(OutputPosterior { chol, beta, inv_k });
@@ -293,15 +288,7 @@ impl GpModel {
     /// deterministic input `x` (length D).
     pub fn predict(&self, x: &[f64]) -> Result<(Vec<f64>, Vec<f64>), GpError> {
         let d = self.input_dim();
-        if x.len() != d {
-            return Err(GpError::Dimension(format!(
-                "input of length {} for D = {d}",
-                x.len()
-            )));
-        }
-        if x.iter().any(|v| !v.is_finite()) {
-            return Err(GpError::NonFinite("prediction input".into()));
-        }
+        check_input(x, d)?;
         let n = self.n();
         let mut means = Vec::with_capacity(self.output_dim());
         let mut vars = Vec::with_capacity(self.output_dim());
@@ -323,6 +310,40 @@ impl GpModel {
         }
         Ok((means, vars))
     }
+}
+
+/// Residual targets `y_e - m_e(X)` of output `e`, what the GP of output
+/// `e` models.
+pub(crate) fn residual(
+    inputs: &Mat<f64>,
+    targets: &Mat<f64>,
+    h: &OutputHyper,
+    e: usize,
+) -> Vec<f64> {
+    let (n, d) = (inputs.nrows(), inputs.ncols());
+    let mut xi = vec![0.0; d];
+    (0..n)
+        .map(|i| {
+            for (c, v) in xi.iter_mut().enumerate() {
+                *v = inputs[(i, c)];
+            }
+            targets[(i, e)] - h.mean_at(&xi)
+        })
+        .collect()
+}
+
+/// Check a deterministic prediction input: length `d`, finite.
+pub(crate) fn check_input(x: &[f64], d: usize) -> Result<(), GpError> {
+    if x.len() != d {
+        return Err(GpError::Dimension(format!(
+            "input of length {} for D = {d}",
+            x.len()
+        )));
+    }
+    if x.iter().any(|v| !v.is_finite()) {
+        return Err(GpError::NonFinite("prediction input".into()));
+    }
+    Ok(())
 }
 
 /// Check training data shapes and finiteness.

@@ -346,15 +346,7 @@ impl MeanOnlyGp {
     /// deterministic `x` (length D).
     pub fn mean_at(&self, x: &[f64]) -> Result<Vec<f64>, GpError> {
         let (n, d) = (self.n(), self.input_dim());
-        if x.len() != d {
-            return Err(GpError::Dimension(format!(
-                "input of length {} for D = {d}",
-                x.len()
-            )));
-        }
-        if x.iter().any(|v| !v.is_finite()) {
-            return Err(GpError::NonFinite("prediction input".into()));
-        }
+        super::check_input(x, d)?;
         Ok(self
             .outs
             .iter()

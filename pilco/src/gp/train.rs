@@ -82,7 +82,8 @@ use super::{fixed_mean_params, validate_data, GpError, GpModel, MeanKind, Output
 use crate::linalg::LinalgError;
 use crate::optim::{self, Method, Objective, OptimOptions, Status};
 
-const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_8;
+/// `½ log 2π`.
+pub(crate) const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_8;
 
 /// PILCO's `hypCurb` penalty on extreme hyperparameters.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -462,14 +463,20 @@ pub fn init_theta(
     Ok(theta)
 }
 
-/// The training objective of one output with reusable work space.
+/// What every marginal-likelihood objective of one output (the full GP's
+/// [`NlmlProblem`], the sparse model's
+/// [`FitcProblem`](crate::gp::sparse::train::FitcProblem)) holds and does
+/// alike: its checked data with the fixed mean removed, the θ layout, the
+/// linear mean's residual and gradient, the `hypCurb` penalty and the mean
+/// prior. Only the kernel part of the likelihood differs between them.
 #[derive(Debug, Clone)]
-pub struct NlmlProblem {
-    n: usize,
-    d: usize,
-    mean: MeanKind,
+pub(crate) struct OutputObjective {
+    pub(crate) n: usize,
+    pub(crate) d: usize,
+    pub(crate) output: usize,
+    pub(crate) mean: MeanKind,
     /// Inputs, row-major `n x D` (point `i` at `xt[i*D..]`).
-    xt: Vec<f64>,
+    pub(crate) xt: Vec<f64>,
     /// `y - m_fixed(X)` (the Identity mean's `x_e` removed; raw `y` otherwise).
     y: Vec<f64>,
     log_std_x: Vec<f64>,
@@ -478,60 +485,41 @@ pub struct NlmlProblem {
     /// per weight (empty: flat).
     prior_centre: Vec<f64>,
     prior_precision: Vec<f64>,
-    k: Mat<f64>,
-    r: Mat<f64>,
-    inv_lsq: Vec<f64>,
-    gl: Vec<f64>,
 }
 
-/// The checks every marginal-likelihood objective (the full GP's
-/// [`NlmlProblem`], the sparse model's `FitcProblem`) makes of one
-/// output's training problem: data present, one target per input row, the
-/// output fits the mean, the penalty valid, inputs and targets finite.
-/// Returns `(n, d)`.
-pub(crate) fn check_problem(
-    inputs: &Mat<f64>,
-    targets: &[f64],
-    mean: MeanKind,
-    output: usize,
-    penalty: Option<&HypPenalty>,
-) -> Result<(usize, usize), GpError> {
-    let (n, d) = (inputs.nrows(), inputs.ncols());
-    if n == 0 {
-        return Err(GpError::NoData);
-    }
-    if d == 0 {
-        return Err(GpError::Dimension("zero input dimension".into()));
-    }
-    if targets.len() != n {
-        return Err(GpError::Dimension(format!(
-            "{} targets for {n} input rows",
-            targets.len()
-        )));
-    }
-    check_output(mean, output, d)?;
-    if let Some(p) = penalty {
-        p.validate()?;
-    }
-    crate::linalg::check_finite(inputs.as_ref(), "training inputs")
-        .map_err(|e| GpError::NonFinite(e.to_string()))?;
-    if targets.iter().any(|v| !v.is_finite()) {
-        return Err(GpError::NonFinite("training targets".into()));
-    }
-    Ok((n, d))
-}
-
-impl NlmlProblem {
-    /// Set up the objective of output `output` with targets `targets`
-    /// (that output's column, length n).
-    pub fn new(
+impl OutputObjective {
+    /// The checks every objective makes of one output's training problem:
+    /// data present, one target per input row, the output fits the mean,
+    /// the penalty valid, inputs and targets finite.
+    pub(crate) fn new(
         inputs: &Mat<f64>,
         targets: &[f64],
         mean: MeanKind,
         output: usize,
         penalty: Option<HypPenalty>,
     ) -> Result<Self, GpError> {
-        let (n, d) = check_problem(inputs, targets, mean, output, penalty.as_ref())?;
+        let (n, d) = (inputs.nrows(), inputs.ncols());
+        if n == 0 {
+            return Err(GpError::NoData);
+        }
+        if d == 0 {
+            return Err(GpError::Dimension("zero input dimension".into()));
+        }
+        if targets.len() != n {
+            return Err(GpError::Dimension(format!(
+                "{} targets for {n} input rows",
+                targets.len()
+            )));
+        }
+        check_output(mean, output, d)?;
+        if let Some(p) = &penalty {
+            p.validate()?;
+        }
+        crate::linalg::check_finite(inputs.as_ref(), "training inputs")
+            .map_err(|e| GpError::NonFinite(e.to_string()))?;
+        if targets.iter().any(|v| !v.is_finite()) {
+            return Err(GpError::NonFinite("training targets".into()));
+        }
         let mut xt = vec![0.0; n * d];
         for i in 0..n {
             for c in 0..d {
@@ -550,6 +538,7 @@ impl NlmlProblem {
         Ok(Self {
             n,
             d,
+            output,
             mean,
             xt,
             y,
@@ -557,6 +546,129 @@ impl NlmlProblem {
             penalty,
             prior_centre: Vec::new(),
             prior_precision: Vec::new(),
+        })
+    }
+
+    /// The prior of [`NlmlProblem::with_mean_prior`].
+    pub(crate) fn with_mean_prior(
+        mut self,
+        inputs: &Mat<f64>,
+        targets: &[f64],
+        scale: f64,
+    ) -> Result<Self, GpError> {
+        if self.mean != MeanKind::Linear {
+            return Ok(self);
+        }
+        if !(scale.is_finite() && scale > 0.0) {
+            return Err(GpError::InvalidOptions(format!(
+                "mean_prior_scale must be finite and > 0, got {scale}"
+            )));
+        }
+        let (centre, precision) = mean_prior(inputs, targets, self.output, scale);
+        self.prior_centre = centre;
+        self.prior_precision = precision;
+        Ok(self)
+    }
+
+    /// Length of θ.
+    pub(crate) fn dim(&self) -> usize {
+        theta_len(self.mean, self.d)
+    }
+
+    /// θ and its gradient buffer have the layout's length, θ is finite.
+    pub(crate) fn check_theta(&self, theta: &[f64], grad: &[f64]) -> Result<(), GpError> {
+        let p = self.dim();
+        if theta.len() != p || grad.len() != p {
+            return Err(GpError::Dimension(format!(
+                "θ of length {} and gradient of length {} for {p} parameters",
+                theta.len(),
+                grad.len()
+            )));
+        }
+        if theta.iter().any(|v| !v.is_finite()) {
+            return Err(GpError::NonFinite("hyperparameters θ".into()));
+        }
+        Ok(())
+    }
+
+    /// The residual `r = y - m(X)` at θ, written to `r` (length n).
+    pub(crate) fn residual(&self, theta: &[f64], r: &mut [f64]) {
+        let d = self.d;
+        for (i, ri) in r.iter_mut().enumerate() {
+            let mut v = self.y[i];
+            if self.mean == MeanKind::Linear {
+                let xi = &self.xt[i * d..(i + 1) * d];
+                v -= theta[2 * d + 2];
+                for c in 0..d {
+                    v -= theta[d + 2 + c] * xi[c];
+                }
+            }
+            *ri = v;
+        }
+    }
+
+    /// The linear mean's part of the gradient of the likelihood, which sees
+    /// the weights only through the residual: `∂/∂a = -Xᵀα`,
+    /// `∂/∂b = -Σ α` with `α = C⁻¹ r` (written to `grad`; nothing for the
+    /// fixed means).
+    pub(crate) fn mean_grad(&self, alpha: &[f64], grad: &mut [f64]) {
+        if self.mean != MeanKind::Linear {
+            return;
+        }
+        let d = self.d;
+        let mut gb = 0.0;
+        for c in 0..d {
+            grad[d + 2 + c] = 0.0;
+        }
+        for (i, ai) in alpha.iter().enumerate() {
+            gb -= ai;
+            let xi = &self.xt[i * d..(i + 1) * d];
+            for c in 0..d {
+                grad[d + 2 + c] -= ai * xi[c];
+            }
+        }
+        grad[2 * d + 2] = gb;
+    }
+
+    /// The penalty and the mean prior at θ, their gradient added to `grad`.
+    pub(crate) fn penalty(&self, theta: &[f64], grad: &mut [f64]) -> f64 {
+        penalty_and_grad(
+            theta,
+            self.d,
+            self.mean,
+            &self.log_std_x,
+            self.penalty.as_ref(),
+            &self.prior_centre,
+            &self.prior_precision,
+            grad,
+        )
+    }
+}
+
+/// The training objective of one output with reusable work space.
+#[derive(Debug, Clone)]
+pub struct NlmlProblem {
+    core: OutputObjective,
+    k: Mat<f64>,
+    r: Mat<f64>,
+    inv_lsq: Vec<f64>,
+    gl: Vec<f64>,
+}
+
+impl NlmlProblem {
+    /// Set up the objective of output `output` with targets `targets`
+    /// (that output's column, length n).
+    pub fn new(
+        inputs: &Mat<f64>,
+        targets: &[f64],
+        mean: MeanKind,
+        output: usize,
+        penalty: Option<HypPenalty>,
+    ) -> Result<Self, GpError> {
+        let core = OutputObjective::new(inputs, targets, mean, output, penalty)?;
+        let (n, d) = (core.n, core.d);
+        Ok(Self {
+            core,
             k: Mat::zeros(n, n),
             r: Mat::zeros(n, 1),
             inv_lsq: vec![0.0; d],
@@ -566,7 +678,7 @@ impl NlmlProblem {
 
     /// Length of θ.
     pub fn dim(&self) -> usize {
-        theta_len(self.mean, self.d)
+        self.core.dim()
     }
 
     /// Adds a Gaussian prior on the [`MeanKind::Linear`] weights (MAP
@@ -586,6 +698,9 @@ impl NlmlProblem {
     /// a plant explored only near its start) it keeps the mean near the
     /// identity instead of extrapolating a fit of the noise. Constant
     /// input columns get no prior. No effect for the other means.
+    ///
+    /// `output` must be the problem's own output (it selects the identity
+    /// row); another is an error.
     pub fn with_mean_prior(
         mut self,
         inputs: &Mat<f64>,
@@ -593,64 +708,39 @@ impl NlmlProblem {
         output: usize,
         scale: f64,
     ) -> Result<Self, GpError> {
-        if self.mean != MeanKind::Linear {
-            return Ok(self);
-        }
-        if !(scale.is_finite() && scale > 0.0) {
+        if output != self.core.output {
             return Err(GpError::InvalidOptions(format!(
-                "mean_prior_scale must be finite and > 0, got {scale}"
+                "the mean prior of output {output} on the problem of output {}",
+                self.core.output
             )));
         }
-        let (centre, precision) = mean_prior(inputs, targets, output, scale);
-        self.prior_centre = centre;
-        self.prior_precision = precision;
+        self.core = self.core.with_mean_prior(inputs, targets, scale)?;
         Ok(self)
     }
 
     /// `log std(X_d)` used by the penalty.
     pub fn log_input_std(&self) -> &[f64] {
-        &self.log_std_x
+        &self.core.log_std_x
     }
 
     /// Objective at θ; the gradient of `nlml + penalty` is written to `grad`.
     pub fn eval(&mut self, theta: &[f64], grad: &mut [f64]) -> Result<NlmlValue, GpError> {
-        let (n, d) = (self.n, self.d);
-        let p = self.dim();
-        if theta.len() != p || grad.len() != p {
-            return Err(GpError::Dimension(format!(
-                "θ of length {} and gradient of length {} for {p} parameters",
-                theta.len(),
-                grad.len()
-            )));
-        }
-        if theta.iter().any(|v| !v.is_finite()) {
-            return Err(GpError::NonFinite("hyperparameters θ".into()));
-        }
+        self.core.check_theta(theta, grad)?;
+        let (n, d) = (self.core.n, self.core.d);
+        let xt = &self.core.xt;
         for c in 0..d {
             self.inv_lsq[c] = (-2.0 * theta[c]).exp();
         }
         let sf2 = (2.0 * theta[d]).exp();
         let sn2 = (2.0 * theta[d + 1]).exp();
-
-        // Residual.
-        for i in 0..n {
-            let mut ri = self.y[i];
-            if self.mean == MeanKind::Linear {
-                let xi = &self.xt[i * d..(i + 1) * d];
-                ri -= theta[2 * d + 2];
-                for c in 0..d {
-                    ri -= theta[d + 2 + c] * xi[c];
-                }
-            }
-            self.r[(i, 0)] = ri;
-        }
+        self.core.residual(theta, self.r.col_as_slice_mut(0));
 
         // K + σ_n² I (lower triangle; faer's LLᵀ reads only that side).
         for j in 0..n {
-            let xj = &self.xt[j * d..(j + 1) * d];
+            let xj = &xt[j * d..(j + 1) * d];
             self.k[(j, j)] = sf2 + sn2;
             for i in (j + 1)..n {
-                let xi = &self.xt[i * d..(i + 1) * d];
+                let xi = &xt[i * d..(i + 1) * d];
                 let mut q = 0.0;
                 for c in 0..d {
                     let t = xi[c] - xj[c];
@@ -690,10 +780,10 @@ impl NlmlProblem {
         for j in 0..n {
             let aj = alpha[(j, 0)];
             tr_w += kinv[(j, j)] - aj * aj;
-            let xj = &self.xt[j * d..(j + 1) * d];
+            let xj = &xt[j * d..(j + 1) * d];
             for i in (j + 1)..n {
                 let wk = (kinv[(i, j)] - alpha[(i, 0)] * aj) * self.k[(i, j)];
-                let xi = &self.xt[i * d..(i + 1) * d];
+                let xi = &xt[i * d..(i + 1) * d];
                 for c in 0..d {
                     let t = xi[c] - xj[c];
                     self.gl[c] += wk * t * t;
@@ -709,32 +799,8 @@ impl NlmlProblem {
         // ~10x accuracy when σ_f/σ_n is large (see tests/train_reference.rs).
         grad[d + 1] = sn2 * tr_w;
         grad[d] = n as f64 - fit - grad[d + 1];
-        if self.mean == MeanKind::Linear {
-            let mut gb = 0.0;
-            for c in 0..d {
-                grad[d + 2 + c] = 0.0;
-            }
-            for i in 0..n {
-                let ai = alpha[(i, 0)];
-                gb -= ai;
-                let xi = &self.xt[i * d..(i + 1) * d];
-                for c in 0..d {
-                    grad[d + 2 + c] -= ai * xi[c];
-                }
-            }
-            grad[2 * d + 2] = gb;
-        }
-
-        let penalty = penalty_and_grad(
-            theta,
-            d,
-            self.mean,
-            &self.log_std_x,
-            self.penalty.as_ref(),
-            &self.prior_centre,
-            &self.prior_precision,
-            grad,
-        );
+        self.core.mean_grad(alpha.col_as_slice(0), grad);
+        let penalty = self.core.penalty(theta, grad);
         Ok(NlmlValue { nlml, penalty })
     }
 }
@@ -851,11 +917,7 @@ struct TrainObjective {
 impl TrainObjective {
     fn effective(&mut self, theta: &[f64]) -> bool {
         self.buf.copy_from_slice(theta);
-        let clamped = self.buf[self.noise_index] < self.log_floor;
-        if clamped {
-            self.buf[self.noise_index] = self.log_floor;
-        }
-        clamped
+        clamp_noise(&mut self.buf[self.noise_index], self.log_floor)
     }
 
     fn value(&mut self, theta: &[f64], grad: &mut [f64]) -> Result<NlmlValue, GpError> {
@@ -878,6 +940,34 @@ impl Objective for TrainObjective {
     }
 }
 
+/// The noise floor of output `output` as `log σ_n` (see the module doc):
+/// `noise_floor_rel` times the initial residual spread (`log_std_r0`, θ₀'s
+/// `log σ_f`) and the known minimum `noise_std_min[output]`, whichever is
+/// higher; `-∞` when neither applies.
+pub(crate) fn log_noise_floor(opts: &TrainOptions, log_std_r0: f64, output: usize) -> f64 {
+    let rel = if opts.noise_floor_rel > 0.0 {
+        log_std_r0 + opts.noise_floor_rel.ln()
+    } else {
+        f64::NEG_INFINITY
+    };
+    let abs = match opts.noise_std_min.get(output) {
+        Some(&v) if v > 0.0 => v.ln(),
+        _ => f64::NEG_INFINITY,
+    };
+    rel.max(abs)
+}
+
+/// The noise floor's clamp (see the module doc): `log σ_n` raised to
+/// `log_floor` in place. Returns whether it was raised; the objective's
+/// derivative w.r.t. `log σ_n` is then 0.
+pub(crate) fn clamp_noise(log_noise_std: &mut f64, log_floor: f64) -> bool {
+    let clamped = *log_noise_std < log_floor;
+    if clamped {
+        *log_noise_std = log_floor;
+    }
+    clamped
+}
+
 /// Train a GP dynamics model: one output at a time, by minimising the
 /// penalised nlml over θ with BFGS (see the module doc).
 ///
@@ -888,6 +978,19 @@ pub fn train(
     targets: Mat<f64>,
     mean: MeanKind,
     opts: &TrainOptions,
+) -> Result<(GpModel, TrainReport), GpError> {
+    train_threads(inputs, targets, mean, opts, 1)
+}
+
+/// [`train`] with the outputs trained on up to `threads` threads (each
+/// output's training is independent of the others', so the result is the
+/// same for any count; `elapsed_secs` per output is then its own wall time).
+pub fn train_threads(
+    inputs: Mat<f64>,
+    targets: Mat<f64>,
+    mean: MeanKind,
+    opts: &TrainOptions,
+    threads: usize,
 ) -> Result<(GpModel, TrainReport), GpError> {
     let t0 = Instant::now();
     validate_data(&inputs, &targets)?;
@@ -907,101 +1010,19 @@ pub fn train(
             opts.noise_std_min.len()
         )));
     }
-
+    let results = crate::threads::map_indexed(e, threads, |out| {
+        train_output(&inputs, &targets, mean, opts, &oo, out)
+    })
+    .map_err(|_| GpError::Training {
+        output: 0,
+        reason: "a training thread panicked".into(),
+    })?;
     let mut hypers = Vec::with_capacity(e);
     let mut reports = Vec::with_capacity(e);
-    for out in 0..e {
-        let t_out = Instant::now();
-        let y = column(&targets, out);
-        let mut problem = NlmlProblem::new(&inputs, &y, mean, out, opts.penalty)?;
-        if let Some(scale) = opts.mean_prior_scale {
-            problem = problem.with_mean_prior(&inputs, &y, out, scale)?;
-        }
-        let theta0 = init_theta(&inputs, &y, mean, out)?;
-        let rel_floor = if opts.noise_floor_rel > 0.0 {
-            // theta0[d] = log std(r0) (with its fallbacks).
-            theta0[d] + opts.noise_floor_rel.ln()
-        } else {
-            f64::NEG_INFINITY
-        };
-        let abs_floor = match opts.noise_std_min.get(out) {
-            Some(&v) if v > 0.0 => v.ln(),
-            _ => f64::NEG_INFINITY,
-        };
-        let log_floor = rel_floor.max(abs_floor);
-        let p = theta0.len();
-        let mut obj = TrainObjective {
-            problem,
-            noise_index: d + 1,
-            log_floor,
-            buf: vec![0.0; p],
-        };
-        let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
-        rng.set_stream(out as u64);
-
-        let mut best: Option<(usize, optim::OptimResult<GpError>)> = None;
-        let mut evals = 0usize;
-        let mut failed_evals = 0usize;
-        let mut initial_objective = None;
-        let mut last_error = String::new();
-        for start in 0..=opts.restarts {
-            let mut x0 = theta0.clone();
-            if start > 0 && opts.restart_spread > 0.0 {
-                let s = opts.restart_spread;
-                for v in x0.iter_mut().take(d + 2) {
-                    *v += rng.gen_range(-s..=s);
-                }
-            }
-            match optim::minimize(&mut obj, &x0, &oo) {
-                Ok(r) => {
-                    evals += r.evals;
-                    failed_evals += r.failed_evals;
-                    if start == 0 {
-                        initial_objective = r.trace.first().map(|t| t.f);
-                    }
-                    let better = best.as_ref().is_none_or(|(_, b)| r.f < b.f);
-                    if better {
-                        best = Some((start, r));
-                    }
-                }
-                Err(err) => {
-                    evals += 1;
-                    failed_evals += 1;
-                    last_error = err.to_string();
-                }
-            }
-        }
-        let Some((best_start, r)) = best else {
-            return Err(GpError::Training {
-                output: out,
-                reason: format!(
-                    "no start could be evaluated ({} starts); last error: {last_error}",
-                    opts.restarts + 1
-                ),
-            });
-        };
-        let mut theta = r.x.clone();
-        if theta[d + 1] < log_floor {
-            theta[d + 1] = log_floor;
-        }
-        let mut g = vec![0.0; p];
-        let parts = obj.value(&theta, &mut g)?;
-        hypers.push(hyper_from_theta(&theta, mean, out, d)?);
-        reports.push(OutputTrainReport {
-            output: out,
-            nlml: parts.nlml,
-            penalty: parts.penalty,
-            objective: parts.total(),
-            initial_objective,
-            grad_norm: g.iter().fold(0.0, |m: f64, v| m.max(v.abs())),
-            status: r.status,
-            iterations: r.iterations,
-            evals,
-            failed_evals,
-            starts: opts.restarts + 1,
-            best_start,
-            elapsed_secs: t_out.elapsed().as_secs_f64(),
-        });
+    for r in results {
+        let (h, rep) = r?;
+        hypers.push(h);
+        reports.push(rep);
     }
     let model = GpModel::new(inputs, targets, mean, hypers)?;
     Ok((
@@ -1011,4 +1032,97 @@ pub fn train(
             elapsed_secs: t0.elapsed().as_secs_f64(),
         },
     ))
+}
+
+/// The training of output `out` (checked data and options).
+fn train_output(
+    inputs: &Mat<f64>,
+    targets: &Mat<f64>,
+    mean: MeanKind,
+    opts: &TrainOptions,
+    oo: &OptimOptions,
+    out: usize,
+) -> Result<(OutputHyper, OutputTrainReport), GpError> {
+    let d = inputs.ncols();
+    let t_out = Instant::now();
+    let y = column(targets, out);
+    let mut problem = NlmlProblem::new(inputs, &y, mean, out, opts.penalty)?;
+    if let Some(scale) = opts.mean_prior_scale {
+        problem = problem.with_mean_prior(inputs, &y, out, scale)?;
+    }
+    let theta0 = init_theta(inputs, &y, mean, out)?;
+    // theta0[d] = log std(r0) (with its fallbacks).
+    let log_floor = log_noise_floor(opts, theta0[d], out);
+    let p = theta0.len();
+    let mut obj = TrainObjective {
+        problem,
+        noise_index: d + 1,
+        log_floor,
+        buf: vec![0.0; p],
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
+    rng.set_stream(out as u64);
+
+    let mut best: Option<(usize, optim::OptimResult<GpError>)> = None;
+    let mut evals = 0usize;
+    let mut failed_evals = 0usize;
+    let mut initial_objective = None;
+    let mut last_error = String::new();
+    for start in 0..=opts.restarts {
+        let mut x0 = theta0.clone();
+        if start > 0 && opts.restart_spread > 0.0 {
+            let s = opts.restart_spread;
+            for v in x0.iter_mut().take(d + 2) {
+                *v += rng.gen_range(-s..=s);
+            }
+        }
+        match optim::minimize(&mut obj, &x0, oo) {
+            Ok(r) => {
+                evals += r.evals;
+                failed_evals += r.failed_evals;
+                if start == 0 {
+                    initial_objective = r.trace.first().map(|t| t.f);
+                }
+                let better = best.as_ref().is_none_or(|(_, b)| r.f < b.f);
+                if better {
+                    best = Some((start, r));
+                }
+            }
+            Err(err) => {
+                evals += 1;
+                failed_evals += 1;
+                last_error = err.to_string();
+            }
+        }
+    }
+    let Some((best_start, r)) = best else {
+        return Err(GpError::Training {
+            output: out,
+            reason: format!(
+                "no start could be evaluated ({} starts); last error: {last_error}",
+                opts.restarts + 1
+            ),
+        });
+    };
+    let mut theta = r.x.clone();
+    clamp_noise(&mut theta[d + 1], log_floor);
+    let mut g = vec![0.0; p];
+    let parts = obj.value(&theta, &mut g)?;
+    let hyper = hyper_from_theta(&theta, mean, out, d)?;
+    let report = OutputTrainReport {
+        output: out,
+        nlml: parts.nlml,
+        penalty: parts.penalty,
+        objective: parts.total(),
+        initial_objective,
+        grad_norm: g.iter().fold(0.0, |m: f64, v| m.max(v.abs())),
+        status: r.status,
+        iterations: r.iterations,
+        evals,
+        failed_evals,
+        starts: opts.restarts + 1,
+        best_start,
+        elapsed_secs: t_out.elapsed().as_secs_f64(),
+    };
+    Ok((hyper, report))
 }

@@ -55,7 +55,7 @@ use faer::{Mat, MatRef};
 use crate::linalg::matmul_small;
 use crate::simd::dispatch;
 
-use super::{GpError, GpModel};
+use super::{GpError, GpModel, OutputHyper};
 use forward::MomentMatch;
 
 pub use cache::{MomentCache, ParamAdjoint};
@@ -180,26 +180,46 @@ pub struct GpParts<'a> {
     pub outputs: Vec<OutputParts<'a>>,
 }
 
-impl GpModel {
-    /// The parts moment matching needs, borrowed from this model.
-    pub fn parts(&self) -> GpParts<'_> {
+impl<'a> GpParts<'a> {
+    /// The parts of a GP model (full or sparse) with support points
+    /// `inputs`: per output its hyperparameters, their squared length
+    /// scales, and its posterior `(β, iK)` over the support points.
+    pub(crate) fn of_model(
+        inputs: MatRef<'a, f64>,
+        hypers: &'a [OutputHyper],
+        lengthscales_sq: &'a [Vec<f64>],
+        posterior: impl Iterator<Item = (&'a [f64], MatRef<'a, f64>)>,
+    ) -> Self {
         GpParts {
-            inputs: self.inputs.as_ref(),
-            outputs: self
-                .hypers
+            inputs,
+            outputs: hypers
                 .iter()
-                .zip(&self.posts)
-                .zip(&self.lsq_cache)
-                .map(|((h, p), lsq)| OutputParts {
+                .zip(lengthscales_sq)
+                .zip(posterior)
+                .map(|((h, lsq), (beta, inv_k))| OutputParts {
                     lengthscales_sq: lsq,
                     signal_var: h.signal_var(),
-                    beta: &p.beta,
-                    inv_k: Some(p.inv_k.as_ref()),
+                    beta,
+                    inv_k: Some(inv_k),
                     mean_weights: &h.mean_weights,
                     mean_bias: h.mean_bias,
                 })
                 .collect(),
         }
+    }
+}
+
+impl GpModel {
+    /// The parts moment matching needs, borrowed from this model.
+    pub fn parts(&self) -> GpParts<'_> {
+        GpParts::of_model(
+            self.inputs.as_ref(),
+            &self.hypers,
+            &self.lsq_cache,
+            self.posts
+                .iter()
+                .map(|p| (p.beta.as_slice(), p.inv_k.as_ref())),
+        )
     }
 
     /// Moments of the outputs at `x ~ N(input.mean, input.cov)`.

@@ -17,10 +17,11 @@
 //! eigenvalues are bounded below (`K_mm` by the ridge, `A_m Aₘᵀ` by `σ_n²`),
 //! never with the ill-conditioned `Q_B` itself.
 
+use faer::linalg::matmul::triangular::{matmul as tri_matmul, BlockStructure};
 use faer::linalg::triangular_solve::{
     solve_lower_triangular_in_place, solve_upper_triangular_in_place,
 };
-use faer::{Mat, MatRef, Par};
+use faer::{Accum, Mat, MatMut, MatRef, Par};
 
 use crate::gp::GpError;
 use crate::linalg::{exp_fast, Cholesky};
@@ -83,6 +84,50 @@ pub(crate) struct FitcFactor {
     pub(crate) log_det_am: f64,
 }
 
+/// `dst = alpha · a b` for a product known to be symmetric: only its lower
+/// triangle is multiplied out (half the flops of the full product), then
+/// mirrored to the upper one.
+pub(crate) fn lower_product(
+    mut dst: MatMut<'_, f64>,
+    a: MatRef<'_, f64>,
+    b: MatRef<'_, f64>,
+    alpha: f64,
+) {
+    tri_matmul(
+        dst.as_mut(),
+        BlockStructure::TriangularLower,
+        Accum::Replace,
+        a,
+        BlockStructure::Rectangular,
+        b,
+        BlockStructure::Rectangular,
+        alpha,
+        Par::Seq,
+    );
+    for j in 0..dst.ncols() {
+        for i in 0..j {
+            dst[(i, j)] = dst[(j, i)];
+        }
+    }
+}
+
+/// The product `a b` of two lower-triangular matrices (lower triangular).
+fn lower_times_lower(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
+    let mut out = Mat::<f64>::zeros(a.nrows(), b.ncols());
+    tri_matmul(
+        out.as_mut(),
+        BlockStructure::TriangularLower,
+        Accum::Replace,
+        a,
+        BlockStructure::TriangularLower,
+        b,
+        BlockStructure::TriangularLower,
+        1.0,
+        Par::Seq,
+    );
+    out
+}
+
 /// The inverse of a lower-triangular matrix.
 pub(crate) fn lower_inverse(l: MatRef<'_, f64>) -> Mat<f64> {
     let m = l.nrows();
@@ -126,7 +171,6 @@ pub(crate) fn factor(
     solve_lower_triangular_in_place(chol.l.as_ref(), v0.as_mut(), Par::Seq);
     let mut lambda = vec![0.0; n];
     let mut vsg = v0.clone();
-    let mut vs = v0.clone();
     for j in 0..n {
         let q: f64 = v0.col_as_slice(j).iter().map(|v| v * v).sum();
         // sf2 - q ≥ 0 exactly; a negative value is rounding.
@@ -137,15 +181,24 @@ pub(crate) fn factor(
             )));
         }
         lambda[j] = lj;
-        let g = (lj / sn2).sqrt();
-        for v in vs.col_as_slice_mut(j) {
-            *v /= g;
-        }
         for v in vsg.col_as_slice_mut(j) {
             *v *= sn2 / lj;
         }
     }
-    let mut a = &vs * vs.transpose();
+    // V_s V_sᵀ = V₀ diag(σ_n² / λ) V₀ᵀ = (V_s diag(1/g)) V₀ᵀ, lower triangle
+    // (all the Cholesky factorisation reads).
+    let mut a = Mat::<f64>::zeros(m, m);
+    tri_matmul(
+        a.as_mut(),
+        BlockStructure::TriangularLower,
+        Accum::Replace,
+        vsg.as_ref(),
+        BlockStructure::Rectangular,
+        v0.transpose(),
+        BlockStructure::Rectangular,
+        1.0,
+        Par::Seq,
+    );
     for i in 0..m {
         a[(i, i)] += sn2;
     }
@@ -154,7 +207,7 @@ pub(crate) fn factor(
         &format!("FITC matrix σ_n² I + V Vᵀ of output {output}"),
     )?
     .l;
-    let at = chol.l.as_ref() * am.as_ref();
+    let at = lower_times_lower(chol.l.as_ref(), am.as_ref());
     let iat = lower_inverse(at.as_ref());
     // β = iAtᵀ A_m⁻¹ V_s diag(1/g) r.
     let mut t = Mat::<f64>::zeros(m, 1);
@@ -207,7 +260,19 @@ impl FitcFactor {
     /// `B = Q_B⁻¹ K_mn Λ⁻¹ = iAtᵀ A_m⁻¹ V_s diag(1/g)` (M x n; PILCO's "iK").
     pub(crate) fn qb_inv_kmn_lambda_inv(&self) -> Mat<f64> {
         let am_inv = lower_inverse(self.am.as_ref());
-        let r = self.iat.transpose() * &am_inv;
+        let m = am_inv.nrows();
+        let mut r = Mat::<f64>::zeros(m, m);
+        tri_matmul(
+            r.as_mut(),
+            BlockStructure::Rectangular,
+            Accum::Replace,
+            self.iat.transpose(),
+            BlockStructure::TriangularUpper,
+            am_inv.as_ref(),
+            BlockStructure::TriangularLower,
+            1.0,
+            Par::Seq,
+        );
         &r * &self.vsg
     }
 }

@@ -45,8 +45,8 @@ use faer::Mat;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::moments::{GpParts, OutputParts};
-use super::{check_hypers, validate_data, GpError, MeanKind, OutputHyper};
+use super::moments::GpParts;
+use super::{check_hypers, check_input, residual, validate_data, GpError, MeanKind, OutputHyper};
 use fitc::row_major;
 
 /// PILCO's ridge on `K_mm` (`gp1d.m`, `fitc.m`).
@@ -103,25 +103,6 @@ pub struct SparseGpModel {
     ridge: f64,
     posts: Vec<SparsePosterior>,
     lsq_cache: Vec<Vec<f64>>,
-}
-
-/// Residual targets `y_e - m_e(X)` of output `e`.
-pub(crate) fn residual(
-    inputs: &Mat<f64>,
-    targets: &Mat<f64>,
-    h: &OutputHyper,
-    e: usize,
-) -> Vec<f64> {
-    let (n, d) = (inputs.nrows(), inputs.ncols());
-    let mut xi = vec![0.0; d];
-    (0..n)
-        .map(|i| {
-            for (c, v) in xi.iter_mut().enumerate() {
-                *v = inputs[(i, c)];
-            }
-            targets[(i, e)] - h.mean_at(&xi)
-        })
-        .collect()
 }
 
 fn check_inducing(inducing: &Inducing, d: usize, e: usize) -> Result<(), GpError> {
@@ -304,23 +285,14 @@ impl SparseGpModel {
     /// The parts moment matching needs: the support points with FITC's
     /// `β` and `iK` ([`super::moments`] runs on them unchanged).
     pub fn parts(&self) -> GpParts<'_> {
-        GpParts {
-            inputs: self.support.as_ref(),
-            outputs: self
-                .hypers
+        GpParts::of_model(
+            self.support.as_ref(),
+            &self.hypers,
+            &self.lsq_cache,
+            self.posts
                 .iter()
-                .zip(&self.posts)
-                .zip(&self.lsq_cache)
-                .map(|((h, p), lsq)| OutputParts {
-                    lengthscales_sq: lsq,
-                    signal_var: h.signal_var(),
-                    beta: &p.beta,
-                    inv_k: Some(p.inv_k.as_ref()),
-                    mean_weights: &h.mean_weights,
-                    mean_bias: h.mean_bias,
-                })
-                .collect(),
-        }
+                .map(|p| (p.beta.as_slice(), p.inv_k.as_ref())),
+        )
     }
 
     /// Moments of the outputs at `x ~ N(input.mean, input.cov)`.
@@ -336,15 +308,7 @@ impl SparseGpModel {
     /// deterministic input `x` (length D).
     pub fn predict(&self, x: &[f64]) -> Result<(Vec<f64>, Vec<f64>), GpError> {
         let d = self.input_dim();
-        if x.len() != d {
-            return Err(GpError::Dimension(format!(
-                "input of length {} for D = {d}",
-                x.len()
-            )));
-        }
-        if x.iter().any(|v| !v.is_finite()) {
-            return Err(GpError::NonFinite("prediction input".into()));
-        }
+        check_input(x, d)?;
         let st = row_major(self.support.as_ref());
         let mut means = Vec::with_capacity(self.output_dim());
         let mut vars = Vec::with_capacity(self.output_dim());

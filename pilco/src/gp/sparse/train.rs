@@ -32,57 +32,49 @@
 //! `∂k/∂a_c = -k (a_c-b_c)/ℓ_c²`) reduces every sum over `(i, j)` to row
 //! sums and one `M x n` times `n x D` product. The mean's weights enter
 //! through `r` only: `∂/∂a = -Xᵀα`, `∂/∂b = -Σ α`. One evaluation costs
-//! about five `M² n` matrix products per output, no `n x n` matrix.
+//! about `6 M² n` flops per output (two triangular solves with `L`, the
+//! lower triangles of the symmetric `V_s V_sᵀ` and `(∂/∂K_mn) Pᵀ`, and the
+//! product that forms `B`), no `n x n` matrix; the outputs run on
+//! [`SparseTrainOptions::threads`] threads.
 //!
 //! # Training ([`train_sparse`])
 //!
 //! 1. Inducing inputs: [`initial_inducing`] (k-means++ seeding).
-//! 2. Hyperparameters and mean: the full GP's [`train`] on a seeded uniform
-//!    subset of at most [`SparseTrainOptions::hyper_subset`] points
+//! 2. Hyperparameters and mean: the full GP's [`train`](crate::gp::train::train)
+//!    on a seeded uniform subset of at most [`SparseTrainOptions::hyper_subset`] points
 //!    (PILCO's `train.m` also trains the hyperparameters on the full GP
 //!    first, then the pseudo-inputs).
 //! 3. Joint refinement of every output's θ and the shared inducing inputs on
 //!    the summed FITC objective (L-BFGS, [`SparseTrainOptions::line_searches`]
-//!    line searches; 0 skips it), the noise floors clamped as in [`train`].
+//!    line searches; 0 skips it), the noise floors clamped as in
+//!    [`train`](crate::gp::train::train).
 
 use std::time::Instant;
 
-use faer::Mat;
+use faer::{Mat, MatRef};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::fitc::{self, row_major};
 use super::{initial_inducing, Inducing, SparseGpModel, DEFAULT_RIDGE};
 use crate::gp::train::{
-    check_problem, column, hyper_from_theta, log_input_std, mean_prior, penalty_and_grad,
-    theta_from_hyper, theta_len, train, HypPenalty, NlmlValue, OutputTrainReport, TrainOptions,
-    TrainReport,
+    clamp_noise, column, hyper_from_theta, init_theta, log_noise_floor, theta_from_hyper,
+    theta_len, train_threads, HypPenalty, NlmlValue, OutputObjective, OutputTrainReport,
+    TrainOptions, TrainReport, HALF_LOG_2PI,
 };
 use crate::gp::{validate_data, GpError, MeanKind};
 use crate::optim::{self, Method, Objective, OptimOptions};
 
-const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_8;
-
 /// The FITC training objective of one output with its data.
 #[derive(Debug, Clone)]
 pub struct FitcProblem {
-    n: usize,
-    d: usize,
-    output: usize,
-    mean: MeanKind,
+    /// The data, θ layout, mean, penalty and mean prior, as the full GP's.
+    core: OutputObjective,
     /// Inputs, row-major, centred on their mean `x̄` (distances are
     /// unchanged; the sums of the length-scale gradient lose less to
     /// cancellation).
     xc: Vec<f64>,
-    /// Raw inputs row-major (the mean's gradient).
-    xt: Vec<f64>,
     xbar: Vec<f64>,
-    /// `y - m_fixed(X)`.
-    y: Vec<f64>,
-    log_std_x: Vec<f64>,
-    penalty: Option<HypPenalty>,
-    prior_centre: Vec<f64>,
-    prior_precision: Vec<f64>,
     ridge: f64,
 }
 
@@ -97,44 +89,26 @@ impl FitcProblem {
         penalty: Option<HypPenalty>,
         ridge: f64,
     ) -> Result<Self, GpError> {
-        let (n, d) = check_problem(inputs, targets, mean, output, penalty.as_ref())?;
+        let core = OutputObjective::new(inputs, targets, mean, output, penalty)?;
         if !(ridge.is_finite() && ridge >= 0.0) {
             return Err(GpError::InvalidOptions(format!(
                 "the ridge on K_mm must be finite and >= 0, got {ridge}"
             )));
         }
-        let xt = row_major(inputs.as_ref());
+        let (n, d) = (core.n, core.d);
         let xbar: Vec<f64> = (0..d)
             .map(|c| (0..n).map(|i| inputs[(i, c)]).sum::<f64>() / n as f64)
             .collect();
-        let mut xc = xt.clone();
+        let mut xc = core.xt.clone();
         for row in xc.chunks_exact_mut(d) {
             for (v, m) in row.iter_mut().zip(&xbar) {
                 *v -= m;
             }
         }
-        let y = (0..n)
-            .map(|i| {
-                if mean == MeanKind::Identity {
-                    targets[i] - inputs[(i, output)]
-                } else {
-                    targets[i]
-                }
-            })
-            .collect();
         Ok(Self {
-            n,
-            d,
-            output,
-            mean,
+            core,
             xc,
-            xt,
             xbar,
-            y,
-            log_std_x: log_input_std(inputs),
-            penalty,
-            prior_centre: Vec::new(),
-            prior_precision: Vec::new(),
             ridge,
         })
     }
@@ -147,23 +121,13 @@ impl FitcProblem {
         targets: &[f64],
         scale: f64,
     ) -> Result<Self, GpError> {
-        if self.mean != MeanKind::Linear {
-            return Ok(self);
-        }
-        if !(scale.is_finite() && scale > 0.0) {
-            return Err(GpError::InvalidOptions(format!(
-                "mean_prior_scale must be finite and > 0, got {scale}"
-            )));
-        }
-        let (c, p) = mean_prior(inputs, targets, self.output, scale);
-        self.prior_centre = c;
-        self.prior_precision = p;
+        self.core = self.core.with_mean_prior(inputs, targets, scale)?;
         Ok(self)
     }
 
     /// Length of θ.
     pub fn dim(&self) -> usize {
-        theta_len(self.mean, self.d)
+        self.core.dim()
     }
 
     /// Objective at θ and inducing inputs `u` (`M x D`, row-major). The
@@ -176,15 +140,8 @@ impl FitcProblem {
         grad_theta: &mut [f64],
         grad_u: Option<&mut [f64]>,
     ) -> Result<NlmlValue, GpError> {
-        let (n, d) = (self.n, self.d);
-        let p = self.dim();
-        if theta.len() != p || grad_theta.len() != p {
-            return Err(GpError::Dimension(format!(
-                "θ of length {} and gradient of length {} for {p} parameters",
-                theta.len(),
-                grad_theta.len()
-            )));
-        }
+        self.core.check_theta(theta, grad_theta)?;
+        let (n, d) = (self.core.n, self.core.d);
         if u.is_empty() || !u.len().is_multiple_of(d) {
             return Err(GpError::Dimension(format!(
                 "inducing inputs of {} values for D = {d}",
@@ -201,10 +158,8 @@ impl FitcProblem {
                 )));
             }
         }
-        if theta.iter().any(|v| !v.is_finite()) || u.iter().any(|v| !v.is_finite()) {
-            return Err(GpError::NonFinite(
-                "hyperparameters θ or inducing inputs".into(),
-            ));
+        if u.iter().any(|v| !v.is_finite()) {
+            return Err(GpError::NonFinite("inducing inputs".into()));
         }
         let inv_lsq: Vec<f64> = (0..d).map(|c| (-2.0 * theta[c]).exp()).collect();
         let sf2 = (2.0 * theta[d]).exp();
@@ -215,18 +170,10 @@ impl FitcProblem {
                 *v -= mu;
             }
         }
-        let mut r = self.y.clone();
-        if self.mean == MeanKind::Linear {
-            for (i, ri) in r.iter_mut().enumerate() {
-                let xi = &self.xt[i * d..(i + 1) * d];
-                *ri -= theta[2 * d + 2];
-                for c in 0..d {
-                    *ri -= theta[d + 2 + c] * xi[c];
-                }
-            }
-        }
+        let mut r = vec![0.0; n];
+        self.core.residual(theta, &mut r);
         let f = fitc::factor(
-            self.output,
+            self.core.output,
             &uc,
             &self.xc,
             d,
@@ -259,7 +206,7 @@ impl FitcProblem {
             return Err(GpError::NonFinite(format!("FITC nlml = {nlml}")));
         }
 
-        // ∂/∂K_mn = B - γ αᵀ - P diag(w), γ = P α.
+        // ∂/∂K_mn = B - γ αᵀ - P diag(w), γ = P α, built in B's buffer.
         let mut g_mn = f.qb_inv_kmn_lambda_inv();
         let p_mat = f.kmm_inv_kmn();
         let mut w = vec![0.0; n];
@@ -289,41 +236,44 @@ impl FitcProblem {
                 *g -= gm * aj + pv * wj;
             }
         }
-        // ∂/∂K_mm = -½ (∂/∂K_mn) Pᵀ, symmetrised.
-        let mut g_mm = &g_mn * p_mat.transpose();
-        for j in 0..m {
-            for i in 0..j {
-                let s = -0.25 * (g_mm[(i, j)] + g_mm[(j, i)]);
-                g_mm[(i, j)] = s;
-                g_mm[(j, i)] = s;
-            }
-            g_mm[(j, j)] *= -0.5;
-        }
-        // H = ∂/∂K_mn ∘ K_mn, H2 = ∂/∂K_mm ∘ (K_mm without ridge and jitter).
+        // ∂/∂K_mm = -½ P W̃ Pᵀ = -½ (∂/∂K_mn) Pᵀ: symmetric, so only its
+        // lower triangle is multiplied out (half the M² n of the product).
+        let mut g_mm = Mat::<f64>::zeros(m, m);
+        fitc::lower_product(g_mm.as_mut(), g_mn.as_ref(), p_mat.transpose(), -0.5);
+        // H = ∂/∂K_mn ∘ K_mn, H2 = ∂/∂K_mm ∘ (K_mm without ridge and jitter),
+        // with their row and column sums.
         let mut h = g_mn;
-        let mut sum_h = 0.0;
+        let mut rows_h = vec![0.0; m];
+        let mut cols_h = vec![0.0; n];
         for j in 0..n {
-            for (hv, k) in h.col_as_slice_mut(j).iter_mut().zip(f.kmn.col_as_slice(j)) {
+            let mut s = 0.0;
+            for ((hv, k), rs) in h
+                .col_as_slice_mut(j)
+                .iter_mut()
+                .zip(f.kmn.col_as_slice(j))
+                .zip(rows_h.iter_mut())
+            {
                 *hv *= k;
-                sum_h += *hv;
+                *rs += *hv;
+                s += *hv;
             }
+            cols_h[j] = s;
         }
+        let sum_h: f64 = cols_h.iter().sum();
         let mut h2 = g_mm;
-        let mut sum_h2 = 0.0;
+        let mut rows_h2 = vec![0.0; m];
         for j in 0..m {
             for i in 0..m {
                 let k = if i == j { sf2 } else { f.kmm[(i, j)] };
                 h2[(i, j)] *= k;
-                sum_h2 += h2[(i, j)];
+                rows_h2[i] += h2[(i, j)];
             }
         }
-        let xmat = Mat::from_fn(n, d, |i, c| self.xc[i * d + c]);
-        let umat = Mat::from_fn(m, d, |i, c| uc[i * d + c]);
-        let hx = &h * &xmat;
-        let h2u = &h2 * &umat;
-        let rows_h: Vec<f64> = (0..m).map(|i| (0..n).map(|j| h[(i, j)]).sum()).collect();
-        let cols_h: Vec<f64> = (0..n).map(|j| h.col_as_slice(j).iter().sum()).collect();
-        let rows_h2: Vec<f64> = (0..m).map(|i| (0..m).map(|j| h2[(i, j)]).sum()).collect();
+        let sum_h2: f64 = rows_h2.iter().sum();
+        let xmat = MatRef::from_row_major_slice(&self.xc, n, d);
+        let umat = MatRef::from_row_major_slice(&uc, m, d);
+        let hx = &h * xmat;
+        let h2u = &h2 * umat;
         for c in 0..d {
             let mut s = 0.0;
             for i in 0..m {
@@ -339,20 +289,7 @@ impl FitcProblem {
         }
         grad_theta[d] = 2.0 * (sum_h + sum_h2) + sf2 * sum_w;
         grad_theta[d + 1] = sn2 * sum_w;
-        if self.mean == MeanKind::Linear {
-            let mut gb = 0.0;
-            for c in 0..d {
-                grad_theta[d + 2 + c] = 0.0;
-            }
-            for (i, ai) in alpha.iter().enumerate() {
-                gb -= ai;
-                let xi = &self.xt[i * d..(i + 1) * d];
-                for c in 0..d {
-                    grad_theta[d + 2 + c] -= ai * xi[c];
-                }
-            }
-            grad_theta[2 * d + 2] = gb;
-        }
+        self.core.mean_grad(&alpha, grad_theta);
         if let Some(gu) = grad_u {
             for i in 0..m {
                 for c in 0..d {
@@ -362,16 +299,7 @@ impl FitcProblem {
                 }
             }
         }
-        let penalty = penalty_and_grad(
-            theta,
-            d,
-            self.mean,
-            &self.log_std_x,
-            self.penalty.as_ref(),
-            &self.prior_centre,
-            &self.prior_precision,
-            grad_theta,
-        );
+        let penalty = self.core.penalty(theta, grad_theta);
         Ok(NlmlValue { nlml, penalty })
     }
 }
@@ -391,8 +319,9 @@ pub struct SparseTrainOptions {
     pub line_searches: usize,
     /// Whether the refinement moves the inducing inputs (else only θ).
     pub optimise_inducing: bool,
-    /// Threads over the outputs in the refinement's evaluations (results
-    /// do not depend on it).
+    /// Threads over the outputs, in the subset training
+    /// ([`train_threads`]) and in the refinement's evaluations (results do
+    /// not depend on it; the learner passes its `[policy] threads`).
     pub threads: usize,
     /// Seed of the subset and of the inducing inputs.
     pub seed: u64,
@@ -452,6 +381,10 @@ struct JointObjective<'a> {
     /// Per output: index of log σ_n in z and its floor.
     floors: Vec<f64>,
     threads: usize,
+    /// The latest evaluation: `z`, per-output values and gradient (the
+    /// optimiser's result is usually its last point, which is then not
+    /// evaluated again).
+    last: Option<(Vec<f64>, Vec<NlmlValue>, Vec<f64>)>,
 }
 
 impl JointObjective<'_> {
@@ -465,7 +398,21 @@ impl JointObjective<'_> {
     }
 
     /// Per-output values at z (clamped noise), the gradient written to `grad`.
-    fn values(&self, z: &[f64], grad: &mut [f64]) -> Result<Vec<NlmlValue>, GpError> {
+    fn values(&mut self, z: &[f64], grad: &mut [f64]) -> Result<Vec<NlmlValue>, GpError> {
+        if let Some((lz, lv, lg)) = &self.last {
+            let same =
+                lz.len() == z.len() && lz.iter().zip(z).all(|(a, b)| a.to_bits() == b.to_bits());
+            if same && lg.len() == grad.len() {
+                grad.copy_from_slice(lg);
+                return Ok(lv.clone());
+            }
+        }
+        let vals = self.evaluate(z, grad)?;
+        self.last = Some((z.to_vec(), vals.clone(), grad.to_vec()));
+        Ok(vals)
+    }
+
+    fn evaluate(&self, z: &[f64], grad: &mut [f64]) -> Result<Vec<NlmlValue>, GpError> {
         let (p, e) = (self.p, self.problems.len());
         let d = self.d;
         let u: &[f64] = if self.optimise_inducing {
@@ -475,10 +422,7 @@ impl JointObjective<'_> {
         };
         let one = |o: usize| -> Result<OutputEval, GpError> {
             let mut theta = z[o * p..(o + 1) * p].to_vec();
-            let clamped = theta[d + 1] < self.floors[o];
-            if clamped {
-                theta[d + 1] = self.floors[o];
-            }
+            let clamped = clamp_noise(&mut theta[d + 1], self.floors[o]);
             let mut g = vec![0.0; p];
             let mut gu = vec![0.0; if self.optimise_inducing { u.len() } else { 0 }];
             let v = self.problems[o].eval(
@@ -496,32 +440,11 @@ impl JointObjective<'_> {
             }
             Ok((v, g, gu))
         };
-        let results: Vec<Result<OutputEval, GpError>> = if self.threads > 1 && e > 1 {
-            let chunk = e.div_ceil(self.threads.min(e));
-            std::thread::scope(|s| {
-                let handles: Vec<_> = (0..e)
-                    .step_by(chunk)
-                    .map(|start| {
-                        let one = &one;
-                        s.spawn(move || {
-                            (start..(start + chunk).min(e)).map(one).collect::<Vec<_>>()
-                        })
-                    })
-                    .collect();
-                handles
-                    .into_iter()
-                    .flat_map(|h| match h.join() {
-                        Ok(v) => v,
-                        Err(_) => vec![Err(GpError::Training {
-                            output: 0,
-                            reason: "a FITC evaluation thread panicked".into(),
-                        })],
-                    })
-                    .collect()
-            })
-        } else {
-            (0..e).map(one).collect()
-        };
+        let results =
+            crate::threads::map_indexed(e, self.threads, one).map_err(|_| GpError::Training {
+                output: 0,
+                reason: "a FITC evaluation thread panicked".into(),
+            })?;
         grad.iter_mut().for_each(|g| *g = 0.0);
         let mut vals = Vec::with_capacity(e);
         for (o, res) in results.into_iter().enumerate() {
@@ -578,7 +501,7 @@ pub fn train_sparse(
     let subset = uniform_subset(n, opts.hyper_subset, opts.seed);
     let xs = Mat::from_fn(subset.len(), d, |i, c| inputs[(subset[i], c)]);
     let ys = Mat::from_fn(subset.len(), e, |i, c| targets[(subset[i], c)]);
-    let (sub_model, sub_report) = train(xs, ys, mean, &opts.base)?;
+    let (sub_model, sub_report) = train_threads(xs, ys, mean, &opts.base, opts.threads)?;
     let p = theta_len(mean, d);
     let mut z: Vec<f64> = sub_model
         .hypers()
@@ -598,19 +521,10 @@ pub fn train_sparse(
         if let Some(scale) = opts.base.mean_prior_scale {
             pr = pr.with_mean_prior(&inputs, &y, scale)?;
         }
-        // The full GP's noise floors (relative to the residual spread of its
-        // initialisation, and the known minimum).
-        let theta0 = crate::gp::train::init_theta(&inputs, &y, mean, out)?;
-        let rel = if opts.base.noise_floor_rel > 0.0 {
-            theta0[d] + opts.base.noise_floor_rel.ln()
-        } else {
-            f64::NEG_INFINITY
-        };
-        let abs = match opts.base.noise_std_min.get(out) {
-            Some(&v) if v > 0.0 => v.ln(),
-            _ => f64::NEG_INFINITY,
-        };
-        floors.push(rel.max(abs));
+        // The full GP's noise floors, from the residual spread of its
+        // initialisation on all the data.
+        let theta0 = init_theta(&inputs, &y, mean, out)?;
+        floors.push(log_noise_floor(&opts.base, theta0[d], out));
         problems.push(pr);
     }
     let mut obj = JointObjective {
@@ -622,6 +536,7 @@ pub fn train_sparse(
         u_fixed: u0t.clone(),
         floors,
         threads: opts.threads.max(1),
+        last: None,
     };
     let mut status = sub_report
         .outputs
@@ -663,9 +578,7 @@ pub fn train_sparse(
     }
     // Clamp the noise and evaluate the parts at the result.
     for o in 0..e {
-        if z[o * p + d + 1] < obj.floors[o] {
-            z[o * p + d + 1] = obj.floors[o];
-        }
+        clamp_noise(&mut z[o * p + d + 1], obj.floors[o]);
     }
     let mut g = vec![0.0; obj.dim()];
     let parts = obj.values(&z, &mut g)?;
