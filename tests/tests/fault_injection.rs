@@ -255,15 +255,17 @@ fn lab_cmd(experiment: &Path, out: &Path, run: &str, port: u16, extra: &[&str]) 
     cmd
 }
 
-/// `lab run --resume <dir> --resume-exact` on `port`, namespace `run`.
-fn resume_cmd(dir: &Path, run: &str, port: u16) -> Command {
+/// `lab run --resume <dir> --resume-exact` on `port`, namespace `run`,
+/// with `extra` (e.g. `--realtime`).
+fn resume_cmd(dir: &Path, run: &str, port: u16, extra: &[&str]) -> Command {
     let mut cmd = lab_command();
     cmd.arg("run")
         .arg("--resume")
         .arg(dir)
         .args(["--resume-exact", "--run", run, "--wait-for", "tap"])
         .arg("--listen")
-        .arg(format!("tcp/127.0.0.1:{port}"));
+        .arg(format!("tcp/127.0.0.1:{port}"))
+        .args(extra);
     cmd
 }
 
@@ -399,6 +401,61 @@ fn assert_same_results(what: &str, dir: &Path, rollouts: &[RolloutMsg], referenc
     );
 }
 
+/// The recorder killed at a drawn point (the run stops with its error, its
+/// results what the log holds); the run resumed and `lab` itself killed at
+/// a drawn point; resumed again, the run completes: its directory. `extra`
+/// goes to every `lab run` (e.g. `--realtime`).
+async fn recorder_then_lab_kills(
+    prefix: &str,
+    experiment: &Path,
+    out: &Path,
+    extra: &[&str],
+    rng: &mut Rng,
+) -> PathBuf {
+    let mut lab = Lab::start(&format!("{prefix}-recorder"), |run, port| {
+        lab_cmd(experiment, out, run, port, extra)
+    })
+    .await;
+    // Within the first two episodes, so the resumed run has two left.
+    let at = Trigger::Messages(rng.range(10, 60));
+    lab.wait(at, &format!("recorder kill ({at:?})")).await;
+    let pid = lab.child_pid("recorder", None).await;
+    kill(Pid::from_raw(pid), Signal::SIGKILL).unwrap();
+    eprintln!("recorder killed at {at:?}");
+    let done = lab.finish("recorder-killed run").await;
+    assert!(!done.status.success(), "{}", done.stdout);
+    assert!(
+        done.stderr.contains("the recorder ended mid-run"),
+        "{}",
+        done.stderr
+    );
+    let dir = run_dir(out);
+    // The results hold what the log holds.
+    let held = learner::offline::read_run(&dir.join("log.mcap"), true)
+        .unwrap()
+        .episodes
+        .len();
+    let summary = read_json(&dir.join("summary.json"));
+    assert_eq!(summary["episodes"].as_array().unwrap().len(), held);
+
+    let mut lab = Lab::start(&format!("{prefix}-lab"), |run, port| {
+        resume_cmd(&dir, run, port, extra)
+    })
+    .await;
+    let at = Trigger::Messages(rng.range(5, 30));
+    lab.wait(at, &format!("lab kill ({at:?})")).await;
+    eprintln!("lab killed at {at:?} (the run resumed after {held} episodes)");
+    let killed = lab.kill().await;
+    assert!(!killed.status.success());
+
+    let lab = Lab::start(&format!("{prefix}-resumed"), |run, port| {
+        resume_cmd(&dir, run, port, extra)
+    })
+    .await;
+    assert_success(&lab.finish("the last resume").await, "the last resume");
+    dir
+}
+
 #[tokio::test(flavor = "multi_thread")]
 async fn lockstep_kills_of_every_process_end_in_the_undisturbed_result() {
     let mut rng = rng("lockstep", 1);
@@ -429,56 +486,33 @@ async fn lockstep_kills_of_every_process_end_in_the_undisturbed_result() {
     let rollouts = assert_each_transition_once(&dir);
     assert_same_results("child kills", &dir, &rollouts, &reference);
 
-    // The recorder killed: the run stops with its error; resumed, lab is
-    // killed; resumed again, the run completes.
     let out = temp_dir();
-    let mut lab = Lab::start("faults-recorder", |run, port| {
-        lab_cmd(&experiment, out.path(), run, port, &[])
-    })
-    .await;
-    // Within the first two episodes, so the resumed run has two left.
-    let at = Trigger::Messages(rng.range(10, 60));
-    lab.wait(at, &format!("recorder kill ({at:?})")).await;
-    let pid = lab.child_pid("recorder", None).await;
-    kill(Pid::from_raw(pid), Signal::SIGKILL).unwrap();
-    eprintln!("recorder killed at {at:?}");
-    let done = lab.finish("recorder-killed run").await;
-    assert!(!done.status.success(), "{}", done.stdout);
-    assert!(
-        done.stderr.contains("the recorder ended mid-run"),
-        "{}",
-        done.stderr
-    );
-    let dir = run_dir(out.path());
-    // The results hold what the log holds.
-    let held = learner::offline::read_run(&dir.join("log.mcap"), true)
-        .unwrap()
-        .episodes
-        .len();
-    let summary = read_json(&dir.join("summary.json"));
-    assert_eq!(summary["episodes"].as_array().unwrap().len(), held);
-
-    let mut lab = Lab::start("faults-lab", |run, port| resume_cmd(&dir, run, port)).await;
-    let at = Trigger::Messages(rng.range(5, 30));
-    lab.wait(at, &format!("lab kill ({at:?})")).await;
-    eprintln!("lab killed at {at:?} (the run resumed after {held} episodes)");
-    let killed = lab.kill().await;
-    assert!(!killed.status.success());
-
-    let lab = Lab::start("faults-resumed", |run, port| resume_cmd(&dir, run, port)).await;
-    assert_success(&lab.finish("the last resume").await, "the last resume");
+    let dir = recorder_then_lab_kills("faults", &experiment, out.path(), &[], &mut rng).await;
     let rollouts = assert_each_transition_once(&dir);
     assert_same_results("recorder and lab kills", &dir, &rollouts, &reference);
 }
 
 #[tokio::test(flavor = "multi_thread")]
-async fn realtime_kills_of_every_child_leave_each_transition_once() {
+async fn realtime_kills_of_every_process_leave_each_transition_once() {
     let mut rng = rng("realtime", 2);
     let tmp = temp_dir();
     let experiment = small_valve(tmp.path(), "faults-rt", LEARN);
     let out = temp_dir();
     let dir = run_with_kills(
         "faults-realtime",
+        &experiment,
+        out.path(),
+        &["--realtime"],
+        &mut rng,
+    )
+    .await;
+    assert_each_transition_once(&dir);
+
+    // The recorder, then lab itself, killed in real time; resumed, the run
+    // completes with every transition once.
+    let out = temp_dir();
+    let dir = recorder_then_lab_kills(
+        "faults-rt",
         &experiment,
         out.path(),
         &["--realtime"],
