@@ -47,25 +47,46 @@ pub const DEFAULT_LOG_FILTER: &str = "warn";
 /// used. Calling it again (or after another subscriber was installed) does
 /// nothing.
 pub fn init_tracing() {
+    init_tracing_or(DEFAULT_LOG_FILTER);
+}
+
+/// [`init_tracing`] with another filter for when `RUST_LOG` is unset or
+/// unparsable (the recorder's `warn,recorder=info`, say).
+///
+/// A log line that cannot be written is dropped: a node whose supervisor
+/// died has lost its stderr (the pipe's reader is gone), and the
+/// subscriber's default, reporting the failed write with `eprintln!`,
+/// would panic the thread that logged: a recorder's main thread logging
+/// "stopping" on its way to finishing the file, say.
+pub fn init_tracing_or(default_filter: &str) {
     let (filter, bad_filter) = match std::env::var(EnvFilter::DEFAULT_ENV) {
         Ok(spec) => match EnvFilter::try_new(&spec) {
             Ok(filter) => (filter, None),
-            Err(err) => (EnvFilter::new(DEFAULT_LOG_FILTER), Some((spec, err))),
+            Err(err) => (EnvFilter::new(default_filter), Some((spec, err))),
         },
-        Err(_) => (EnvFilter::new(DEFAULT_LOG_FILTER), None),
+        Err(_) => (EnvFilter::new(default_filter), None),
     };
     let installed = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_writer(std::io::stderr)
+        .log_internal_errors(false)
         .try_init()
         .is_ok();
     if let (true, Some((spec, err))) = (installed, bad_filter) {
         tracing::warn!(
-            "ignoring {}={spec:?} ({err}); using {DEFAULT_LOG_FILTER:?}",
+            "ignoring {}={spec:?} ({err}); using {default_filter:?}",
             EnvFilter::DEFAULT_ENV
         );
     }
+}
+
+/// Writes `text` and a newline to stderr, dropping it if stderr is gone
+/// (see [`init_tracing_or`]): what a node prints on its way out, where
+/// `eprintln!` would panic after its supervisor died.
+pub fn print_stderr(text: impl std::fmt::Display) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr().lock(), "{text}");
 }
 
 /// Environment variable a supervisor sets to its pid: the node then stops

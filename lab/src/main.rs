@@ -362,16 +362,6 @@ fn dir_name(s: &str) -> Result<String, String> {
     }
 }
 
-fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_writer(std::io::stderr)
-        .init();
-}
-
 async fn run(args: RunArgs) -> Result<(), LabError> {
     let experiment = match (&args.resume, args.experiment) {
         (Some(dir), _) => lab::run::resume_config(dir)?.display().to_string(),
@@ -598,7 +588,7 @@ fn keys(args: KeysArgs) -> Result<(), lab::keys::KeysError> {
 #[tokio::main]
 async fn main() -> ExitCode {
     let cli = Cli::parse();
-    init_tracing();
+    bus::cli::init_tracing();
     let result: Result<(), (bool, String)> = match cli.command {
         Command::Run(args) => run(args)
             .await

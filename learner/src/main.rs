@@ -287,7 +287,7 @@ async fn main() {
     let code = match run(cli).await {
         Ok(()) => 0,
         Err(err) => {
-            eprintln!("learner: error: {err:#}");
+            bus::cli::print_stderr(format_args!("learner: error: {err:#}"));
             1
         }
     };

@@ -83,7 +83,7 @@ async fn main() -> ExitCode {
     match run(cli).await {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {
-            eprintln!("policy-runner: error: {err:#}");
+            bus::cli::print_stderr(format_args!("policy-runner: error: {err:#}"));
             ExitCode::FAILURE
         }
     }

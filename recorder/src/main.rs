@@ -218,13 +218,7 @@ struct InfoArgs {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,recorder=info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    bus::cli::init_tracing_or("warn,recorder=info");
     let matches = Cli::command().get_matches();
     let cli = match Cli::from_arg_matches(&matches) {
         Ok(cli) => cli,
@@ -247,7 +241,7 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            bus::cli::print_stderr(format_args!("error: {e:#}"));
             ExitCode::FAILURE
         }
     }
@@ -322,7 +316,9 @@ async fn record(args: RecordArgs) -> Result<()> {
         tracing::warn!(error = %e, "closing the Zenoh session");
     }
     let stats = stats?;
-    eprintln!(
+    // Printed even when stderr is gone (lab died: the SIGTERM of
+    // PR_SET_PDEATHSIG), where `eprintln!` would panic.
+    bus::cli::print_stderr(format_args!(
         "recorded {} messages on {} channels to {} ({} bytes, {} chunks) in {:.1} s; received {}, dropped {} ({})",
         stats.written,
         stats.channels.len(),
@@ -333,9 +329,12 @@ async fn record(args: RecordArgs) -> Result<()> {
         stats.received,
         stats.dropped,
         stats.stop_reason,
-    );
+    ));
     for c in &stats.channels {
-        eprintln!("  {:>8}  {} [{}]", c.messages, c.topic, c.message_encoding);
+        bus::cli::print_stderr(format_args!(
+            "  {:>8}  {} [{}]",
+            c.messages, c.topic, c.message_encoding
+        ));
     }
     if stats.dropped > 0 {
         tracing::warn!(

@@ -558,8 +558,16 @@ impl RecordingHandle {
 
 impl Drop for RecordingHandle {
     fn drop(&mut self) {
-        // Dropped without stop(): let the writer finish the file on its own.
+        // Dropped without stop() (an error or a panic on the way out): the
+        // writer finishes the file on its own, and is waited for, so that a
+        // process exiting right after the drop does not cut the file. It
+        // sees the flag within IDLE_POLL and writes only what is queued.
         self.shared.stop.store(true, Ordering::Release);
+        if let Some(writer) = self.writer.take() {
+            if writer.join().is_err() {
+                tracing::error!("the MCAP writer panicked; the file is unfinished");
+            }
+        }
     }
 }
 

@@ -120,6 +120,28 @@ async fn sigterm_finishes_the_file() {
     session.close().await.unwrap();
 }
 
+/// Started by lab, the recorder logs to a pipe that lab reads; when lab is
+/// SIGKILLed its SIGTERM (PR_SET_PDEATHSIG) comes with that pipe's reader
+/// gone. Logging "stopping" to it must neither panic the main thread (the
+/// tracing subscriber's default reports a failed write with `eprintln!`)
+/// nor cut the file: the stop is as clean as with a terminal, exit 0.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_with_stderr_gone_still_finishes_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("log.mcap");
+    let (mut child, session, samples) = record_with_binary(&out, |k| mixed_traffic(k, 20)).await;
+    wait_on_disk(&out, samples.len()).await;
+    // The reader of the recorder's stderr goes away, as lab's does.
+    drop(child.stderr.take());
+    kill(Pid::from_raw(child.id() as i32), Signal::SIGTERM).unwrap();
+    let status = wait_exit(&mut child);
+    assert!(status.success(), "{status}");
+    let log = LogFile::open(&out).unwrap();
+    assert_eq!(log.unfinished(), None);
+    assert_eq!(by_channel(&read_all(&out)), sent_by_channel(&samples));
+    session.close().await.unwrap();
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_killed_recorder_leaves_a_recoverable_file() {
     let dir = tempfile::tempdir().unwrap();

@@ -174,7 +174,7 @@ async fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {
-            eprintln!("sim-robotino: error: {err:#}");
+            bus::cli::print_stderr(format_args!("sim-robotino: error: {err:#}"));
             ExitCode::FAILURE
         }
     }

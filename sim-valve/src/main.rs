@@ -85,7 +85,7 @@ async fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {
-            eprintln!("sim-valve: error: {err:#}");
+            bus::cli::print_stderr(format_args!("sim-valve: error: {err:#}"));
             ExitCode::FAILURE
         }
     }

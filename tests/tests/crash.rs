@@ -96,8 +96,9 @@ async fn a_sigkilled_lab_leaves_no_child_behind_and_the_log_finished() {
     let file = runlog::LogFile::open(&log).expect("open the log");
     assert!(
         file.unfinished().is_none(),
-        "the recorder left {} unfinished",
-        log.display()
+        "the recorder left {} unfinished ({})",
+        log.display(),
+        file.unfinished().unwrap_or_default()
     );
     assert!(file.summary().is_some());
 }
