@@ -241,7 +241,7 @@ where
         .configure_mesh()
         .disable_x_mesh()
         .light_line_style(RGBColor(238, 238, 238))
-        .x_desc("episode (0 = random policy)")
+        .x_desc(study.episode_axis_label())
         .y_desc(COST_LABEL)
         .axis_desc_style(("sans-serif", 20))
         .label_style(("sans-serif", 16))
@@ -392,7 +392,7 @@ where
         .map_err(e2s)?;
     chart
         .configure_mesh()
-        .x_desc("episode (0 = random policy)")
+        .x_desc(study.episode_axis_label())
         .y_desc("success rate (% of runs)")
         .axis_desc_style(("sans-serif", 20))
         .label_style(("sans-serif", 16))
@@ -863,7 +863,7 @@ mod tests {
             }
         }
         let svg = std::fs::read_to_string(dir.join(format!("{COST_BOXPLOT}.svg"))).unwrap();
-        assert!(svg.contains("episode (0 = random policy)"));
+        assert!(svg.contains("episode (0: random policy)"));
         assert!(svg.contains("(unitless)"));
     }
 

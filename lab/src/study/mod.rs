@@ -40,8 +40,12 @@ use serde::{Deserialize, Serialize};
 /// One episode of one run: what the study compares.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeRecord {
-    /// Episode index (0 is the random episode).
+    /// Episode index.
     pub index: u32,
+    /// Whether the episode ran random actions (the experiment's
+    /// `random_episodes` first ones; none in a run `--from` another).
+    #[serde(default)]
+    pub random: bool,
     /// Real cost of the episode, `Σₜ c(xₜ)` (unitless: each step's
     /// saturating cost is in `[0, 1]`).
     pub cost: f64,
@@ -97,6 +101,7 @@ impl RunRecord {
                 .iter()
                 .map(|e| EpisodeRecord {
                     index: e.index,
+                    random: e.mode == bus::EpisodeMode::Random,
                     cost: e.cost,
                     success: e.success,
                     predicted_j: e.learn.as_ref().and_then(|l| l.predicted_j),
@@ -121,6 +126,32 @@ impl StudyRuns {
         indices.sort_unstable();
         indices.dedup();
         indices
+    }
+
+    /// The x-axis title of a per-episode figure, saying which episodes
+    /// ran random actions: `episode (0-3: random policy)` for Robotino's
+    /// four, `episode (0: random policy)` for the valve's one, and `episode
+    /// (every one a learned policy)` for a study `--then`, whose runs
+    /// start from another run's data.
+    pub fn episode_axis_label(&self) -> String {
+        let mut random: Vec<u32> = self
+            .runs
+            .iter()
+            .flat_map(|r| r.episodes.iter().filter(|e| e.random).map(|e| e.index))
+            .collect();
+        random.sort_unstable();
+        random.dedup();
+        match (random.first(), random.last()) {
+            (None, _) | (_, None) => "episode (every one a learned policy)".to_owned(),
+            (Some(a), Some(b)) if a == b => format!("episode ({a}: random policy)"),
+            (Some(a), Some(b)) if (b - a) as usize + 1 == random.len() => {
+                format!("episode ({a}-{b}: random policy)")
+            }
+            _ => {
+                let list: Vec<String> = random.iter().map(u32::to_string).collect();
+                format!("episode ({}: random policy)", list.join(", "))
+            }
+        }
     }
 
     /// The runs of one mean, by ascending seed.
@@ -200,6 +231,7 @@ pub(crate) mod fixture {
                     .filter(|(_, c)| c.is_finite())
                     .map(|(i, &c)| EpisodeRecord {
                         index: i as u32,
+                        random: i == 0,
                         cost: c,
                         success: Some(c < 7.0),
                         predicted_j: (i > 0).then_some(c * 0.75),
@@ -237,5 +269,35 @@ mod tests {
         assert_eq!(back, s);
         // The random episode carries no prediction, and it is left out.
         assert!(!text.contains("\"predicted_j\":null"));
+    }
+
+    #[test]
+    fn the_episode_axis_names_the_random_episodes() {
+        let mut s = fixture::study();
+        assert_eq!(s.episode_axis_label(), "episode (0: random policy)");
+        // Robotino: four random episodes, then learned ones.
+        for r in &mut s.runs {
+            for e in &mut r.episodes {
+                e.random = e.index < 2;
+            }
+        }
+        assert_eq!(s.episode_axis_label(), "episode (0-1: random policy)");
+        s.runs[0].episodes[2].random = true;
+        s.runs[0].episodes[1].random = false;
+        s.runs[1].episodes[1].random = false;
+        for r in &mut s.runs[2..] {
+            r.episodes[1].random = false;
+        }
+        assert_eq!(s.episode_axis_label(), "episode (0, 2: random policy)");
+        // A study --then: every run starts from another run's data.
+        for r in &mut s.runs {
+            for e in &mut r.episodes {
+                e.random = false;
+            }
+        }
+        assert_eq!(
+            s.episode_axis_label(),
+            "episode (every one a learned policy)"
+        );
     }
 }
