@@ -7,20 +7,16 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test code: panics are the assertions
 
 use e2e_tests::{
-    assert_success, bin, finish, free_port, lab_run, read_json, run_dir, temp_dir, unique_run,
+    assert_success, finish, free_port, lab_run, read_json, run_dir, temp_dir, unique_run,
     valve_experiment, RUN_WAIT,
 };
 use std::path::{Path, PathBuf};
-use std::process::Stdio;
 use tokio::process::Command;
 
+/// `lab` with `args` ([`e2e_tests::lab_command`]).
 fn lab(args: &[&std::ffi::OsStr]) -> Command {
-    let mut cmd = Command::new(bin("lab"));
-    cmd.args(args)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .kill_on_drop(true);
+    let mut cmd = e2e_tests::lab_command();
+    cmd.args(args);
     cmd
 }
 

@@ -5,19 +5,14 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test code: panics are the assertions
 
-use e2e_tests::{assert_success, bin, finish, read_json, temp_dir, valve_experiment, RUN_WAIT};
+use e2e_tests::{assert_success, finish, read_json, temp_dir, valve_experiment, RUN_WAIT};
 use std::path::{Path, PathBuf};
-use std::process::Stdio;
 use tokio::process::Command;
 
+/// `lab study` with `args` ([`e2e_tests::lab_command`]).
 fn lab_study(args: &[&std::ffi::OsStr]) -> Command {
-    let mut cmd = Command::new(bin("lab"));
-    cmd.arg("study")
-        .args(args)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .kill_on_drop(true);
+    let mut cmd = e2e_tests::lab_command();
+    cmd.arg("study").args(args);
     cmd
 }
 
