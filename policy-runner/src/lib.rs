@@ -9,7 +9,12 @@
 //!   the learner's queryable on the same key ([`bus::fetch_latest`]), so a
 //!   runner started late, or restarted, catches up. Only the version an
 //!   episode request names is ever run: a policy of a version nobody
-//!   requested (a far-future one, say) changes nothing.
+//!   requested (a far-future one, say) changes nothing. An episode whose
+//!   version is neither held nor answered waits for it: its states are
+//!   held (a few at most) and answered once that version arrives. (The
+//!   learner publishes a policy before the request for it, but the runner
+//!   reads its subscribers in no fixed order, and a learner killed just
+//!   then answers no query.)
 //! * **Senders**: with the run secret ([`bus::Auth`]), policies and episode
 //!   requests are accepted only from the learner and states only from the
 //!   plant; everything else is logged at warning level and dropped, and the
@@ -142,7 +147,8 @@ pub struct RunnerStats {
 
 struct Active {
     request: EpisodeRequest,
-    /// `None` when no policy of the requested version could be obtained.
+    /// `None` while no usable policy of the requested version is held:
+    /// the episode's states are held until one arrives.
     policy: Option<EpisodePolicy>,
 }
 
@@ -257,7 +263,7 @@ impl Runner {
                     None => return Ok(()),
                 },
                 policy = self.policies.recv_valid() => match policy {
-                    Some(policy) => self.on_policy(policy),
+                    Some(policy) => self.on_policy(policy).await?,
                     None => return Ok(()),
                 },
                 state = self.states.recv_valid() => match state {
@@ -279,14 +285,52 @@ impl Runner {
         )
         .await?;
         match fetched {
-            Some(policy) => self.on_policy(policy),
+            Some(policy) => self.held_policies.insert(policy),
             None => tracing::info!(key = %self.keys.policy(), "no policy queryable answered"),
         }
         Ok(())
     }
 
-    fn on_policy(&mut self, policy: PolicyMsg) {
+    /// Keeps `policy`; if the episode in progress waits for its version,
+    /// starts answering it (its held states first).
+    async fn on_policy(&mut self, policy: PolicyMsg) -> Result<(), RunnerError> {
+        let version = policy.version;
         self.held_policies.insert(policy);
+        let Some(active) = &self.active else {
+            return Ok(());
+        };
+        if active.policy.is_some() || active.request.policy_version != version {
+            return Ok(());
+        }
+        let episode = active.request.episode;
+        match self.policy_for(&active.request) {
+            Ok(policy) => {
+                tracing::info!(
+                    episode,
+                    policy_version = version,
+                    "the policy the episode waited for arrived; answering it"
+                );
+                if let Some(active) = &mut self.active {
+                    active.policy = policy;
+                }
+                self.answer_held(episode).await
+            }
+            Err(err) => {
+                tracing::error!(episode, reason = %err, "policy unusable; this episode is not answered");
+                Ok(())
+            }
+        }
+    }
+
+    /// Answers the held states of `episode` (the active one).
+    async fn answer_held(&mut self, episode: u64) -> Result<(), RunnerError> {
+        let held: Vec<StateMsg> = std::mem::take(&mut self.held).into_iter().collect();
+        for state in held {
+            if state.episode == episode {
+                self.on_state(state).await?;
+            }
+        }
+        Ok(())
     }
 
     fn policy_for(&self, request: &EpisodeRequest) -> Result<Option<EpisodePolicy>, PolicyError> {
@@ -312,12 +356,15 @@ impl Runner {
         let policy = match self.policy_for(&request) {
             Ok(Some(policy)) => Some(policy),
             Ok(None) => {
-                tracing::error!(
+                // Published but not read yet, say, or its publisher died
+                // before answering the query: the episode's states wait
+                // for the version (a publication, a later answer).
+                tracing::warn!(
                     key = %self.keys.policy(),
                     episode = request.episode,
                     requested = request.policy_version,
                     held = ?self.held_policies.arrival,
-                    "no policy of the requested version; this episode is not answered"
+                    "no policy of the requested version yet; the episode waits for it"
                 );
                 None
             }
@@ -336,13 +383,7 @@ impl Runner {
         let episode = request.episode;
         self.active = Some(Active { request, policy });
         self.report(Phase::Rollout, Some(episode), "").await;
-        let held: Vec<StateMsg> = std::mem::take(&mut self.held).into_iter().collect();
-        for state in held {
-            if state.episode == episode {
-                self.on_state(state).await?;
-            }
-        }
-        Ok(())
+        self.answer_held(episode).await
     }
 
     async fn on_state(&mut self, state: StateMsg) -> Result<(), RunnerError> {
@@ -355,6 +396,8 @@ impl Runner {
             return Ok(());
         }
         let Some(policy) = &active.policy else {
+            // Waiting for the requested version (see `on_request`).
+            self.hold(state);
             return Ok(());
         };
         let u = match policy.action(state.step, &state.x) {
