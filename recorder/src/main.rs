@@ -9,6 +9,7 @@ use recorder::read::LogFile;
 use recorder::record::{self, Compression, ExperimentConfig, RecordOptions, META_RECORDING};
 use recorder::replay::{Pace, ReplayOptions};
 use recorder::{RecordedChannel, RecoverOptions};
+use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
@@ -240,11 +241,19 @@ fn main() -> ExitCode {
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
+        // `recorder info | head`: the reader has what it wanted.
+        Err(e) if is_broken_pipe(&e) => ExitCode::SUCCESS,
         Err(e) => {
             bus::cli::print_stderr(format_args!("error: {e:#}"));
             ExitCode::FAILURE
         }
     }
+}
+
+/// Whether `e` is a write to a stdout whose reader has gone.
+fn is_broken_pipe(e: &anyhow::Error) -> bool {
+    e.downcast_ref::<std::io::Error>()
+        .is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe)
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime> {
@@ -491,25 +500,28 @@ fn export(args: ExportArgs) -> Result<()> {
 
 fn info(args: InfoArgs) -> Result<()> {
     let log = LogFile::open(&args.file)?;
-    println!("file: {} ({} bytes)", args.file.display(), log.len());
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "file: {} ({} bytes)", args.file.display(), log.len())?;
     let damaged = recorder::damaged_chunks(&log)?;
     match (log.unfinished(), damaged.first()) {
-        (None, None) => println!("state: finished"),
-        (None, Some(first)) => println!(
+        (None, None) => writeln!(out, "state: finished")?,
+        (None, Some(first)) => writeln!(
+            out,
             "state: DAMAGED ({} of its chunks fail their check, the first at byte {}: {}; \
              `recorder recover` keeps the intact ones)",
             damaged.len(),
             first.offset,
             first.reason
-        ),
-        (Some(why), _) => println!("state: UNFINISHED ({why})"),
+        )?,
+        (Some(why), _) => writeln!(out, "state: UNFINISHED ({why})")?,
     }
     let counts = log
         .summary()
         .and_then(|s| s.stats.as_ref())
         .map(|s| s.channel_message_counts.clone());
     if let Some(stats) = log.summary().and_then(|s| s.stats.as_ref()) {
-        println!(
+        writeln!(
+            out,
             "messages: {} in {} chunks, {:.3} s from {} to {} (ns)",
             stats.message_count,
             stats.chunk_count,
@@ -519,9 +531,9 @@ fn info(args: InfoArgs) -> Result<()> {
                 * 1e-9,
             stats.message_start_time,
             stats.message_end_time
-        );
+        )?;
     }
-    println!("channels:");
+    writeln!(out, "channels:")?;
     for c in log.channels()? {
         let RecordedChannel {
             id,
@@ -534,17 +546,18 @@ fn info(args: InfoArgs) -> Result<()> {
             .as_ref()
             .and_then(|m| m.get(id))
             .map_or("?".to_owned(), |n| n.to_string());
-        println!(
+        writeln!(
+            out,
             "  {id:>3}  {n:>8}  {topic}  [{message_encoding}{}]",
             schema_name
                 .as_deref()
                 .map(|s| format!(", schema {s}"))
                 .unwrap_or_default()
-        );
+        )?;
     }
-    println!("metadata:");
+    writeln!(out, "metadata:")?;
     for m in log.metadata()? {
-        println!("  {}", m.name);
+        writeln!(out, "  {}", m.name)?;
         for (k, v) in &m.metadata {
             let v = if v.len() > 200 {
                 let cut = (0..=200)
@@ -555,7 +568,7 @@ fn info(args: InfoArgs) -> Result<()> {
             } else {
                 v.clone()
             };
-            println!("    {k}: {v}");
+            writeln!(out, "    {k}: {v}")?;
         }
     }
     Ok(())

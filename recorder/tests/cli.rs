@@ -199,6 +199,21 @@ async fn a_killed_recorder_leaves_a_recoverable_file() {
         stdout.contains("state: finished") && stdout.contains("pilco.StateMsg.v1"),
         "{stdout}"
     );
+
+    // `recorder info | head -1`: a reader gone before the output ends (its
+    // end of the pipe closed before the recorder starts, so every write
+    // fails) ends it quietly, exit 0, instead of a panic on the failed
+    // write.
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let o = Command::new(BIN)
+        .args(["info", fixed.to_str().unwrap()])
+        .stdout(writer)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{}: {stderr}", o.status);
+    assert!(stderr.is_empty(), "{stderr}");
 }
 
 #[test]
