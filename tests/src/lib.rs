@@ -383,6 +383,34 @@ pub fn spawn_runner(port: u16, run: &str, secret: &Path, extra: &[&str]) -> Chil
         .expect("spawn policy-runner")
 }
 
+/// The direct children of `pid`, by name (from /proc: every thread's
+/// `children`, each child's `comm`).
+pub fn children_of(pid: u32) -> Vec<(i32, String)> {
+    let mut out = Vec::new();
+    let tasks = std::fs::read_dir(format!("/proc/{pid}/task")).expect("read /proc tasks");
+    for task in tasks.flatten() {
+        let text = std::fs::read_to_string(task.path().join("children")).unwrap_or_default();
+        for child in text.split_whitespace() {
+            let child: i32 = child.parse().expect("pid");
+            let name = std::fs::read_to_string(format!("/proc/{child}/comm")).unwrap_or_default();
+            out.push((child, name.trim().to_owned()));
+        }
+    }
+    out
+}
+
+/// Whether the process `pid` is gone (a zombie waiting for a reaper
+/// counts as gone).
+pub fn process_gone(pid: i32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        // `pid (comm) S ...`: the state follows the last ')'.
+        Ok(stat) => stat
+            .rsplit_once(')')
+            .is_some_and(|(_, rest)| rest.trim_start().starts_with(['Z', 'X'])),
+        Err(_) => true,
+    }
+}
+
 /// A temporary directory.
 pub fn temp_dir() -> tempfile::TempDir {
     tempfile::Builder::new()

@@ -7,37 +7,11 @@
 
 use bus::{wait_for_alive, NodeName, RunKeys};
 use e2e_tests::{
-    client, finish, free_port, lab_run, temp_dir, unique_run, valve_experiment, wait_listening,
-    EVENT_WAIT, RUN_WAIT,
+    children_of, client, finish, free_port, lab_run, process_gone, temp_dir, unique_run,
+    valve_experiment, wait_listening, EVENT_WAIT, RUN_WAIT,
 };
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
-
-/// The direct children of `pid`, by name (from /proc).
-fn children_of(pid: u32) -> Vec<(i32, String)> {
-    let mut out = Vec::new();
-    let tasks = std::fs::read_dir(format!("/proc/{pid}/task")).expect("read /proc tasks");
-    for task in tasks.flatten() {
-        let text = std::fs::read_to_string(task.path().join("children")).unwrap_or_default();
-        for child in text.split_whitespace() {
-            let child: i32 = child.parse().expect("pid");
-            let name = std::fs::read_to_string(format!("/proc/{child}/comm")).unwrap_or_default();
-            out.push((child, name.trim().to_owned()));
-        }
-    }
-    out
-}
-
-/// Whether `pid` is gone (a zombie waiting for a reaper counts as gone).
-fn gone(pid: i32) -> bool {
-    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
-        // `pid (comm) S ...`: the state follows the last ')'.
-        Ok(stat) => stat
-            .rsplit_once(')')
-            .is_some_and(|(_, rest)| rest.trim_start().starts_with(['Z', 'X'])),
-        Err(_) => true,
-    }
-}
 
 /// A lab run held before its first episode (by `--wait-for tester`) with
 /// every child up: lab, its output directory and lab's
@@ -79,12 +53,15 @@ async fn a_sigkilled_lab_leaves_no_child_behind_and_the_log_finished() {
     assert!(!status.success());
     let started = std::time::Instant::now();
     let stopped = tokio::time::timeout(EVENT_WAIT, async {
-        while !children.iter().all(|(pid, _)| gone(*pid)) {
+        while !children.iter().all(|(pid, _)| process_gone(*pid)) {
             tokio::time::sleep(std::time::Duration::from_millis(20)).await;
         }
     })
     .await;
-    let left: Vec<&(i32, String)> = children.iter().filter(|(pid, _)| !gone(*pid)).collect();
+    let left: Vec<&(i32, String)> = children
+        .iter()
+        .filter(|(pid, _)| !process_gone(*pid))
+        .collect();
     assert!(stopped.is_ok(), "outlived lab: {left:?}");
     let took = started.elapsed();
     assert!(

@@ -5,9 +5,11 @@
 //! * The kill points are drawn from one seed, printed first (`fault
 //!   injection seed: S`); `FAULT_SEED=S` replays them. A kill lands after a
 //!   drawn number of protocol messages (episode requests, states, actions,
-//!   rollouts) seen by the test's own subscriber since the previous kill's
-//!   node was restarted, or, for the learner, a drawn delay after a rollout
-//!   (while it trains and optimises): never a bare sleep.
+//!   rollouts) seen by the test's own subscriber since `lab` started, or,
+//!   for the learner, a drawn delay after a rollout arrived (while it
+//!   trains and optimises): never a bare sleep. Each kill is armed once
+//!   the previous kill's node was restarted, and lands at once if its
+//!   point has passed by then.
 //! * Plant, runner, learner: `lab` restarts the node (`--restarts`) and the
 //!   run completes by itself. Recorder: the run stops with its error, and
 //!   `lab run --resume` completes it. `lab`: `lab run --resume` completes
@@ -25,19 +27,24 @@ mod recorder_support;
 use bus::zenoh::sample::Sample;
 use bus::{declare_alive, NodeName, RolloutMsg, RunKeys};
 use e2e_tests::{
-    assert_success, client, drain, finish, free_port, lab_command, lab_run, read_json, run_dir,
-    temp_dir, unique_run, wait_listening, Finished, EVENT_WAIT, RUN_WAIT,
+    assert_success, children_of, client, drain, finish, free_port, lab_command, lab_run,
+    process_gone, read_json, run_dir, temp_dir, unique_run, wait_listening, Finished, EVENT_WAIT,
+    RUN_WAIT,
 };
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
-use recorder_support::{children_of, small_valve};
+use recorder_support::small_valve;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 use tokio::process::{Child, Command};
 use tokio::sync::watch;
 
 /// Episodes of the test's runs: 1 random + `LEARN` learned, 15 steps each.
-const LEARN: u32 = 3;
+/// Every kill lands within about the first three episodes (see [`plan`]),
+/// so a restarted node always has episodes left to take part in: with
+/// fewer, a fast run had issued its last request before a learner kill
+/// landed, and lab rightly finished without restarting it.
+const LEARN: u32 = 5;
 const TOTAL: usize = 1 + LEARN as usize;
 const STEPS: usize = 15;
 /// The master seed of every run.
@@ -75,12 +82,12 @@ fn rng(test: &str, salt: u64) -> Rng {
 }
 
 /// What the test's own subscriber counted.
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Default)]
 struct Counts {
     /// Episode requests, states, actions and rollouts.
     protocol: u64,
-    /// Rollouts.
-    rollouts: u64,
+    /// When each rollout was seen, in order.
+    rollouts: Vec<tokio::time::Instant>,
 }
 
 /// A node of the run to kill.
@@ -150,9 +157,12 @@ impl Lab {
                 let channel = key.strip_prefix(&prefix).unwrap_or(key);
                 let rollout = channel == "rollout";
                 if matches!(channel, "episode" | "state" | "action") || rollout {
+                    let now = tokio::time::Instant::now();
                     tx.send_modify(|c| {
                         c.protocol += 1;
-                        c.rollouts += u64::from(rollout);
+                        if rollout {
+                            c.rollouts.push(now);
+                        }
                     });
                 }
             })
@@ -180,9 +190,17 @@ impl Lab {
             match trigger {
                 Trigger::Messages(n) => self.counts.wait_for(|c| c.protocol >= n).await.is_ok(),
                 Trigger::AfterRollout(k, delay) => {
-                    let seen = self.counts.wait_for(|c| c.rollouts >= k).await.is_ok();
-                    tokio::time::sleep(delay).await;
-                    seen
+                    let k = k as usize;
+                    let seen = self
+                        .counts
+                        .wait_for(|c| c.rollouts.len() >= k)
+                        .await
+                        .map(|c| c.rollouts[k - 1]);
+                    // From the rollout's arrival: at once if that has passed.
+                    if let Ok(at) = seen {
+                        tokio::time::sleep_until(at + delay).await;
+                    }
+                    seen.is_ok()
                 }
             }
         })
@@ -197,10 +215,11 @@ impl Lab {
 
     /// The pid of lab's child `node`, waiting (bounded) until there is one
     /// other than `not`.
-    async fn child_pid(&self, node: &str, not: Option<i32>) -> i32 {
+    async fn child_pid(&mut self, node: &str, not: Option<i32>) -> i32 {
+        let pid = self.pid;
         let find = async {
             loop {
-                let found = children_of(self.pid)
+                let found = children_of(pid)
                     .into_iter()
                     .find(|(pid, name)| name == node && Some(*pid) != not);
                 if let Some((pid, _)) = found {
@@ -209,9 +228,31 @@ impl Lab {
                 tokio::time::sleep(Duration::from_millis(20)).await;
             }
         };
-        tokio::time::timeout(EVENT_WAIT, find)
+        match tokio::time::timeout(EVENT_WAIT, find).await {
+            Ok(pid) => pid,
+            Err(_) => {
+                let output = self.stop_for_report().await;
+                panic!("no (new) {node} child of lab within {EVENT_WAIT:?}; {output}")
+            }
+        }
+    }
+
+    /// Stops lab (SIGTERM, then SIGKILL) and returns what it printed and
+    /// its children's logs, for a failure message.
+    async fn stop_for_report(&mut self) -> String {
+        let children = children_of(self.pid);
+        let _ = kill(Pid::from_raw(self.pid as i32), Signal::SIGTERM);
+        if tokio::time::timeout(Duration::from_secs(20), self.child.wait())
             .await
-            .unwrap_or_else(|_| panic!("no (new) {node} child of lab within {EVENT_WAIT:?}"))
+            .is_err()
+        {
+            let _ = self.child.kill().await;
+        }
+        let stdout = (&mut self.stdout).await.unwrap_or_default();
+        let stderr = (&mut self.stderr).await.unwrap_or_default();
+        format!(
+            "lab's children then: {children:?}\n--- lab's stdout\n{stdout}\n--- lab's stderr\n{stderr}"
+        )
     }
 
     /// Waits for lab to end: its status and output.
@@ -229,7 +270,7 @@ impl Lab {
         kill(Pid::from_raw(self.pid as i32), Signal::SIGKILL).expect("kill lab");
         let _ = self.child.wait().await;
         let gone = async {
-            while children.iter().any(|(pid, _)| alive(*pid)) {
+            while children.iter().any(|(pid, _)| !process_gone(*pid)) {
                 tokio::time::sleep(Duration::from_millis(20)).await;
             }
         };
@@ -238,14 +279,6 @@ impl Lab {
             .expect("lab's children to stop after it was killed");
         self.finish("killed lab").await
     }
-}
-
-/// Whether `pid` runs (a zombie counts as gone).
-fn alive(pid: i32) -> bool {
-    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|stat| {
-        stat.rsplit_once(')')
-            .is_some_and(|(_, rest)| !rest.trim_start().starts_with(['Z', 'X']))
-    })
 }
 
 /// `lab run` of `experiment` under `out` with the test's flags.
@@ -272,8 +305,9 @@ fn resume_cmd(dir: &Path, run: &str, port: u16, extra: &[&str]) -> Command {
 /// A kill plan: each child once, in a drawn order, at drawn points within
 /// the run's first two episodes (64 protocol messages without re-issues),
 /// so that episodes are left for every restarted node. The learner is
-/// killed either mid-episode or a drawn delay after the first or second
-/// rollout (while it trains and optimises).
+/// killed either mid-episode or a drawn delay (under 300 ms) after the
+/// first or second rollout arrived (while it trains and optimises, or
+/// waits for the next rollout): at most about one episode later.
 fn plan(rng: &mut Rng) -> Vec<(Victim, Trigger)> {
     let mut victims = vec![Victim::Plant, Victim::Runner, Victim::Learner];
     for i in (1..victims.len()).rev() {
@@ -315,6 +349,14 @@ async fn run_with_kills(
         let pid = lab.child_pid(victim.node(), None).await;
         kill(Pid::from_raw(pid), Signal::SIGKILL).expect("kill the child");
         eprintln!("{what}: killed pid {pid}");
+        // The learner's last request follows the last but one rollout: a
+        // kill after it leaves lab nothing to restart it for.
+        let rollouts = lab.counts.borrow().rollouts.len();
+        assert!(
+            victim != Victim::Learner || rollouts + 1 < TOTAL,
+            "{what}: the learner was killed after {rollouts} of {TOTAL} rollouts, with no \
+             request left to make; the run went differently than planned"
+        );
         // Restarted by lab (the learner once the log holds the run so far).
         let new = lab.child_pid(victim.node(), Some(pid)).await;
         eprintln!("{what}: restarted as pid {new}");

@@ -10,8 +10,8 @@
 mod recorder_support;
 
 use e2e_tests::{
-    assert_success, client, finish, free_port, lab_run, read_json, run_dir, temp_dir, unique_run,
-    wait_listening, RUN_WAIT,
+    assert_success, children_of, client, finish, free_port, lab_run, read_json, run_dir, temp_dir,
+    unique_run, wait_listening, RUN_WAIT,
 };
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;

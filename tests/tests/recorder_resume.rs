@@ -8,8 +8,8 @@
 mod recorder_support;
 
 use e2e_tests::{
-    assert_success, finish, free_port, lab_run, read_json, run_dir, temp_dir, unique_run,
-    EVENT_WAIT, RUN_WAIT,
+    assert_success, children_of, finish, free_port, lab_run, read_json, run_dir, temp_dir,
+    unique_run, EVENT_WAIT, RUN_WAIT,
 };
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;

@@ -81,21 +81,6 @@ pub async fn resumed(dir: &Path, total: usize) -> (serde_json::Value, Vec<bus::R
     (summary, rollouts)
 }
 
-/// The direct children of `pid`, by name (from /proc).
-pub fn children_of(pid: u32) -> Vec<(i32, String)> {
-    let mut out = Vec::new();
-    let tasks = std::fs::read_dir(format!("/proc/{pid}/task")).expect("read /proc tasks");
-    for task in tasks.flatten() {
-        let text = std::fs::read_to_string(task.path().join("children")).unwrap_or_default();
-        for child in text.split_whitespace() {
-            let child: i32 = child.parse().expect("pid");
-            let name = std::fs::read_to_string(format!("/proc/{child}/comm")).unwrap_or_default();
-            out.push((child, name.trim().to_owned()));
-        }
-    }
-    out
-}
-
 /// One sample the test's own subscriber saw.
 #[derive(Debug, Clone)]
 pub struct Tapped {
