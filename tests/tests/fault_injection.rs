@@ -86,6 +86,8 @@ fn rng(test: &str, salt: u64) -> Rng {
 struct Counts {
     /// Episode requests, states, actions and rollouts.
     protocol: u64,
+    /// Episode requests.
+    requests: u64,
     /// When each rollout was seen, in order.
     rollouts: Vec<tokio::time::Instant>,
 }
@@ -160,6 +162,7 @@ impl Lab {
                     let now = tokio::time::Instant::now();
                     tx.send_modify(|c| {
                         c.protocol += 1;
+                        c.requests += u64::from(channel == "episode");
                         if rollout {
                             c.rollouts.push(now);
                         }
@@ -594,5 +597,60 @@ async fn a_node_that_keeps_dying_stops_the_run_naming_its_restarts() {
         summary["restarts"].as_array().unwrap().len(),
         1,
         "{summary}"
+    );
+}
+
+/// The learner killed once its last request is out (in real time, 3 s
+/// before the episode's rollout): nothing is left to learn, so `lab` does
+/// not restart it; the episode in flight ends and the run completes with
+/// every transition once, the death listed.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_learner_killed_after_its_last_request_ends_the_run_without_a_restart() {
+    let tmp = temp_dir();
+    let experiment = small_valve(tmp.path(), "faults-last", 1);
+    let out = temp_dir();
+    let mut lab = Lab::start("faults-last", |run, port| {
+        lab_cmd(&experiment, out.path(), run, port, &["--realtime"])
+    })
+    .await;
+    // 1 random + 1 learned episode: the second request is the last.
+    let last = tokio::time::timeout(EVENT_WAIT, lab.counts.wait_for(|c| c.requests >= 2))
+        .await
+        .map(|seen| seen.is_ok());
+    assert_eq!(last, Ok(true), "the last request in time");
+    let pid = lab.child_pid("learner", None).await;
+    kill(Pid::from_raw(pid), Signal::SIGKILL).expect("kill the learner");
+    assert_eq!(
+        lab.counts.borrow().rollouts.len(),
+        1,
+        "the last episode ended before the kill; the test went differently than planned"
+    );
+    let done = lab.finish("run with its learner killed").await;
+    assert_success(&done, "run with its learner killed");
+    for said in [
+        "learner died (signal: 9 (SIGKILL)); restarting it",
+        "the run's last episode is in; nothing is left to learn",
+    ] {
+        assert!(
+            done.stdout.contains(said),
+            "{said:?} not in:\n{}",
+            done.stdout
+        );
+    }
+    let dir = run_dir(out.path());
+    let summary = read_json(&dir.join("summary.json"));
+    let episodes = summary["episodes"].as_array().expect("episodes");
+    assert_eq!(episodes.len(), 2, "{summary}");
+    for (i, e) in episodes.iter().enumerate() {
+        assert_eq!(e["index"], i, "{summary}");
+        assert_eq!(e["transitions"], STEPS, "{summary}");
+    }
+    let restarts = summary["restarts"].as_array().expect("restarts");
+    assert_eq!(restarts.len(), 1, "{summary}");
+    assert_eq!(restarts[0]["node"], "learner", "{summary}");
+    // No second learner was started.
+    assert!(
+        !dir.join("logs").join("learner.1.log").exists(),
+        "a learner was restarted"
     );
 }
