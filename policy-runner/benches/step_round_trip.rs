@@ -24,16 +24,17 @@ use bus::zenoh::bytes::Encoding;
 use bus::zenoh::qos::CongestionControl;
 use bus::zenoh::{Session, Wait};
 use bus::{
-    encode, open_session, wait_for_alive, ActionMsg, ControllerParams, Dims, EpisodeMode,
-    EpisodeRequest, NodeName, PolicyMsg, RunKeys, StateMsg, TypedPublisher, TypedSubscriber,
-    WireFormat, ZenohArgs,
+    encode, wait_for_alive, ActionMsg, ControllerParams, Dims, EpisodeMode, EpisodeRequest,
+    NodeName, PolicyMsg, RunKeys, StateMsg, TypedPublisher, TypedSubscriber, WireFormat,
 };
 use criterion::{criterion_group, criterion_main, Criterion};
 use policy_runner::{Runner, RunnerConfig};
+#[path = "../tests/support/mod.rs"]
+mod support;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::net::TcpListener;
 use std::time::{Duration, Instant};
+use support::session_pair;
 use tokio::runtime::Runtime;
 
 const WAIT: Duration = Duration::from_secs(20);
@@ -41,28 +42,6 @@ const EPISODE: u64 = 1;
 const POLICY_VERSION: u64 = 1;
 /// Round trips per side in the interleaved median measurement.
 const SAMPLES: usize = 3000;
-
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-/// Two peers, each listening on its own loopback port, `b` connecting to
-/// `a`, multicast scouting off (bus's default).
-async fn session_pair(keys: &RunKeys) -> (Session, Session) {
-    let a_ep = format!("tcp/127.0.0.1:{}", free_port());
-    let mut a_args = ZenohArgs::new(keys.run().clone());
-    a_args.listen = vec![a_ep.clone()];
-    let mut b_args = ZenohArgs::new(keys.run().clone());
-    b_args.listen = vec![format!("tcp/127.0.0.1:{}", free_port())];
-    b_args.connect = vec![a_ep];
-    let a = open_session(&a_args).await.unwrap();
-    let b = open_session(&b_args).await.unwrap();
-    (a, b)
-}
 
 /// The valve's policy shape: 10 RBF centres on the 2-D state (angle in
 /// degrees, angular velocity), one action squashed to ±20 V. Seeded.

@@ -11,38 +11,23 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test code: panics are the assertions
 
+mod support;
+
 use bus::{
-    open_session, wait_for_alive, ActionMsg, ControllerParams, Dims, EpisodeMode, EpisodeRequest,
-    NodeName, Phase, PolicyMsg, RunKeys, StateMsg, StatusMsg, TypedPublisher, TypedSubscriber,
-    WireFormat, ZenohArgs,
+    wait_for_alive, ActionMsg, ControllerParams, Dims, EpisodeMode, EpisodeRequest, NodeName,
+    Phase, PolicyMsg, RunKeys, StateMsg, StatusMsg, TypedPublisher, TypedSubscriber, WireFormat,
 };
 use policy_runner::{Runner, RunnerConfig};
-use std::net::TcpListener;
 use std::time::Duration;
+use support::session_pair;
 
 const WAIT: Duration = Duration::from_secs(20);
-
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_episode_whose_policy_comes_after_its_request_is_answered() {
     let run = format!("late-policy-{}", std::process::id());
     let keys = RunKeys::for_run(&run).unwrap();
-    // Two peers on their own loopback ports, multicast scouting off.
-    let a_ep = format!("tcp/127.0.0.1:{}", free_port());
-    let mut a_args = ZenohArgs::new(keys.run().clone());
-    a_args.listen = vec![a_ep.clone()];
-    let mut b_args = ZenohArgs::new(keys.run().clone());
-    b_args.listen = vec![format!("tcp/127.0.0.1:{}", free_port())];
-    b_args.connect = vec![a_ep];
-    let learner = open_session(&a_args).await.unwrap();
-    let runner_session = open_session(&b_args).await.unwrap();
+    let (learner, runner_session) = session_pair(&keys).await;
 
     let dims = Dims::new(2, 1);
     let node = NodeName::new("policy-runner").unwrap();
