@@ -240,8 +240,8 @@ impl Lab {
         }
     }
 
-    /// Stops lab (SIGTERM, then SIGKILL) and returns what it printed and
-    /// its children's logs, for a failure message.
+    /// Stops lab (SIGTERM, then SIGKILL) and returns its children at that
+    /// moment and what it printed, for a failure message.
     async fn stop_for_report(&mut self) -> String {
         let children = children_of(self.pid);
         let _ = kill(Pid::from_raw(self.pid as i32), Signal::SIGTERM);
